@@ -1,0 +1,158 @@
+"""The fast engine: an error-state extended Kalman filter over a plan.
+
+Two linearisation modes share one engine:
+- ``linearized=False`` (pass 1, the live EKF): after every update the error
+  state is injected into the nominal (attitude and parameters) and reset;
+- ``linearized=True`` (later passes): the parameters' nominal stays at a
+  fixed linearisation point (the previous pass's estimate), the filter is
+  then the exact linear Kalman filter of the model linearised there, i.e.
+  one Gauss-Newton step of the whole log.  Iterating removes the bias that
+  early, poor linearisation leaves in a single EKF pass.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from models import params
+from models.contact import position_attitude
+from models.rotations import exp_so3
+
+from . import state
+from .measurements import ContactMeasurement, StaticMeasurement
+from .plan import Noise, Plan
+from .propagate import propagate_block
+
+ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude prior before a position's contact update
+GATE_PROBABILITY = 1e-6  # chi-square tail of a static block's innovation that counts as an outlier
+
+
+class FastEngine:
+    """Error-state EKF with composed propagation (see module doc)."""
+
+    def __init__(self, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
+                 theta_lin: np.ndarray | None = None):
+        self.linearized = theta_lin is not None
+        self.theta_nom = (theta_lin if self.linearized else theta_prior).astype(float).copy()
+        self.x = np.zeros(state.N)
+        self.x[state.PAR] = (theta_prior - self.theta_nom) / params.SCALE
+        s = np.where(fixed, 0.0, prior_sigma)
+        if np.any(fixed):
+            self.theta_nom[fixed] = theta_prior[fixed]
+            self.x[state.PAR][fixed] = 0.0
+        self.P = np.diag(np.concatenate([[ANCHOR_SIGMA_ARCSEC] * 3, s]) ** 2)
+        self.C_nom = np.eye(3)
+
+    # -- the three operations -------------------------------------------------
+    def anchor(self, C_b_n: np.ndarray) -> None:
+        """(Re)start the attitude chain at C_b_n with a wide attitude prior."""
+        self.C_nom = C_b_n.copy()
+        self.x[state.ATT] = 0.0
+        self.P[state.ATT, :] = 0.0
+        self.P[:, state.ATT] = 0.0
+        self.P[state.ATT, state.ATT] = np.eye(3) * ANCHOR_SIGMA_ARCSEC**2
+
+    def propagate(self, dtheta: np.ndarray, dt: float, omega_ie_n: np.ndarray, gyro_psd: np.ndarray) -> None:
+        C_end, A, G, Q = propagate_block(dtheta, dt, self.theta_nom, self.C_nom, omega_ie_n, gyro_psd)
+        Gs = G * (params.SCALE[params.SLICES["gyro_scale"].start:params.SLICES["gyro_misalignment"].stop]
+                  / params.ARCSEC)
+        a, g = state.ATT, state.GYRO
+        x, P = self.x, self.P
+        x[a] = A @ x[a] + Gs @ x[g]
+        P[a, :] = A @ P[a, :] + Gs @ P[g, :]
+        P[:, a] = P[:, a] @ A.T + P[:, g] @ Gs.T
+        P[a, a] += Q / params.ARCSEC**2
+        self.C_nom = C_end
+
+    def update(self, meas, gate: float | None) -> tuple[float, bool]:
+        """Joseph-form update with ``meas`` (built on this engine's nominal). Returns (NIS, accepted)."""
+        H = meas.H(np.zeros(state.N))
+        y = meas.z - meas.h(np.zeros(state.N)) - H @ self.x
+        P = self.P
+        PHt = P @ H.T
+        S = H @ PHt + meas.R
+        S = 0.5 * (S + S.T)
+        Sinv_y = np.linalg.solve(S, y)
+        nis = float(y @ Sinv_y)
+        if gate is not None and nis > gate:
+            return nis, False
+        K = np.linalg.solve(S, PHt.T).T
+        self.x = self.x + K @ y
+        IKH = np.eye(state.N) - K @ H
+        P = IKH @ P @ IKH.T + K @ meas.R @ K.T
+        self.P = 0.5 * (P + P.T)
+        if not self.linearized:
+            self._inject()
+        return nis, True
+
+    def _inject(self) -> None:
+        self.C_nom = exp_so3(self.x[state.ATT] * params.ARCSEC) @ self.C_nom
+        self.theta_nom = self.theta_nom + self.x[state.PAR] * params.SCALE
+        self.x[:] = 0.0
+
+    # -- read-outs ------------------------------------------------------------
+    @property
+    def theta(self) -> np.ndarray:
+        """Current parameter estimate, SI."""
+        return self.theta_nom + self.x[state.PAR] * params.SCALE
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """One-sigma of the parameters, display units."""
+        return np.sqrt(np.maximum(np.diag(self.P)[state.PAR], 0.0))
+
+
+@dataclass
+class RunStats:
+    nis: dict = field(default_factory=dict)  # kind -> list of (t, NIS)
+    rejected: dict = field(default_factory=dict)  # kind -> count of gated updates
+    history: list = field(default_factory=list)  # (t, position, theta display, sigma display)
+
+
+def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None) -> RunStats:
+    """Run ``engine`` through ``plan``; ``on_update(t, position, engine, kind, nis, accepted)`` after each update."""
+    site = seq.site
+    from models.earth import omega_ie_n
+
+    w_ie = omega_ie_n(site.latitude_rad)
+    g_n = np.array([0.0, 0.0, site.gravity_mps2])
+    gate = float(chi2.ppf(1.0 - GATE_PROBABILITY, 3))
+    stats = stats or RunStats()
+    accel_R = np.diag(noise.accel_psd)
+    gyro_R = np.diag(noise.gyro_psd)
+    for ev in plan.events:
+        kind = ev[0]
+        if kind == "anchor":
+            p = ev[1]
+            # at the linearisation point: the attitude prior is wide, so only linearisation cares
+            engine.anchor(position_attitude(engine.theta_nom, site.heading_rad, *seq.positions[p]))
+            continue
+        if kind == "move":
+            _, i0, i1, _p = ev
+            engine.propagate(log.dtheta[i0:i1], log.dt, w_ie, noise.gyro_psd)
+            continue
+        if kind == "contact":
+            p = ev[1]
+            t = None
+            meas = [ContactMeasurement(engine.C_nom, engine.theta_nom, site.heading_rad, *seq.positions[p],
+                                       max(noise.placement_arcsec, 1e-3))]
+            g = None
+        else:
+            blk = ev[1]
+            p, t = blk.position, blk.t_end
+            T = blk.n * log.dt
+            meas = [StaticMeasurement("accel", g_n, engine.C_nom, engine.theta_nom, blk.accel_mean, accel_R / T),
+                    StaticMeasurement("gyro", w_ie, engine.C_nom, engine.theta_nom, blk.gyro_mean, gyro_R / T)]
+            g = gate
+        for m in meas:
+            if m is not meas[0]:  # the nominal may have moved with the first update
+                m.C_nom, m.theta_nom = engine.C_nom, engine.theta_nom
+            nis, ok = engine.update(m, g)
+            stats.nis.setdefault(m.kind, []).append((t, nis))
+            if not ok:
+                stats.rejected[m.kind] = stats.rejected.get(m.kind, 0) + 1
+            if on_update is not None:
+                on_update(t, p, engine, m.kind, nis, ok)
+    return stats

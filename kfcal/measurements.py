@@ -1,0 +1,100 @@
+"""Measurement models as small objects with ``h(x)``, ``H(x)``, ``z`` and ``R``.
+
+``x`` is the error state of :mod:`kfcal.state` (display units) about a
+nominal (C_b^n nominal, SI parameters nominal): true C_b^n = Exp(phi) C_nom,
+true parameters = theta_nom + x_par * scale.  Measurements are in display
+units too (arcsec, ug, deg/h).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from models import params
+from models.contact import position_attitude, position_attitude_jacobian
+from models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3, skew
+from models.sensors import forward, forward_jacobian, triad
+
+from . import state
+
+ARCSEC = params.ARCSEC
+
+
+def _true_of(x: np.ndarray, C_nom: np.ndarray, theta_nom: np.ndarray):
+    x = np.asarray(x, dtype=float).ravel()
+    C = exp_so3(x[state.ATT] * ARCSEC) @ C_nom
+    theta = theta_nom + x[state.PAR] * params.SCALE
+    return C, theta
+
+
+def _jl_phi(x):
+    """Exp(phi + d) = Exp(J_l(phi) d) Exp(phi): the attitude columns away from x = 0."""
+    return jac_left(np.asarray(x, dtype=float).ravel()[state.ATT] * ARCSEC)
+
+
+class ContactMeasurement:
+    """The contact geometry ties the attitude to the face and slab errors.
+
+    h(x) = Log(C_contact(theta) C_true^T) (arcsec, n frame); z = 0;
+    R = placement repeatability squared.
+    """
+
+    dim = 3
+    kind = "contact"
+
+    def __init__(self, C_nom, theta_nom, heading_rad, face_on_slab, face_on_block, placement_arcsec):
+        self.C_nom, self.theta_nom = C_nom, theta_nom
+        self.args = (heading_rad, face_on_slab, face_on_block)
+        self.z = np.zeros(3)
+        self.R = np.eye(3) * placement_arcsec**2
+
+    def h(self, x):
+        C, theta = _true_of(x, self.C_nom, self.theta_nom)
+        return log_so3(position_attitude(theta, *self.args) @ C.T) / ARCSEC
+
+    def H(self, x):
+        C, theta = _true_of(x, self.C_nom, self.theta_nom)
+        Cc, Gamma = position_attitude_jacobian(theta, *self.args)
+        r = log_so3(Cc @ C.T)
+        Hm = np.zeros((3, state.N))
+        # d/d phi: Exp(r) Exp(-d) ; d/d theta: Exp(Gamma d) Exp(r)
+        Hm[:, state.ATT] = -jac_right_inv(r) @ _jl_phi(x)
+        Hm[:, state.PAR] = jac_left_inv(r) @ Gamma * (params.SCALE / ARCSEC)
+        return Hm
+
+
+class StaticMeasurement:
+    """Mean output of a sensor triad at rest over a block of samples.
+
+    h(x) = diag(1+dK) M C_true^T ref_n + B, with ref_n = [0, 0, g] (accel,
+    m/s^2) or omega_ie^n (gyro, rad/s); expressed in ug or deg/h.
+    """
+
+    dim = 3
+
+    def __init__(self, sensor, ref_n, C_nom, theta_nom, z_si, R_si):
+        self.sensor, self.kind = sensor, sensor
+        self.unit = params.UG if sensor == "accel" else params.DEG_PER_H
+        self.col0 = state.PAR.start + params.SLICES[f"{sensor}_scale"].start
+        self.ref_n, self.C_nom, self.theta_nom = ref_n, C_nom, theta_nom
+        self.z = np.asarray(z_si) / self.unit
+        self.R = np.asarray(R_si) / self.unit**2
+
+    def h(self, x):
+        C, theta = _true_of(x, self.C_nom, self.theta_nom)
+        return forward(theta, self.sensor, C.T @ self.ref_n) / self.unit
+
+    def H(self, x):
+        C, theta = _true_of(x, self.C_nom, self.theta_nom)
+        dK, _, M = triad(theta, self.sensor)
+        f_b = C.T @ self.ref_n
+        Hm = np.zeros((3, state.N))
+        # C_true^T ref = C^T Exp(-phi) ref ~ C^T (ref + ref x phi)
+        Hm[:, state.ATT] = (dK[:, None] + 1.0) * (M @ C.T @ skew(self.ref_n) @ _jl_phi(x)) * (ARCSEC / self.unit)
+        J = forward_jacobian(theta, self.sensor, f_b)
+        Hm[:, self.col0:self.col0 + 12] = J * (params.SCALE[self.col0 - 3:self.col0 + 9] / self.unit)
+        return Hm
+
+
+def contact_attitude(theta, heading_rad, face_on_slab, face_on_block):
+    """C_b^n a position gives (re-exported for the engines)."""
+    return position_attitude(theta, heading_rad, face_on_slab, face_on_block)

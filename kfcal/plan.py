@@ -1,0 +1,108 @@
+"""What the filter does with a log: anchors, contact updates, static blocks, moving blocks.
+
+The plan is computed once from the matched static intervals, so that the
+fast engine, the filterpy reference engine and the batch solver all use the
+same data in the same way.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sequences.logs import GAP_FACTOR, ImuLog
+from sequences.static import Interval
+
+SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike
+
+
+@dataclass
+class StaticBlock:
+    position: int
+    i0: int
+    i1: int
+    t_end: float
+    n: int  # samples used (spikes removed)
+    accel_mean: np.ndarray  # m/s^2, mean output
+    gyro_mean: np.ndarray  # rad/s, mean output
+
+
+@dataclass
+class Plan:
+    events: list = field(default_factory=list)  # ("anchor", p) ("contact", p) ("static", blk) ("move", i0, i1, p_to)
+    spikes: int = 0
+    reanchored: list = field(default_factory=list)  # positions where the attitude chain was restarted
+    unused_samples: int = 0
+
+
+def _spike_mask(x: np.ndarray) -> np.ndarray:
+    med = np.median(x, axis=0)
+    mad = np.median(np.abs(x - med), axis=0) * 1.4826
+    mad = np.where(mad > 0, mad, np.inf)
+    return np.all(np.abs(x - med) <= SPIKE_SIGMAS * mad, axis=1)
+
+
+def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> Plan:
+    plan = Plan()
+    dt = log.dt
+    gap_after = np.zeros(len(log), bool)  # sample k follows a gap
+    for k, _ in log.gaps:
+        gap_after[k] = True
+    nb = max(1, int(round(block_s / dt)))
+    for p, iv in enumerate(intervals):
+        if p == 0:
+            plan.events.append(("anchor", 0))
+        else:
+            prev = intervals[p - 1]
+            if gap_after[prev.i1: iv.i0 + 1].any():
+                plan.reanchored.append(p)
+                plan.events.append(("anchor", p))
+            else:
+                plan.events.append(("move", prev.i1, iv.i0, p))
+        plan.events.append(("contact", p))
+        rates = np.hstack([log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]]) / dt
+        good = _spike_mask(rates)
+        plan.spikes += int((~good).sum())
+        for b0 in range(iv.i0, iv.i1, nb):
+            b1 = min(b0 + nb, iv.i1)
+            if iv.i1 - b1 < nb // 2:  # fold a short tail into the last block
+                b1 = iv.i1
+            sel = good[b0 - iv.i0:b1 - iv.i0]
+            n = int(sel.sum())
+            if n:
+                r = rates[b0 - iv.i0:b1 - iv.i0][sel].mean(axis=0)
+                plan.events.append(("static", StaticBlock(p, b0, b1, float(log.t[b1 - 1]), n, r[:3], r[3:])))
+            if b1 == iv.i1:
+                break
+    plan.unused_samples = intervals[0].i0 + (len(log) - intervals[-1].i1)
+    return plan
+
+
+@dataclass
+class Noise:
+    """White-noise densities per axis: gyro rad^2/s, accel (m/s^2)^2/s; placement arcsec."""
+
+    gyro_psd: np.ndarray
+    accel_psd: np.ndarray
+    placement_arcsec: float
+    source: str = "estimated"
+
+
+def estimate_noise(log: ImuLog, intervals: list[Interval], tau_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """White-noise densities from the rests (Allan variance at tau_s, robust to quantization)."""
+    m = max(1, int(round(tau_s / log.dt)))
+    acc, gyr, cnt = np.zeros(3), np.zeros(3), 0
+    for iv in intervals:
+        n = (iv.n // m) * m
+        if n < 3 * m:
+            continue
+        for x, out in ((log.dvel, acc), (log.dtheta, gyr)):
+            means = x[iv.i0:iv.i0 + n].reshape(-1, m, 3).sum(axis=1) / (m * log.dt)
+            d = np.diff(means, axis=0)
+            # median of squared differences, scaled to the mean for Gaussian noise: robust to spikes
+            out += np.median(d * d, axis=0) / 0.4549364231195728 * 0.5 * (len(d))
+        cnt += n // m - 1
+    if cnt == 0:
+        raise ValueError("no rest long enough to estimate noise")
+    tau = m * log.dt
+    return gyr / cnt * tau, acc / cnt * tau

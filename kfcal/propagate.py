@@ -1,0 +1,117 @@
+"""The hot loop: attitude propagation over a block of gyro samples, composed exactly.
+
+Over a moving block the parameters have no process noise, so the
+transition is the identity but for the attitude rows:
+    phi_end = A phi_0 + G dtheta_params + w,   w ~ N(0, Q)
+with A = Exp(-omega_ie^n T).  The kernel accumulates the sums from which
+G (3 x 12, gyro parameters) and Q (3 x 3) follow, at O(1) cost a sample.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from models.rotations import exp_so3
+from models.sensors import MISALIGNMENT_ENTRIES, triad
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def _kernel(dtheta, dt, dK, B, Minv, Nl):
+    """Integrate compensated increments; return (R, S, V, T, Qa).
+
+    R: body rotation over the block (C_b0^b-ish: C_end_rel); S[l] = sum u_l W,
+    V[j] = sum dth_j W, T = sum W, Qa = sum W Nl Nl^T W^T with
+    W_k = R_k J_l(dth_k) (R_k the rotation before sample k).
+    """
+    R = np.eye(3)
+    S = np.zeros((3, 3, 3))
+    V = np.zeros((3, 3, 3))
+    T = np.zeros((3, 3))
+    Qa = np.zeros((3, 3))
+    u = np.zeros(3)
+    th = np.zeros(3)
+    K = np.zeros((3, 3))
+    K2 = np.zeros((3, 3))
+    E = np.zeros((3, 3))
+    Jl = np.zeros((3, 3))
+    W = np.zeros((3, 3))
+    X = np.zeros((3, 3))
+    Rn = np.zeros((3, 3))
+    for k in range(dtheta.shape[0]):
+        for i in range(3):
+            u[i] = (dtheta[k, i] - B[i] * dt) / (1.0 + dK[i])
+        for i in range(3):
+            th[i] = Minv[i, 0] * u[0] + Minv[i, 1] * u[1] + Minv[i, 2] * u[2]
+        t2 = th[0] * th[0] + th[1] * th[1] + th[2] * th[2]
+        if t2 < 1e-8:
+            a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+            b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+            c = 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
+        else:
+            tn = np.sqrt(t2)
+            a = np.sin(tn) / tn
+            b = (1.0 - np.cos(tn)) / t2
+            c = (tn - np.sin(tn)) / (t2 * tn)
+        K[0, 0] = 0.0
+        K[0, 1] = -th[2]
+        K[0, 2] = th[1]
+        K[1, 0] = th[2]
+        K[1, 1] = 0.0
+        K[1, 2] = -th[0]
+        K[2, 0] = -th[1]
+        K[2, 1] = th[0]
+        K[2, 2] = 0.0
+        for i in range(3):
+            for j in range(3):
+                K2[i, j] = th[i] * th[j] - (t2 if i == j else 0.0)
+        for i in range(3):
+            for j in range(3):
+                d = 1.0 if i == j else 0.0
+                E[i, j] = d + a * K[i, j] + b * K2[i, j]
+                Jl[i, j] = d + b * K[i, j] + c * K2[i, j]
+        for i in range(3):
+            for j in range(3):
+                W[i, j] = R[i, 0] * Jl[0, j] + R[i, 1] * Jl[1, j] + R[i, 2] * Jl[2, j]
+                Rn[i, j] = R[i, 0] * E[0, j] + R[i, 1] * E[1, j] + R[i, 2] * E[2, j]
+        for i in range(3):
+            for j in range(3):
+                R[i, j] = Rn[i, j]
+                X[i, j] = W[i, 0] * Nl[0, j] + W[i, 1] * Nl[1, j] + W[i, 2] * Nl[2, j]
+        for i in range(3):
+            for j in range(3):
+                w = W[i, j]
+                T[i, j] += w
+                for l in range(3):
+                    S[l, i, j] += u[l] * w
+                    V[l, i, j] += th[l] * w
+                Qa[i, j] += X[i, 0] * X[j, 0] + X[i, 1] * X[j, 1] + X[i, 2] * X[j, 2]
+    return R, S, V, T, Qa
+
+
+def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.ndarray, omega_ie_n: np.ndarray,
+                    gyro_psd: np.ndarray):
+    """Propagate C_b^n over gyro increments ``dtheta`` (n, 3) rad, sample interval dt s.
+
+    theta: SI parameters used for compensation; C0: C_b^n before the block;
+    gyro_psd: white-noise density of the gyro outputs per axis, rad^2/s.
+    Returns (C_end, A, G, Q): C_b^n after the block; A (3, 3); G (3, 12) the
+    derivative of phi_end by the gyro triad's SI parameters (scale, bias,
+    misalignment); Q (3, 3) rad^2.
+    """
+    dK, B, M = triad(theta, "gyro")
+    Minv = np.linalg.inv(M)
+    Nl = Minv * (np.sqrt(np.asarray(gyro_psd) * dt) / (1.0 + dK))  # Minv diag(sigma/(1+dK))
+    R, S, V, T, Qa = _kernel(np.ascontiguousarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(),
+                             Minv, Nl)
+    n = dtheta.shape[0]
+    A = exp_so3(-omega_ie_n * (n * dt))
+    L = A @ C0  # maps the accumulated body-frame sums into n at the block's end
+    G = np.zeros((3, 12))
+    for i in range(3):
+        Me = Minv[:, i]
+        G[:, i] = -(L @ S[i] @ Me) / (1.0 + dK[i])
+        G[:, 3 + i] = -(L @ T @ Me) * dt / (1.0 + dK[i])
+    for k, (i, j, s) in enumerate(MISALIGNMENT_ENTRIES):
+        G[:, 6 + k] = -s * (L @ V[j] @ Minv[:, i])
+    Q = L @ Qa @ L.T
+    return L @ R, A, G, 0.5 * (Q + Q.T)

@@ -1,0 +1,129 @@
+"""The runner over a log: detection, matching, noise, the filter passes, the result."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models import params
+from sequences.logs import ImuLog, read_log
+from sequences.seqfile import Sequence, load_sequence
+from sequences.static import StaticConfig, detect_static, match_positions
+
+from .errors import KfcalError
+from .filter import FastEngine, run_plan
+from .plan import Noise, build_plan, estimate_noise
+
+MODELS = ("hexahedron", "traditional")
+WEAK_RATIO = 0.3  # posterior/prior sigma above this: the data say little (weakly observable)
+
+
+@dataclass
+class Options:
+    model: str = "hexahedron"
+    method: str = "filter"  # or "batch"
+    block_s: float = 1.0
+    max_passes: int = 4
+    relinearize_sigma: float = 3.0  # rerun the data so far when the estimate moved this far from theta_lin
+    converged_sigma: float = 1e-2  # stop relinearising when no estimate moved more than this many sigma
+    static: StaticConfig = field(default_factory=StaticConfig)
+    engine: str = "fast"  # or "reference" (filterpy, slow)
+
+
+@dataclass
+class Prepared:
+    log: ImuLog
+    seq: Sequence
+    intervals: list
+    plan: object
+    noise: Noise
+
+
+def prior(model: str):
+    """(theta_prior SI, prior sigma display, fixed mask) of a model variant."""
+    if model not in MODELS:
+        raise KfcalError(f"unknown model {model!r} (known: {', '.join(MODELS)})")
+    fixed = np.zeros(params.N_PARAMS, bool)
+    if model == "traditional":
+        fixed[params.FACE_SLICE] = True
+    return np.zeros(params.N_PARAMS), params.PRIOR_SIGMA.copy(), fixed
+
+
+def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
+    if not isinstance(seq, Sequence):
+        seq = load_sequence(seq)
+    if not isinstance(log, ImuLog):
+        log = read_log(log)
+    intervals = detect_static(log, seq.site.gravity_mps2, opts.static)
+    match_positions(log, seq, intervals)
+    plan = build_plan(log, intervals, opts.block_s)
+    gyro_psd, accel_psd = estimate_noise(log, intervals)
+    source = "estimated from the rests"
+    nz = seq.noise
+    if "gyro_arw_deg_rth" in nz:
+        gyro_psd = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2)
+        source = "given"
+    if "accel_vrw_ug_rthz" in nz:
+        accel_psd = np.full(3, (nz["accel_vrw_ug_rthz"] * params.UG) ** 2)
+        source = "given"
+    noise = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source)
+    return Prepared(log, seq, intervals, plan, noise)
+
+
+def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin=None):
+    if kind == "fast":
+        return FastEngine(theta_prior, sigma, fixed, theta_lin)
+    if kind == "reference":
+        from .reference import ReferenceEngine
+
+        return ReferenceEngine(theta_prior, sigma, fixed, theta_lin)
+    raise KfcalError(f"unknown engine {kind!r}")
+
+
+def _position_ends(events) -> list[int]:
+    """Indices of the last event of each position (before the next move or anchor, and the last)."""
+    ends = [i - 1 for i, ev in enumerate(events) if ev[0] in ("move", "anchor") and i > 0]
+    return ends + [len(events) - 1]
+
+
+def run_filter(prep: Prepared, opts: Options, on_update=None):
+    """The filter over the log, relinearised as needed.
+
+    The engine runs linearised about theta_lin (see :mod:`kfcal.filter`).
+    After each position, if the estimate has moved more than
+    ``opts.relinearize_sigma`` of its sigma away from theta_lin, the data so
+    far are run again about the new estimate (this happens a few times at
+    the start, when the estimate moves by thousands of sigma).  At the end,
+    full passes are repeated until no estimate moves by more than
+    ``opts.converged_sigma``.  Returns (engine, stats, passes).
+    """
+    theta0, sigma0, fixed = prior(opts.model)
+    events = prep.plan.events
+    lin = theta0.copy()
+    passes = []
+
+    def drift(eng):
+        return float(np.max(np.abs(params.from_si(eng.theta - lin)) / np.where(eng.sigma > 0, eng.sigma, 1.0)))
+
+    eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
+    done = 0
+    for end in _position_ends(events):
+        sub = prep.plan.__class__(events=events[done:end + 1])
+        stats = run_plan(eng, sub, prep.log, prep.seq, prep.noise, on_update, stats=None if done == 0 else stats)
+        done = end + 1
+        d = drift(eng)
+        if d > opts.relinearize_sigma:
+            lin = eng.theta.copy()
+            passes.append({"after_event": end, "kind": "relinearize", "moved_sigma": d})
+            eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
+            stats = run_plan(eng, prep.plan.__class__(events=events[:done]), prep.log, prep.seq, prep.noise)
+    for _ in range(opts.max_passes):
+        d = drift(eng)
+        if d <= opts.converged_sigma:
+            break
+        lin = eng.theta.copy()
+        passes.append({"after_event": len(events) - 1, "kind": "final", "moved_sigma": d})
+        eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
+        stats = run_plan(eng, prep.plan, prep.log, prep.seq, prep.noise)
+    passes.append({"kind": "converged", "moved_sigma": drift(eng)})
+    return eng, stats, passes

@@ -1,0 +1,1 @@
+"""Schemes, sequence files, log readers, static detection, matching, simulator."""

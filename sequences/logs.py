@@ -1,0 +1,197 @@
+"""Raw IMU logs: CSV readers and writers for both forms of the conventions.
+
+Rates:      time,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z   (s, rad/s, m/s^2)
+Increments: time,dtheta_x,dtheta_y,dtheta_z,dvel_x,dvel_y,dvel_z (s, rad, m/s)
+Each row is the mean (rates) or integral (increments) over the sample
+interval that ends at ``time``.  In memory a log is always increments.
+"""
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kfcal.errors import KfcalError
+
+HEADERS = {
+    "rates": ("time", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"),
+    "increments": ("time", "dtheta_x", "dtheta_y", "dtheta_z", "dvel_x", "dvel_y", "dvel_z"),
+}
+GAP_FACTOR = 1.5  # a time step above 1.5 nominal intervals is a gap of missing samples
+
+
+@dataclass
+class ImuLog:
+    """Samples of a log as increments in the sensor frame (the model's ``output``).
+
+    t: (N,) s, end of each sample interval; dt: nominal interval, s;
+    dtheta: (N, 3) rad; dvel: (N, 3) m/s.
+    """
+
+    t: np.ndarray
+    dt: float
+    dtheta: np.ndarray
+    dvel: np.ndarray
+    form: str = "increments"
+    path: str = "<memory>"
+    digest: str = ""
+    faults: dict = field(default_factory=dict)  # counts of handled faults
+    gaps: list = field(default_factory=list)  # (index after gap, missing seconds)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.dt
+
+    @property
+    def gyro_rate(self) -> np.ndarray:
+        return self.dtheta / self.dt
+
+    @property
+    def accel_rate(self) -> np.ndarray:
+        return self.dvel / self.dt
+
+
+def _fail(msg, path, line=None):
+    raise KfcalError(msg, path=path, line=line)
+
+
+_LOADTXT_ROW = re.compile(r"at row (\d+), column (\d+)")
+
+
+def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01) -> ImuLog:
+    """Read a CSV log of either form (told apart by the header).
+
+    Non-finite rows and exact duplicate rows are dropped and counted; a
+    truncated last line is dropped and counted unless ``strict``; time
+    running backwards, unknown columns or non-numeric cells raise KfcalError
+    naming the file and line.
+    """
+    p = Path(path)
+    spath = str(p)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        _fail("no such file", spath)
+    except OSError as e:
+        _fail(f"cannot read: {e.strerror}", spath)
+    if not raw.strip():
+        _fail("the file is empty", spath)
+    digest = hashlib.sha256(raw).hexdigest()
+    nl = raw.find(b"\n")
+    header = (raw if nl < 0 else raw[:nl]).decode("utf-8", "replace").strip().lstrip("\ufeff")
+    cols = tuple(c.strip() for c in header.split(","))
+    form = next((f for f, h in HEADERS.items() if cols == h), None)
+    if form is None:
+        if all(_is_number(c) for c in cols):
+            _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header)", spath, 1)
+        _fail(f"unknown columns {header!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values()) + ")", spath, 1)
+    body = raw[nl + 1 :] if nl >= 0 else b""
+    faults = {}
+    # a last line without its newline may have been cut while being written
+    if body and not body.endswith(b"\n"):
+        last_nl = body.rfind(b"\n")
+        last = body[last_nl + 1 :].decode("utf-8", "replace")
+        n_last = 2 + body.count(b"\n")
+        fields = last.split(",")
+        if len(fields) != 7 or not all(_is_number(f) for f in fields):
+            if strict:
+                _fail(f"truncated last line {last!r}", spath, n_last)
+            faults["truncated_last_line"] = 1
+            body = body[: last_nl + 1]
+    lines_text = body.decode("utf-8", "replace")
+    try:
+        data = np.loadtxt(lines_text.splitlines(), delimiter=",", dtype=float, ndmin=2)
+    except ValueError as e:
+        msg = str(e)
+        m = _LOADTXT_ROW.search(msg)
+        line = int(m.group(1)) + 1 if m else None
+        if "number of columns" in msg:
+            _fail("wrong number of cells (expected 7)", spath, line)
+        cell = re.search(r"could not convert string '([^']*)'", msg)
+        _fail(f"non-numeric cell {cell.group(1)!r}" if cell else f"unreadable row: {msg}", spath, line)
+    if data.shape[0] == 0:
+        _fail("the file has a header but no samples", spath, 2)
+    if data.shape[1] != 7:
+        _fail(f"expected 7 cells per row, found {data.shape[1]}", spath, 2)
+    return log_from_array(data, form, spath, digest, faults, max_bad_fraction)
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def log_from_array(data: np.ndarray, form: str, path: str = "<memory>", digest: str = "", faults=None,
+                   max_bad_fraction: float = 0.01) -> ImuLog:
+    """Build an :class:`ImuLog` from rows [time, 3 gyro, 3 accel] of ``form``; handles faults."""
+    faults = dict(faults or {})
+    n_rows = len(data)
+    finite = np.isfinite(data).all(axis=1)
+    n_bad = int(n_rows - finite.sum())
+    if n_bad:
+        if n_bad > max_bad_fraction * n_rows:
+            first = int(np.flatnonzero(~finite)[0]) + 2
+            raise KfcalError(f"{n_bad} of {n_rows} rows hold NaN or infinite values (more than "
+                             f"{max_bad_fraction:.0%}); first at this line", path=path, line=first)
+        faults["non_finite_rows"] = n_bad
+    rows = np.flatnonzero(finite)
+    data = data[finite]
+    t = data[:, 0]
+    if len(t) < 2:
+        raise KfcalError("fewer than two valid samples", path=path)
+    d = np.diff(t)
+    back = np.flatnonzero(d < 0)
+    if back.size:
+        k = back[0] + 1
+        raise KfcalError(f"time runs backwards ({t[k - 1]!r} then {t[k]!r})", path=path, line=int(rows[k]) + 2)
+    dup = np.flatnonzero(d == 0) + 1
+    if dup.size:
+        same = np.all(data[dup] == data[dup - 1], axis=1)
+        if not same.all():
+            k = dup[~same][0]
+            raise KfcalError("two rows with the same time but different values", path=path, line=int(rows[k]) + 2)
+        faults["duplicate_rows"] = int(dup.size)
+        keep = np.ones(len(t), bool)
+        keep[dup] = False
+        data, t = data[keep], t[keep]
+        d = np.diff(t)
+    dt = float(np.median(d))
+    if not dt > 0:
+        raise KfcalError("cannot find the sample interval from the time column", path=path)
+    gap_idx = np.flatnonzero(d > GAP_FACTOR * dt) + 1
+    gaps = [(int(k), float(d[k - 1] - dt)) for k in gap_idx]
+    if gaps:
+        faults["gaps"] = len(gaps)
+        faults["missing_samples"] = int(round(sum(g for _, g in gaps) / dt))
+    jitter = np.abs(d[d <= GAP_FACTOR * dt] - dt)
+    if jitter.size and jitter.max() > 1e-3 * dt:
+        faults["timestamp_jitter_max_s"] = float(jitter.max())
+    gyro, acc = data[:, 1:4], data[:, 4:7]
+    if form == "rates":
+        gyro, acc = gyro * dt, acc * dt
+    return ImuLog(np.ascontiguousarray(t), dt, np.ascontiguousarray(gyro), np.ascontiguousarray(acc),
+                  form, path, digest, faults, gaps)
+
+
+def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:
+    """Write a log as CSV in ``form`` ("rates" or "increments"), full double precision."""
+    form = form or log.form
+    g, a = log.dtheta, log.dvel
+    if form == "rates":
+        g, a = g / log.dt, a / log.dt
+    data = np.column_stack([log.t, g, a])
+    header = ",".join(HEADERS[form])
+    tmp = Path(str(path) + ".part")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(header + "\n")
+        np.savetxt(f, data, fmt="%.17g", delimiter=",")
+    tmp.replace(path)

@@ -1,0 +1,159 @@
+"""The raw-log simulator: a tumbling log with known truth.
+
+Every error of the model (36 parameters), sensor noise (angle and velocity
+random walk, first-order Gauss-Markov bias instability), output quantization
+with carried residue, a lever arm between the accelerometers and the cube's
+centre, lifting and wobble during tumbles and turns, placement repeatability
+against the block, either log form, any rate.
+
+Gyro increments are the exact attitude increments (coning-compensated
+rotation vectors of the true motion), as navigation-grade SINS output them.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from models import params
+from models.contact import position_attitude
+from models.earth import omega_ie_n
+from models.rotations import exp_so3, exp_so3_batch, log_so3, log_so3_batch
+from models.sensors import forward
+
+from .logs import ImuLog
+from .seqfile import Sequence
+
+
+@dataclass
+class SimConfig:
+    """Settings of a simulated tumbling log (units in the names)."""
+
+    rate_hz: float = 200.0
+    static_s: float = 30.0
+    turn_s: float = 4.0  # duration of a 90 deg turn about up
+    tumble_s: float = 8.0  # duration of a tumble onto another face
+    gyro_arw_deg_rth: float = 0.001
+    accel_vrw_ug_rthz: float = 10.0
+    gyro_bias_instability_deg_h: float = 0.0
+    accel_bias_instability_ug: float = 0.0
+    bias_instability_tau_s: float = 300.0
+    gyro_quantum_rad: float = 1e-9
+    accel_quantum_mps: float = 1e-6
+    lever_arm_m: tuple = (0.03, -0.02, 0.05)
+    lift_m: float = 0.05  # lifting height during tumbles
+    wobble_arcsec: float = 200.0  # wobble amplitude during motions
+    wobble_hz: float = 1.3
+    placement_arcsec: float = 0.0  # repeatability of the placement (1 sigma per axis)
+    form: str = "rates"
+    seed: int = 1
+
+
+@dataclass
+class SimTruth:
+    theta: np.ndarray  # SI parameter vector
+    config: SimConfig
+    static_intervals: list = field(default_factory=list)  # (t_start, t_end) per position
+    placement_rad: np.ndarray | None = None
+
+    def to_json(self, sequence: Sequence) -> dict:
+        return {
+            "kind": "kfcal-simulation-truth",
+            "version": 1,
+            "parameters": {n: {"value": v, "unit": u} for (n, v), u in zip(params.to_dict(self.theta).items(), params.UNITS)},
+            "site": asdict(sequence.site),
+            "positions": [list(p) for p in sequence.positions],
+            "static_intervals_s": [list(iv) for iv in self.static_intervals],
+            "placement_arcsec": (self.placement_rad / params.ARCSEC).tolist() if self.placement_rad is not None else None,
+            "config": asdict(self.config),
+        }
+
+
+def _smoothstep(tau):
+    """Minimum-jerk profile 0 -> 1 with zero rate and acceleration at both ends."""
+    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+
+
+def _quantize(x: np.ndarray, q: float) -> np.ndarray:
+    """Quantize increments with the residue carried to the next sample."""
+    if q <= 0:
+        return x
+    c = np.round(np.cumsum(x, axis=0) / q)
+    return np.diff(c, axis=0, prepend=0.0) * q
+
+
+def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = None):
+    """Simulate a tumbling log. Returns (ImuLog, SimTruth)."""
+    cfg = cfg or SimConfig()
+    rng = np.random.default_rng(cfg.seed)
+    site = sequence.site
+    dt = 1.0 / cfg.rate_hz
+    w_ie = omega_ie_n(site.latitude_rad)
+    g_n = np.array([0.0, 0.0, site.gravity_mps2])
+    P = len(sequence.positions)
+    eps = rng.normal(0.0, cfg.placement_arcsec * params.ARCSEC, (P, 3))
+    C_pos = [exp_so3(eps[i]) @ position_attitude(theta, site.heading_rad, a, b)
+             for i, (a, b) in enumerate(sequence.positions)]
+    n_static = int(round(cfg.static_s * cfg.rate_hz))
+    lever = np.asarray(cfg.lever_arm_m, dtype=float)
+
+    d_theta, f_b_list, intervals = [], [], []
+    k0 = 0  # samples so far
+    C_prev = C_pos[0]
+    for i in range(P):
+        if i > 0:
+            same_face = sequence.positions[i][0] == sequence.positions[i - 1][0]
+            T = cfg.turn_s if same_face else cfg.tumble_s
+            n_mov = int(round(T * cfg.rate_hz))
+            tau = (np.arange(1, n_mov + 1)) / n_mov
+            rho = log_so3(C_pos[i] @ C_pos[i - 1].T)
+            s = _smoothstep(tau)
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            wob = (cfg.wobble_arcsec * params.ARCSEC) * np.sin(np.pi * tau) ** 2 * np.sin(2 * np.pi * cfg.wobble_hz * tau * T)
+            C = exp_so3_batch(wob[:, None] * axis) @ exp_so3_batch(s[:, None] * rho) @ C_pos[i - 1]
+            C[-1] = C_pos[i]
+            # body increments: C_{k-1}^T Exp(w_ie dt) C_k (n turns with the Earth)
+            E = exp_so3(w_ie * dt)
+            C_before = np.concatenate([C_prev[None], C[:-1]])
+            d_theta.append(log_so3_batch(np.transpose(C_before, (0, 2, 1)) @ E @ C))
+            # sensor point: centre lifted during tumbles, plus the lever arm turning
+            lift = (0.0 if same_face else cfg.lift_m) * np.sin(np.pi * tau) ** 2
+            r = C @ lever
+            r[:, 2] += lift
+            r_ext = np.concatenate([[C_prev @ lever] * 2, r, [r[-1]]])
+            a_n = (r_ext[2:] - 2 * r_ext[1:-1] + r_ext[:-2]) / dt**2
+            a_n = a_n[: len(C)]
+            f_b_list.append(np.einsum("kji,kj->ki", C, a_n + g_n))
+            k0 += n_mov
+            C_prev = C_pos[i]
+        t_start = k0 * dt
+        d_theta.append(np.tile(C_pos[i].T @ (w_ie * dt), (n_static, 1)))
+        f_b_list.append(np.tile(C_pos[i].T @ g_n, (n_static, 1)))
+        k0 += n_static
+        intervals.append((t_start, k0 * dt))
+    d_theta = np.concatenate(d_theta)
+    f_b = np.concatenate(f_b_list)
+    N = len(d_theta)
+    t = np.arange(1, N + 1) * dt
+
+    def bias_walk(sigma_si):
+        if sigma_si <= 0:
+            return 0.0
+        a = np.exp(-dt / cfg.bias_instability_tau_s)
+        w = rng.normal(0.0, sigma_si * np.sqrt(1 - a * a), (N, 3))
+        w[0] = rng.normal(0.0, sigma_si, 3)
+        from scipy.signal import lfilter
+
+        return lfilter([1.0], [1.0, -a], w, axis=0)
+
+    arw = cfg.gyro_arw_deg_rth * np.pi / 180.0 / 60.0  # rad/sqrt(s)
+    vrw = cfg.accel_vrw_ug_rthz * params.UG  # (m/s^2)/sqrt(Hz)
+    gyro_out = forward(theta, "gyro", d_theta, dt) + rng.normal(0.0, arw * np.sqrt(dt), (N, 3))
+    gyro_out += bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H) * dt
+    acc_out = forward(theta, "accel", f_b * dt, dt) + rng.normal(0.0, vrw * np.sqrt(dt), (N, 3))
+    acc_out += bias_walk(cfg.accel_bias_instability_ug * params.UG) * dt
+    gyro_out = _quantize(gyro_out, cfg.gyro_quantum_rad)
+    acc_out = _quantize(acc_out, cfg.accel_quantum_mps)
+    log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>")
+    return log, SimTruth(theta, cfg, intervals, eps)

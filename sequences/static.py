@@ -1,0 +1,120 @@
+"""Static detection from the data, and matching of static intervals to positions."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kfcal.errors import KfcalError
+from models import params
+from models.contact import position_attitude
+from models.cube import face_on_slab_from_gravity
+from models.earth import omega_ie_n
+from models.rotations import exp_so3, log_so3
+
+from .logs import ImuLog
+from .schemes import turn_quarters
+from .seqfile import Sequence
+
+
+@dataclass
+class StaticConfig:
+    window_s: float = 0.2  # moving-average window of the detector
+    gyro_threshold_deg_s: float = 0.05  # |mean rate| above this is motion
+    accel_threshold_mps2: float = 0.05  # | |mean f| - g | above this is motion
+    min_static_s: float = 3.0  # shorter rests are not positions
+    trim_s: float = 0.5  # cut from each end of a rest (settling); those samples still propagate
+
+
+@dataclass
+class Interval:
+    i0: int  # first sample index (inclusive)
+    i1: int  # last sample index (exclusive)
+    t0: float
+    t1: float
+
+    @property
+    def n(self) -> int:
+        return self.i1 - self.i0
+
+
+def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
+    c = np.cumsum(np.concatenate([np.zeros((1, x.shape[1])), x]), axis=0)
+    m = (c[w:] - c[:-w]) / w
+    pad_l = (w - 1) // 2
+    return np.concatenate([np.repeat(m[:1], pad_l, 0), m, np.repeat(m[-1:], w - 1 - pad_l, 0)])
+
+
+def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) -> list[Interval]:
+    """Static intervals (trimmed) from the gyro rate and the accelerometer norm."""
+    cfg = cfg or StaticConfig()
+    fs = log.rate_hz
+    w = max(1, int(round(cfg.window_s * fs)))
+    wm = _moving_mean(log.gyro_rate, w)
+    am = _moving_mean(log.accel_rate, w)
+    still = (np.linalg.norm(wm, axis=1) < np.radians(cfg.gyro_threshold_deg_s)) & (
+        np.abs(np.linalg.norm(am, axis=1) - gravity) < cfg.accel_threshold_mps2
+    )
+    # a gap of missing samples ends a static run only if the cube moved across it
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
+    out = []
+    trim = int(round(cfg.trim_s * fs))
+    for s, e in zip(edges[::2], edges[1::2]):
+        if (log.t[e - 1] - log.t[s]) < cfg.min_static_s:
+            continue
+        s2, e2 = s + trim, e - trim
+        if e2 - s2 < max(2, int(0.5 * cfg.min_static_s * fs)):
+            continue
+        out.append(Interval(int(s2), int(e2), float(log.t[s2] - log.dt), float(log.t[e2 - 1])))
+    return out
+
+
+def _integrate_gyro(log: ImuLog, i0: int, i1: int) -> np.ndarray:
+    """Body rotation over samples [i0, i1) from raw gyro increments (uncompensated)."""
+    C = np.eye(3)
+    for k in range(i0, i1, 1):
+        C = C @ exp_so3(log.dtheta[k])
+    return C
+
+
+def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
+                    max_angle_deg: float = 10.0) -> None:
+    """Check detected rests against the sequence; raise KfcalError naming the position on mismatch.
+
+    Checks: the count; the face on the slab from the gravity direction; the
+    rotation between consecutive rests, from the integrated gyro, against the
+    nominal (ideal cube) rotation of the sequence.
+    """
+    P = len(seq.positions)
+    if len(intervals) != P:
+        detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
+        raise KfcalError(f"found {len(intervals)} static intervals in the log but the sequence has {P} positions"
+                         f" (static at: {detail})", path=log.path)
+    theta0 = np.zeros(params.N_PARAMS)
+    w_ie = omega_ie_n(seq.site.latitude_rad)
+    C_nom = [position_attitude(theta0, seq.site.heading_rad, a, b) for a, b in seq.positions]
+    for i, iv in enumerate(intervals):
+        f = log.dvel[iv.i0:iv.i1].sum(axis=0) / (iv.n * log.dt)
+        face = face_on_slab_from_gravity(f)
+        a, b = seq.positions[i]
+        if face != a:
+            raise KfcalError(f"position {i + 1} ({a}, {b}): gravity says face {face} is on the slab, "
+                             f"the sequence says face {a}", path=log.path, time=iv.t0)
+        if i == 0:
+            continue
+        prev = intervals[i - 1]
+        dC_b = _integrate_gyro(log, prev.i1, iv.i0)
+        T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
+        R_meas = exp_so3(-w_ie * T) @ C_nom[i - 1] @ dC_b @ C_nom[i - 1].T  # measured rotation in n
+        R_nom = C_nom[i] @ C_nom[i - 1].T
+        err = np.degrees(np.linalg.norm(log_so3(R_nom.T @ R_meas)))
+        if err > max_angle_deg:
+            rv = log_so3(R_meas)
+            q = turn_quarters(seq.positions[i - 1], seq.positions[i])
+            what = (f"a turn of {np.degrees(rv[2]):+.1f} deg about up" if abs(rv[2]) > 0.9 * np.linalg.norm(rv)
+                    else f"a rotation of {np.degrees(np.linalg.norm(rv)):.1f} deg about "
+                         f"[{', '.join(f'{c:.2f}' for c in rv / np.linalg.norm(rv))}] (ENU)")
+            expect = (f"a turn of {(q if q != 3 else -1) * 90:+d} deg" if q is not None
+                      else f"the tumble from {seq.positions[i - 1]} to {seq.positions[i]}")
+            raise KfcalError(f"position {i + 1} ({a}, {b}): the gyros show {what} since the previous position,"
+                             f" the sequence expects {expect} (mismatch {err:.1f} deg)", path=log.path, time=iv.t0)
