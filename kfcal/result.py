@@ -1,0 +1,142 @@
+"""The calibration result: a small versioned JSON file type, apart from the estimator.
+
+At least ``{"parameters": {NAME: {"value": V, "sigma": S, "unit": U}}}``
+(conventions), plus what a reader needs to trust and reproduce it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from models import params
+
+from .errors import KfcalError
+
+FORMAT = "kfcal-result"
+VERSION = 1
+
+
+@dataclass
+class CalibrationResult:
+    values: np.ndarray  # display units, ordered as params.NAMES
+    covariance: np.ndarray  # display units
+    model: str
+    method: str
+    scheme: str
+    site: dict
+    positions: list
+    log: dict = field(default_factory=dict)  # path, sha256, samples, rate_hz, form, faults
+    noise: dict = field(default_factory=dict)
+    rejected: dict = field(default_factory=dict)  # why -> count
+    innovations: dict = field(default_factory=dict)  # kind -> {count, mean_nis, dof}
+    weak: list = field(default_factory=list)  # weakly observable parameters
+    linearization: list = field(default_factory=list)
+    complete: bool = True
+    warnings: list = field(default_factory=list)
+    kfcal_version: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Parameter estimate in SI."""
+        return params.to_si(self.values)
+
+    def value(self, name: str) -> float:
+        return float(self.values[params.INDEX[name]])
+
+    def to_json(self) -> dict:
+        sig = self.sigma
+        d = {
+            "format": FORMAT,
+            "version": VERSION,
+            "kfcal_version": self.kfcal_version,
+            "complete": self.complete,
+            "model": self.model,
+            "method": self.method,
+            "scheme": self.scheme,
+            "parameters": {
+                n: {"value": float(v), "sigma": float(s), "unit": u, "group": params.GROUP_OF[n],
+                    **({"observability": "weak"} if n in self.weak else {})}
+                for n, v, s, u in zip(params.NAMES, self.values, sig, params.UNITS)
+            },
+            "covariance": {"names": list(params.NAMES), "matrix": np.asarray(self.covariance).tolist()},
+            "site": self.site,
+            "positions": [list(p) for p in self.positions],
+            "log": self.log,
+            "noise": self.noise,
+            "samples_rejected": self.rejected,
+            "innovations": self.innovations,
+            "weakly_observable": list(self.weak),
+            "linearization": self.linearization,
+            "warnings": list(self.warnings),
+        }
+        if self.extra:
+            d["extra"] = self.extra
+        return d
+
+    def save(self, path: str | Path) -> None:
+        """Write atomically: a temporary file in the same folder, then rename."""
+        path = Path(path)
+        text = json.dumps(self.to_json(), indent=1, allow_nan=False)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent or ".")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text + "\n")
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def from_json(cls, d: dict, path: str = "<result>") -> "CalibrationResult":
+        if d.get("format") != FORMAT:
+            raise KfcalError("not a kfcal result file (no \"format\": \"kfcal-result\")", path=path)
+        if d.get("version") != VERSION:
+            raise KfcalError(f"result format version {d.get('version')!r} is not supported (this is {VERSION})",
+                             path=path)
+        try:
+            pr = d["parameters"]
+            values = np.array([pr[n]["value"] for n in params.NAMES], dtype=float)
+            cov = np.array(d["covariance"]["matrix"], dtype=float)
+            if cov.shape != (params.N_PARAMS, params.N_PARAMS):
+                raise ValueError("covariance shape")
+            return cls(values, cov, d["model"], d["method"], d["scheme"], d["site"],
+                       [tuple(p) for p in d["positions"]], d.get("log", {}), d.get("noise", {}),
+                       d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
+                       d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
+                       d.get("kfcal_version", ""), d.get("extra", {}))
+        except (KeyError, TypeError, ValueError) as e:
+            raise KfcalError(f"malformed result file ({e})", path=path) from None
+
+
+def load_result(path: str | Path) -> CalibrationResult:
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise KfcalError("no such file", path=str(p)) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise KfcalError(f"cannot read a result: {e}", path=str(p)) from None
+    return CalibrationResult.from_json(d, str(p))
+
+
+def load_truth(path: str | Path) -> np.ndarray:
+    """Display-unit values of a truth file (``kfcal simulate``'s truth.json, or any {"parameters": ...})."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+        pr = d["parameters"]
+        return np.array([float(pr[n]["value"] if isinstance(pr[n], dict) else pr[n]) for n in params.NAMES])
+    except FileNotFoundError:
+        raise KfcalError("no such file", path=str(p)) from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise KfcalError(f"not a truth file with all 36 parameters ({e})", path=str(p)) from None
