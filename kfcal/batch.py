@@ -19,6 +19,7 @@ from models.earth import omega_ie_n
 from models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3
 
 from . import state
+from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
 from .propagate import propagate_block
 
@@ -36,7 +37,7 @@ class BatchProblem:
         site = prep.seq.site
         self.w_ie = omega_ie_n(site.latitude_rad)
         self.g_n = np.array([0.0, 0.0, site.gravity_mps2])
-        self.place = max(prep.noise.placement_arcsec, 1e-3)
+        self.place = max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
         ev = prep.plan.events
         self.blocks = [e[1] for e in ev if e[0] == "static"]
         self.moves = [(e[1], e[2], e[3]) for e in ev if e[0] == "move"]

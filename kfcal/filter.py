@@ -25,7 +25,8 @@ from .measurements import ContactMeasurement, StaticMeasurement
 from .plan import Noise, Plan
 from .propagate import propagate_block
 
-ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude prior before a position's contact update
+ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude sigma before the first anchor (replaced by it)
+PLACEMENT_FLOOR_ARCSEC = 0.01  # smallest placement repeatability used: keeps the covariance conditioned
 GATE_PROBABILITY = 1e-6  # chi-square tail of a static block's innovation that counts as an outlier
 
 
@@ -46,13 +47,21 @@ class FastEngine:
         self.C_nom = np.eye(3)
 
     # -- the three operations -------------------------------------------------
-    def anchor(self, C_b_n: np.ndarray) -> None:
-        """(Re)start the attitude chain at C_b_n with a wide attitude prior."""
-        self.C_nom = C_b_n.copy()
-        self.x[state.ATT] = 0.0
-        self.P[state.ATT, :] = 0.0
-        self.P[:, state.ATT] = 0.0
-        self.P[state.ATT, state.ATT] = np.eye(3) * ANCHOR_SIGMA_ARCSEC**2
+    def anchor(self, contact: "ContactMeasurement") -> None:
+        """(Re)start the attitude chain from a position's contact geometry alone.
+
+        With no prior on the attitude, the contact update's exact result is
+        phi = H_theta x_theta + v: set it directly rather than collapsing a
+        wide prior, which would cost ten digits of the covariance.
+        """
+        self.C_nom = contact.C_nom.copy()
+        Ht = contact.H(np.zeros(state.N))[:, state.PAR]  # H_phi = -I at the contact attitude
+        a, p = state.ATT, state.PAR
+        self.x[a] = Ht @ self.x[p] 
+        self.P[a, :] = Ht @ self.P[p, :]
+        self.P[:, a] = self.P[a, :].T
+        self.P[a, a] = Ht @ self.P[p, p] @ Ht.T + contact.R
+        self.P = 0.5 * (self.P + self.P.T)
 
     def propagate(self, dtheta: np.ndarray, dt: float, omega_ie_n: np.ndarray, gyro_psd: np.ndarray) -> None:
         C_end, A, G, Q = propagate_block(dtheta, dt, self.theta_nom, self.C_nom, omega_ie_n, gyro_psd)
@@ -120,14 +129,16 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
     g_n = np.array([0.0, 0.0, site.gravity_mps2])
     gate = float(chi2.ppf(1.0 - GATE_PROBABILITY, 3))
     stats = stats or RunStats()
+    placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
     accel_R = np.diag(noise.accel_psd)
     gyro_R = np.diag(noise.gyro_psd)
     for ev in plan.events:
         kind = ev[0]
         if kind == "anchor":
             p = ev[1]
-            # at the linearisation point: the attitude prior is wide, so only linearisation cares
-            engine.anchor(position_attitude(engine.theta_nom, site.heading_rad, *seq.positions[p]))
+            # at the linearisation point, where the contact residual is zero
+            C = position_attitude(engine.theta_nom, site.heading_rad, *seq.positions[p])
+            engine.anchor(ContactMeasurement(C, engine.theta_nom, site.heading_rad, *seq.positions[p], placement))
             continue
         if kind == "move":
             _, i0, i1, _p = ev
@@ -137,7 +148,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             p = ev[1]
             t = None
             meas = [ContactMeasurement(engine.C_nom, engine.theta_nom, site.heading_rad, *seq.positions[p],
-                                       max(noise.placement_arcsec, 1e-3))]
+                                       placement)]
             g = None
         else:
             blk = ev[1]

@@ -59,7 +59,8 @@ def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> 
                 plan.events.append(("anchor", p))
             else:
                 plan.events.append(("move", prev.i1, iv.i0, p))
-        plan.events.append(("contact", p))
+        if plan.events[-1][0] != "anchor":  # an anchor is its position's contact update
+            plan.events.append(("contact", p))
         rates = np.hstack([log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]]) / dt
         good = _spike_mask(rates)
         plan.spikes += int((~good).sum())

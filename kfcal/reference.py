@@ -1,0 +1,72 @@
+"""The readable reference engine: filterpy's ExtendedKalmanFilter, one predict per gyro sample.
+
+It shares the measurement objects with the fast engine but not the
+propagation: each sample builds its own 39 x 39 transition F_k and Q_k from
+the per-sample model, straight from the definitions.  A test checks that
+the fast engine (composed blocks, numba) matches it to 1e-9.
+"""
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from models import params
+from models.rotations import exp_so3, jac_right
+from models.sensors import MISALIGNMENT_ENTRIES, triad
+
+from . import state
+from .filter import FastEngine
+
+
+class ReferenceEngine(FastEngine):
+    """Same state, nominal and updates as :class:`FastEngine`; filterpy does the maths."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.kf = ExtendedKalmanFilter(dim_x=state.N, dim_z=3)
+
+    def propagate(self, dtheta, dt, omega_ie_n, gyro_psd):
+        kf = self.kf
+        kf.x, kf.P = self.x.reshape(-1, 1).copy(), self.P.copy()
+        dK, B, M = triad(self.theta_nom, "gyro")
+        Minv = np.linalg.inv(M)
+        E = exp_so3(-omega_ie_n * dt)
+        Ng = Minv @ np.diag(np.asarray(gyro_psd) * dt / (1.0 + dK) ** 2) @ Minv.T
+        sc = params.SCALE[params.SLICES["gyro_scale"].start:params.SLICES["gyro_misalignment"].stop] / params.ARCSEC
+        C = self.C_nom
+        F = np.eye(state.N)
+        for y in dtheta:
+            u = (y - B * dt) / (1.0 + dK)
+            th = Minv @ u
+            C = E @ C @ exp_so3(th)
+            J = np.zeros((3, 12))  # d(compensated increment)/d(gyro parameters), SI
+            for i in range(3):
+                J[:, i] = -Minv[:, i] * u[i] / (1.0 + dK[i])
+                J[:, 3 + i] = -Minv[:, i] * dt / (1.0 + dK[i])
+            for k, (i, j, s) in enumerate(MISALIGNMENT_ENTRIES):
+                J[:, 6 + k] = -s * Minv[:, i] * th[j]
+            W = C @ jac_right(th)
+            F[state.ATT, state.ATT] = E
+            F[state.ATT, state.GYRO] = W @ J * sc
+            Q = np.zeros((state.N, state.N))
+            Q[state.ATT, state.ATT] = W @ Ng @ W.T / params.ARCSEC**2
+            kf.F, kf.Q = F, Q
+            kf.predict()
+        self.C_nom = C
+        self.x, self.P = kf.x.ravel().copy(), kf.P.copy()
+
+    def update(self, meas, gate):
+        H0 = meas.H(np.zeros(state.N))
+        h0 = meas.h(np.zeros(state.N))
+        kf = self.kf
+        kf.x, kf.P = self.x.reshape(-1, 1).copy(), self.P.copy()
+        y = meas.z - h0 - H0 @ self.x
+        S = H0 @ self.P @ H0.T + meas.R
+        nis = float(y @ np.linalg.solve(S, y))
+        if gate is not None and nis > gate:
+            return nis, False
+        kf.update(meas.z.reshape(-1, 1), lambda x: H0, lambda x: (h0 + H0 @ x.ravel()).reshape(-1, 1), R=meas.R)
+        self.x, self.P = kf.x.ravel().copy(), 0.5 * (kf.P + kf.P.T)
+        if not self.linearized:
+            self._inject()
+        return nis, True
