@@ -1,0 +1,106 @@
+"""The library API: ``calibrate(...)`` and ``simulate(...)``; the CLI only wraps these."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from models import params
+from sequences.logs import ImuLog, write_log
+from sequences.schemes import preset_positions
+from sequences.seqfile import Sequence, Site
+from sequences.simulate import SimConfig, simulate_log
+
+from . import __version__
+from .result import CalibrationResult
+from .runner import WEAK_RATIO, Options, prepare, prior, run_filter
+
+# The paper's Table 1 "calibration value" column, with face errors of
+# 45-210 arcsec and a slab tilt of about 30 arcsec (shared test vectors).
+DEMO_TRUTH = {
+    "dKax": 347.826, "dKay": 512.394, "dKaz": 589.173, "Bax": 431.645, "Bay": 624.435, "Baz": 748.815,
+    "alpha_z1": 1342.7, "alpha_y1": 987.4, "beta_z1": 421.6, "beta_x1": 725.9, "gamma_y1": 289.5,
+    "gamma_x1": 1113.2, "dKgx": 284.517, "dKgy": 397.862, "dKgz": 465.309, "Bgx": 0.17248, "Bgy": 0.19837,
+    "Bgz": 0.25461, "alpha_z": 1423.6, "alpha_y": 879.4, "beta_z": 305.7, "beta_x": 1167.2, "gamma_y": 1320.1,
+    "gamma_x": 478.9, "dth_x2": 95.0, "dth_z3": -140.0, "dth_y3": 60.0, "dth_z4": 210.0, "dth_x4": -75.0,
+    "dth_z5": 120.0, "dth_y5": -180.0, "dth_y6": 45.0, "dth_x6": -110.0, "dth_x0": 25.0, "dth_y0": -40.0,
+    "dgamma0": 30.0,
+}
+
+
+def simulate(out_dir: str | Path | None = None, truth: dict | None = None, scheme: str = "48-rotation",
+             positions=None, latitude_deg: float = 45.75, gravity_mps2: float = 9.80665,
+             slab_heading_deg: float = 0.0, config: SimConfig | None = None):
+    """Simulate a tumbling log; with ``out_dir`` write log.csv, sequence.toml, truth.json there.
+
+    Returns (ImuLog, Sequence, truth json dict).
+    """
+    seq = Sequence(Site(latitude_deg, gravity_mps2, 0.0, slab_heading_deg),
+                   list(positions) if positions is not None else preset_positions(scheme),
+                   scheme if positions is None else "custom")
+    theta = params.from_dict(truth if truth is not None else DEMO_TRUTH)
+    log, tr = simulate_log(theta, seq, config)
+    tj = tr.to_json(seq)
+    if out_dir is not None:
+        d = Path(out_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        write_log(d / "log.csv", log)
+        (d / "sequence.toml").write_text(seq.to_toml(), encoding="utf-8")
+        (d / "truth.json").write_text(json.dumps(tj, indent=1) + "\n", encoding="utf-8")
+    return log, seq, tj
+
+
+def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: str = "hexahedron",
+              method: str = "filter", options: Options | None = None, on_update=None) -> CalibrationResult:
+    """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`."""
+    opts = options or Options()
+    opts.model, opts.method = model, method
+    theta0, sigma0, fixed = prior(model)
+    prep = prepare(log if isinstance(log, ImuLog) else str(log),
+                   sequence if isinstance(sequence, Sequence) else str(sequence), opts)
+    extra = {}
+    if method == "batch":
+        from .batch import solve_batch
+
+        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed)
+        stats, passes = None, [info]
+    else:
+        eng, stats, passes = run_filter(prep, opts, on_update)
+        theta, cov = eng.theta, eng.P[3:, 3:].copy()
+    values = params.from_si(theta)
+    sig = np.sqrt(np.maximum(np.diag(cov), 0))
+    weak = [n for n, s, s0, f in zip(params.NAMES, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]
+    innov, rejected = {}, {}
+    if stats is not None:
+        for kind, v in stats.nis.items():
+            nis = np.array([x[1] for x in v])
+            innov[kind] = {"count": int(len(nis)), "dof": 3, "mean_nis": float(nis.mean()) if len(nis) else None}
+        rejected = {f"gated_{k}_blocks": c for k, c in stats.rejected.items()}
+    rejected["spike_samples"] = prep.plan.spikes
+    rejected["samples_outside_positions"] = prep.plan.unused_samples
+    for k, v in prep.log.faults.items():
+        rejected[k] = v
+    warnings = []
+    if prep.plan.reanchored:
+        warnings.append("attitude chain re-anchored at position(s) "
+                        + ", ".join(str(p + 1) for p in prep.plan.reanchored) + " after a gap while moving")
+    if weak:
+        warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
+    s = prep.seq
+    log_ = prep.log
+    return CalibrationResult(
+        values=values, covariance=cov, model=model, method=method, scheme=s.scheme,
+        site={"latitude_deg": s.site.latitude_deg, "gravity_mps2": s.site.gravity_mps2,
+              "height_m": s.site.height_m, "slab_heading_deg": s.site.slab_heading_deg},
+        positions=[
+            {"index": i + 1, "face_on_slab": a, "face_on_block": b, "t_start": iv.t0, "t_end": iv.t1}
+            for i, ((a, b), iv) in enumerate(zip(s.positions, prep.intervals))],
+        log={"path": log_.path, "sha256": log_.digest, "samples": len(log_), "rate_hz": log_.rate_hz,
+             "form": log_.form},
+        noise={"source": prep.noise.source,
+               "gyro_arw_deg_rth": (np.sqrt(prep.noise.gyro_psd) * 180 / np.pi * 60).tolist(),
+               "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
+               "placement_arcsec": prep.noise.placement_arcsec},
+        rejected=rejected, innovations=innov, weak=weak, linearization=passes, complete=True,
+        warnings=warnings, kfcal_version=__version__, extra=extra)

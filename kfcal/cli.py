@@ -1,0 +1,146 @@
+"""The command line: ``kfcal simulate | calibrate | show | apply``.
+
+Exit 0 on success; 2 with a one-line error on bad input or usage.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import KfcalError
+
+
+def _simulate(a) -> int:
+    from sequences.simulate import SimConfig
+
+    from .api import simulate
+
+    cfg = SimConfig(rate_hz=a.rate, static_s=a.static, form=a.form, seed=a.seed,
+                    gyro_arw_deg_rth=a.gyro_arw, accel_vrw_ug_rthz=a.accel_vrw,
+                    placement_arcsec=a.placement)
+    log, seq, _ = simulate(a.out_dir, scheme=a.scheme, latitude_deg=a.latitude, slab_heading_deg=a.heading,
+                           config=cfg)
+    print(f"wrote {a.out_dir}/log.csv ({len(log)} samples at {a.rate:g} Hz, {log.t[-1]:.0f} s, {a.form}), "
+          f"{a.out_dir}/sequence.toml ({seq.scheme}, {len(seq.positions)} positions), {a.out_dir}/truth.json")
+    return 0
+
+
+def _calibrate(a) -> int:
+    from sequences.logs import read_log
+
+    from .api import calibrate
+
+    log = read_log(a.log, strict=a.strict)
+    res = calibrate(log, a.sequence, model=a.model, method=a.method)
+    res.save(a.output)
+    n = res.log["samples"]
+    rej = {k: v for k, v in res.rejected.items() if v}
+    print(f"calibrated {a.log}: {n} samples, {len(res.positions)} positions, model {res.model}, "
+          f"method {res.method} -> {a.output}")
+    if rej:
+        print("handled: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
+    for w in res.warnings:
+        print("note: " + w)
+    return 0
+
+
+def _show(a) -> int:
+    import numpy as np
+
+    from models import params
+
+    from .result import load_result, load_truth
+
+    res = load_result(a.result)
+    truth = load_truth(a.truth) if a.truth else None
+    sig = res.sigma
+    head = f"{'parameter':10s} {'value':>14s} {'1-sigma':>11s} {'unit':7s}"
+    if truth is not None:
+        head += f" {'error':>11s} {'err/sigma':>9s}"
+    print(f"model {res.model}, method {res.method}, scheme {res.scheme}, "
+          f"{'complete' if res.complete else 'INCOMPLETE'}")
+    print(head)
+    for i, (n, u) in enumerate(zip(params.NAMES, params.UNITS)):
+        line = f"{n:10s} {res.values[i]:14.5f} {sig[i]:11.5f} {u:7s}"
+        if truth is not None:
+            e = res.values[i] - truth[i]
+            line += f" {e:11.5f} {e / sig[i] if sig[i] > 0 else np.nan:9.2f}"
+        if n in res.weak:
+            line += "  (weakly observable)"
+        print(line)
+    for k, v in res.innovations.items():
+        print(f"innovations {k}: {v['count']} updates, mean NIS {v['mean_nis']:.2f} (expected {v['dof']})")
+    return 0
+
+
+def _apply(a) -> int:
+    from models.sensors import inverse
+    from sequences.logs import ImuLog, read_log, write_log
+
+    from .result import load_result
+
+    res = load_result(a.result)
+    log = read_log(a.log, strict=a.strict)
+    th = res.theta
+    out = ImuLog(log.t, log.dt, inverse(th, "gyro", log.dtheta, log.dt), inverse(th, "accel", log.dvel, log.dt),
+                 log.form)
+    write_log(a.output, out)
+    print(f"wrote {a.output}: {len(log)} samples compensated with {a.result}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="kfcal", description="SINS calibration by tumbling an imperfect cube")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("simulate", help="write a simulated tumbling log with its sequence and truth")
+    s.add_argument("out_dir")
+    s.add_argument("--scheme", default="48-rotation", choices=["48-rotation", "24-position"])
+    s.add_argument("--rate", type=float, default=200.0, help="sample rate, Hz")
+    s.add_argument("--static", type=float, default=30.0, help="duration of each rest, s")
+    s.add_argument("--form", default="rates", choices=["rates", "increments"])
+    s.add_argument("--latitude", type=float, default=45.75, help="deg")
+    s.add_argument("--heading", type=float, default=0.0, help="slab heading, deg")
+    s.add_argument("--gyro-arw", type=float, default=0.001, help="deg/sqrt(h)")
+    s.add_argument("--accel-vrw", type=float, default=10.0, help="ug/sqrt(Hz)")
+    s.add_argument("--placement", type=float, default=0.0, help="placement repeatability, arcsec")
+    s.add_argument("--seed", type=int, default=1)
+    s.set_defaults(func=_simulate)
+    c = sub.add_parser("calibrate", help="calibrate a raw log")
+    c.add_argument("log")
+    c.add_argument("--sequence", required=True, help="TOML sequence file")
+    c.add_argument("-o", "--output", required=True, help="result JSON")
+    c.add_argument("--model", default="hexahedron", choices=["hexahedron", "traditional"])
+    c.add_argument("--method", default="filter", choices=["filter", "batch"])
+    c.add_argument("--strict", action="store_true", help="a truncated last line is an error")
+    c.set_defaults(func=_calibrate)
+    sh = sub.add_parser("show", help="print a result as a table")
+    sh.add_argument("result")
+    sh.add_argument("--truth", help="truth.json: adds error and error/sigma columns")
+    sh.set_defaults(func=_show)
+    ap = sub.add_parser("apply", help="compensate a raw log with a calibration")
+    ap.add_argument("result")
+    ap.add_argument("log")
+    ap.add_argument("-o", "--output", required=True)
+    ap.add_argument("--strict", action="store_true")
+    ap.set_defaults(func=_apply)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    try:
+        return a.func(a)
+    except KfcalError as e:
+        print(f"kfcal: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("kfcal: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
