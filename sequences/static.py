@@ -52,6 +52,9 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) 
     w = max(1, int(round(cfg.window_s * fs)))
     wm = _moving_mean(log.gyro_rate, w)
     am = _moving_mean(log.accel_rate, w)
+    # the resting rate (bias plus Earth rate, up to its 15 deg/h change between positions) is the
+    # median: most of a tumbling log is at rest
+    wm -= np.median(wm, axis=0)
     still = (np.linalg.norm(wm, axis=1) < np.radians(cfg.gyro_threshold_deg_s)) & (
         np.abs(np.linalg.norm(am, axis=1) - gravity) < cfg.accel_threshold_mps2
     )

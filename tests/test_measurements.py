@@ -1,0 +1,72 @@
+"""Every measurement model's H against finite differences of its h; the propagation's G likewise."""
+import numpy as np
+import pytest
+
+from kfcal import state
+from kfcal.measurements import ContactMeasurement, StaticMeasurement
+from kfcal.propagate import propagate_block
+from models import params
+from models.earth import omega_ie_n
+from models.rotations import exp_so3, log_so3
+
+
+def _theta(seed):
+    return params.to_si(np.random.default_rng(seed).normal(0, 500, params.N_PARAMS))
+
+
+def _models(seed):
+    th = _theta(seed)
+    C = exp_so3([0.3, -1.2, 2.0])
+    return [
+        ContactMeasurement(C, th, 0.4, 3, 4, 1.0),
+        ContactMeasurement(C, th, -1.0, 6, 2, 1.0),
+        StaticMeasurement("accel", np.array([0, 0, 9.8]), C, th, np.zeros(3), np.eye(3)),
+        StaticMeasurement("gyro", omega_ie_n(0.7), C, th, np.zeros(3), np.eye(3)),
+    ]
+
+
+@pytest.mark.parametrize("k", range(4))
+def test_H_matches_finite_differences(k):
+    m = _models(1)[k]
+    rng = np.random.default_rng(k)
+    x = rng.normal(size=state.N) * 20  # away from the nominal: H must hold everywhere
+    H = m.H(x)
+    h = 1e-3
+    for j in range(state.N):
+        e = np.zeros(state.N)
+        e[j] = h
+        fd = (m.h(x + e) - m.h(x - e)) / (2 * h)
+        np.testing.assert_allclose(H[:, j], fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(H).max()))
+
+
+def test_propagation_G_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    th = _theta(3)
+    n, dt = 800, 0.005
+    d = np.zeros((n, 3))
+    d[:, 2] = np.pi / 2 / n
+    d[:, 0] = 1e-3 * np.sin(np.arange(n) / 50)
+    C0 = exp_so3([0.1, 0.2, 0.3])
+    w = omega_ie_n(0.8)
+    C, A, G, Q = propagate_block(d, dt, th, C0, w, np.ones(3) * 1e-12)
+    c0 = params.SLICES["gyro_scale"].start
+    h = 1e-7
+    for j in range(12):
+        tp, tm = th.copy(), th.copy()
+        tp[c0 + j] += h
+        tm[c0 + j] -= h
+        Cp = propagate_block(d, dt, tp, C0, w, np.ones(3))[0]
+        Cm = propagate_block(d, dt, tm, C0, w, np.ones(3))[0]
+        np.testing.assert_allclose(G[:, j], log_so3(Cp @ Cm.T) / (2 * h), rtol=1e-6, atol=1e-8)
+    # the attitude itself: the plain product of per-sample rotations
+    from models.sensors import inverse
+
+    Cref = C0.copy()
+    E = exp_so3(-w * dt)
+    for y in inverse(th, "gyro", d, dt):
+        Cref = E @ Cref @ exp_so3(y)
+    np.testing.assert_allclose(C, Cref, atol=1e-13)
+    np.testing.assert_allclose(A, exp_so3(-w * n * dt), atol=1e-15)
+    # Q: isotropic white noise over n samples integrates to n psd dt (rotation invariant)
+    _, _, _, Q1 = propagate_block(d, dt, np.zeros(params.N_PARAMS), C0, w, np.ones(3) * 4e-14)
+    np.testing.assert_allclose(Q1, np.eye(3) * n * 4e-14 * dt, rtol=1e-6, atol=1e-19)
