@@ -96,9 +96,9 @@ def test_static_detection_matches_truth(short_sim):
 
 def test_matching_names_the_wrong_face(short_sim):
     seq, log, _ = short_sim
-    bad = Sequence(seq.site, [(1, 2), (1, 5), (1, 4), (2, 4), (2, 6), (6, 2)])
+    bad = Sequence(seq.site, [(1, 2), (1, 5), (1, 4), (2, 1), (2, 3), (6, 2)])
     iv = detect_static(log, seq.site.gravity_mps2)
-    with pytest.raises(KfcalError, match=r"position 4 \(2, 4\): gravity says face 3 is on the slab"):
+    with pytest.raises(KfcalError, match=r"position 4 \(2, 1\): gravity says face 3 is on the slab"):
         match_positions(log, bad, iv)
 
 
