@@ -14,6 +14,8 @@ from sequences.simulate import SimConfig, simulate_log
 
 from . import __version__
 from .result import CalibrationResult
+HEALTH_NIS_RATIO = 2.0  # mean NIS above twice its degrees of freedom: the filter disagrees with its data
+
 from .runner import WEAK_RATIO, Options, prepare, prior, run_filter
 
 # The paper's Table 1 "calibration value" column, with face errors of
@@ -85,6 +87,12 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     if prep.plan.reanchored:
         warnings.append("attitude chain re-anchored at position(s) "
                         + ", ".join(str(p + 1) for p in prep.plan.reanchored) + " after a gap while moving")
+    for kind, v in innov.items():
+        if v["mean_nis"] is not None and v["mean_nis"] > HEALTH_NIS_RATIO * v["dof"]:
+            warnings.append(f"NOT TO BE TRUSTED: the filter disagrees with its data: mean NIS of the {kind} updates "
+                            f"is {v['mean_nis']:.3g} where {v['dof']} is expected (wrong model or noise levels)")
+    if passes and passes[-1].get("kind") == "not_converged":
+        warnings.append("NOT TO BE TRUSTED: relinearisation did not converge")
     if weak:
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
     s = prep.seq

@@ -120,14 +120,15 @@ class RunStats:
     history: list = field(default_factory=list)  # (t, position, theta display, sigma display)
 
 
-def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None) -> RunStats:
+def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None,
+             gating: bool = True) -> RunStats:
     """Run ``engine`` through ``plan``; ``on_update(t, position, engine, kind, nis, accepted)`` after each update."""
     site = seq.site
     from models.earth import omega_ie_n
 
     w_ie = omega_ie_n(site.latitude_rad)
     g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    gate = float(chi2.ppf(1.0 - GATE_PROBABILITY, 3))
+    gate = float(chi2.ppf(1.0 - GATE_PROBABILITY, 3)) if gating else None
     stats = stats or RunStats()
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
     accel_R = np.diag(noise.accel_psd)

@@ -24,6 +24,7 @@ class Options:
     method: str = "filter"  # or "batch"
     block_s: float = 1.0
     max_passes: int = 4
+    max_restarts: int = 20  # bound on reruns of the data so far during the run
     relinearize_sigma: float = 3.0  # rerun the data so far when the estimate moved this far from theta_lin
     converged_sigma: float = 1e-2  # stop relinearising when no estimate moved more than this many sigma
     static: StaticConfig = field(default_factory=StaticConfig)
@@ -98,6 +99,9 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
     ``opts.converged_sigma``.  Returns (engine, stats, passes).
     """
     theta0, sigma0, fixed = prior(opts.model)
+    # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
+    # traditional model runs ungated (its innovation statistics then say how badly it fits).
+    gating = opts.model != "traditional"
     events = prep.plan.events
     lin = theta0.copy()
     passes = []
@@ -107,16 +111,20 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
 
     eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
     done = 0
+    restarts = 0
     for end in _position_ends(events):
         sub = prep.plan.__class__(events=events[done:end + 1])
-        stats = run_plan(eng, sub, prep.log, prep.seq, prep.noise, on_update, stats=None if done == 0 else stats)
+        stats = run_plan(eng, sub, prep.log, prep.seq, prep.noise, on_update, stats=None if done == 0 else stats,
+                         gating=gating)
         done = end + 1
         d = drift(eng)
-        if d > opts.relinearize_sigma:
+        if d > opts.relinearize_sigma and restarts < opts.max_restarts:
+            restarts += 1
             lin = eng.theta.copy()
             passes.append({"after_event": end, "kind": "relinearize", "moved_sigma": d})
             eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-            stats = run_plan(eng, prep.plan.__class__(events=events[:done]), prep.log, prep.seq, prep.noise)
+            stats = run_plan(eng, prep.plan.__class__(events=events[:done]), prep.log, prep.seq, prep.noise,
+                             gating=gating)
     for _ in range(opts.max_passes):
         d = drift(eng)
         if d <= opts.converged_sigma:
@@ -124,6 +132,18 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
         lin = eng.theta.copy()
         passes.append({"after_event": len(events) - 1, "kind": "final", "moved_sigma": d})
         eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-        stats = run_plan(eng, prep.plan, prep.log, prep.seq, prep.noise)
-    passes.append({"kind": "converged", "moved_sigma": drift(eng)})
+        stats = run_plan(eng, prep.plan, prep.log, prep.seq, prep.noise, gating=gating)
+    d = drift(eng)
+    if d > opts.converged_sigma:
+        # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
+        # (large residuals, e.g. the traditional model on a real cube): take the damped batch
+        # solution as the linearisation point; one pass about it stays there.
+        from .batch import solve_batch
+
+        lin, _, _ = solve_batch(prep, theta0, sigma0, fixed)
+        passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
+        eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
+        stats = run_plan(eng, prep.plan, prep.log, prep.seq, prep.noise, gating=gating)
+        d = drift(eng)
+    passes.append({"kind": "converged" if d <= opts.converged_sigma else "not_converged", "moved_sigma": d})
     return eng, stats, passes
