@@ -90,6 +90,20 @@ def _apply(a) -> int:
     return 0
 
 
+def _demo(a) -> int:
+    """The built-in example: simulate a tumbling log, calibrate it, show it against its truth."""
+    d = Path(a.out_dir)
+    for argv in (["simulate", str(d)],
+                 ["calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"), "-o", str(d / "result.json")],
+                 ["show", str(d / "result.json"), "--truth", str(d / "truth.json")]):
+        print("$ kfcal " + " ".join(argv))
+        b = build_parser().parse_args(argv)
+        rc = b.func(b)
+        if rc:
+            return rc
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kfcal", description="SINS calibration by tumbling an imperfect cube")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -106,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--placement", type=float, default=0.0, help="placement repeatability, arcsec")
     s.add_argument("--seed", type=int, default=1)
     s.set_defaults(func=_simulate)
+    dm = sub.add_parser("demo", help="simulate, calibrate and show the built-in example in OUT_DIR")
+    dm.add_argument("out_dir", nargs="?", default="demo")
+    dm.set_defaults(func=_demo)
     c = sub.add_parser("calibrate", help="calibrate a raw log")
     c.add_argument("log")
     c.add_argument("--sequence", required=True, help="TOML sequence file")

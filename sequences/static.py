@@ -21,7 +21,7 @@ from .seqfile import Sequence
 class StaticConfig:
     window_s: float = 0.2  # moving-average window of the detector
     gyro_threshold_deg_s: float = 0.05  # |mean rate| above this is motion
-    accel_threshold_mps2: float = 0.05  # | |mean f| - g | above this is motion
+    accel_threshold_mps2: float = 0.2  # | |mean f| - g | above this is motion (20 mg: above any bias)
     min_static_s: float = 3.0  # shorter rests are not positions
     trim_s: float = 0.5  # cut from each end of a rest (settling); those samples still propagate
 
