@@ -21,13 +21,22 @@ from models.contact import position_attitude
 from models.rotations import exp_so3
 
 from . import state
-from .measurements import ContactMeasurement, StaticMeasurement
+from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
 from .plan import Noise, Plan
 from .propagate import propagate_block
 
 ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude sigma before the first anchor (replaced by it)
 PLACEMENT_FLOOR_ARCSEC = 0.01  # smallest placement repeatability used: keeps the covariance conditioned
 GATE_PROBABILITY = 1e-6  # chi-square tail of a static block's innovation that counts as an outlier
+
+
+def _nis(meas, y, S):
+    """The normalised innovation squared, whole and per part (e.g. accel, gyro)."""
+    nis = float(y @ np.linalg.solve(S, y))
+    parts = getattr(meas, "parts", None)
+    if not parts:
+        return nis, {meas.kind: nis}
+    return nis, {name: float(y[s] @ np.linalg.solve(S[s, s], y[s])) for name, s in parts}
 
 
 class FastEngine:
@@ -75,18 +84,22 @@ class FastEngine:
         P[a, a] += Q / params.ARCSEC**2
         self.C_nom = C_end
 
-    def update(self, meas, gate: float | None) -> tuple[float, bool]:
-        """Joseph-form update with ``meas`` (built on this engine's nominal). Returns (NIS, accepted)."""
-        H = meas.H(np.zeros(state.N))
-        y = meas.z - meas.h(np.zeros(state.N)) - H @ self.x
+    def innovation(self, meas):
+        """(y, H, S) of ``meas`` (built on this engine's nominal) against the current state."""
+        x0 = np.zeros(state.N)
+        H = meas.H(x0)
+        y = meas.z - meas.h(x0) - H @ self.x
+        S = H @ self.P @ H.T + meas.R
+        return y, H, 0.5 * (S + S.T)
+
+    def update(self, meas, gate: float | None):
+        """Joseph-form update. Returns (NIS, accepted, {part: NIS of that part})."""
+        y, H, S = self.innovation(meas)
+        nis, parts = _nis(meas, y, S)
+        if gate is not None and nis > gate:
+            return nis, False, parts
         P = self.P
         PHt = P @ H.T
-        S = H @ PHt + meas.R
-        S = 0.5 * (S + S.T)
-        Sinv_y = np.linalg.solve(S, y)
-        nis = float(y @ Sinv_y)
-        if gate is not None and nis > gate:
-            return nis, False
         K = np.linalg.solve(S, PHt.T).T
         self.x = self.x + K @ y
         IKH = np.eye(state.N) - K @ H
@@ -94,7 +107,7 @@ class FastEngine:
         self.P = 0.5 * (P + P.T)
         if not self.linearized:
             self._inject()
-        return nis, True
+        return nis, True, parts
 
     def _inject(self) -> None:
         self.C_nom = exp_so3(self.x[state.ATT] * params.ARCSEC) @ self.C_nom
@@ -117,54 +130,57 @@ class FastEngine:
 class RunStats:
     nis: dict = field(default_factory=dict)  # kind -> list of (t, NIS)
     rejected: dict = field(default_factory=dict)  # kind -> count of gated updates
+    rejected_blocks: set = field(default_factory=set)  # first sample index of each gated rest block
     history: list = field(default_factory=list)  # (t, position, theta display, sigma display)
 
 
 def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None,
              gating: bool = True) -> RunStats:
-    """Run ``engine`` through ``plan``; ``on_update(t, position, engine, kind, nis, accepted)`` after each update."""
+    """Run ``engine`` through ``plan``.
+
+    ``on_update(t, position, engine, kind, nis, accepted)`` is called after
+    each update.  Rest blocks whose innovation fails the gate are rejected
+    and their first sample index recorded in ``stats.rejected_blocks``.
+    """
     site = seq.site
     from models.earth import omega_ie_n
 
     w_ie = omega_ie_n(site.latitude_rad)
     g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    gate = float(chi2.ppf(1.0 - GATE_PROBABILITY, 3)) if gating else None
+    gate = float(chi2.ppf(1.0 - GATE_PROBABILITY, 6)) if gating else None
     stats = stats or RunStats()
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
     accel_R = np.diag(noise.accel_psd)
     gyro_R = np.diag(noise.gyro_psd)
     for ev in plan.events:
         kind = ev[0]
+        if kind == "move":
+            engine.propagate(log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.gyro_psd)
+            continue
         if kind == "anchor":
             p = ev[1]
             # at the linearisation point, where the contact residual is zero
             C = position_attitude(engine.theta_nom, site.heading_rad, *seq.positions[p])
             engine.anchor(ContactMeasurement(C, engine.theta_nom, site.heading_rad, *seq.positions[p], placement))
             continue
-        if kind == "move":
-            _, i0, i1, _p = ev
-            engine.propagate(log.dtheta[i0:i1], log.dt, w_ie, noise.gyro_psd)
-            continue
         if kind == "contact":
-            p = ev[1]
-            t = None
-            meas = [ContactMeasurement(engine.C_nom, engine.theta_nom, site.heading_rad, *seq.positions[p],
-                                       placement)]
+            p, t = ev[1], ev[2]
+            m = ContactMeasurement(engine.C_nom, engine.theta_nom, site.heading_rad, *seq.positions[p], placement)
             g = None
         else:
             blk = ev[1]
             p, t = blk.position, blk.t_end
             T = blk.n * log.dt
-            meas = [StaticMeasurement("accel", g_n, engine.C_nom, engine.theta_nom, blk.accel_mean, accel_R / T),
-                    StaticMeasurement("gyro", w_ie, engine.C_nom, engine.theta_nom, blk.gyro_mean, gyro_R / T)]
+            m = RestMeasurement(
+                StaticMeasurement("accel", g_n, engine.C_nom, engine.theta_nom, blk.accel_mean, accel_R / T),
+                StaticMeasurement("gyro", w_ie, engine.C_nom, engine.theta_nom, blk.gyro_mean, gyro_R / T))
             g = gate
-        for m in meas:
-            if m is not meas[0]:  # the nominal may have moved with the first update
-                m.C_nom, m.theta_nom = engine.C_nom, engine.theta_nom
-            nis, ok = engine.update(m, g)
-            stats.nis.setdefault(m.kind, []).append((t, nis))
-            if not ok:
-                stats.rejected[m.kind] = stats.rejected.get(m.kind, 0) + 1
-            if on_update is not None:
-                on_update(t, p, engine, m.kind, nis, ok)
+        nis, ok, parts = engine.update(m, g)
+        for name, v in parts.items():
+            stats.nis.setdefault(name, []).append((t, v))
+        if not ok:
+            stats.rejected[m.kind] = stats.rejected.get(m.kind, 0) + 1
+            stats.rejected_blocks.add(blk.i0)
+        if on_update is not None:
+            on_update(t, p, engine, m.kind, nis, ok)
     return stats

@@ -98,3 +98,26 @@ class StaticMeasurement:
 def contact_attitude(theta, heading_rad, face_on_slab, face_on_block):
     """C_b^n a position gives (re-exported for the engines)."""
     return position_attitude(theta, heading_rad, face_on_slab, face_on_block)
+
+
+class RestMeasurement:
+    """Accelerometer and gyro block means of a rest as one 6-dim update (accel rows first).
+
+    ``parts`` names the two 3-row parts, for their separate innovation statistics.
+    """
+
+    dim = 6
+    kind = "rest"
+    parts = (("accel", slice(0, 3)), ("gyro", slice(3, 6)))
+
+    def __init__(self, accel: StaticMeasurement, gyro: StaticMeasurement):
+        self.accel, self.gyro = accel, gyro
+        self.z = np.concatenate([accel.z, gyro.z])
+        self.R = np.zeros((6, 6))
+        self.R[:3, :3], self.R[3:, 3:] = accel.R, gyro.R
+
+    def h(self, x):
+        return np.concatenate([self.accel.h(x), self.gyro.h(x)])
+
+    def H(self, x):
+        return np.vstack([self.accel.H(x), self.gyro.H(x)])

@@ -29,7 +29,7 @@ class StaticBlock:
 
 @dataclass
 class Plan:
-    events: list = field(default_factory=list)  # ("anchor", p) ("contact", p) ("static", blk) ("move", i0, i1, p_to)
+    events: list = field(default_factory=list)  # ("anchor", p) ("contact", p, t) ("static", blk) ("move", i0, i1, p_to)
     spikes: int = 0
     reanchored: list = field(default_factory=list)  # positions where the attitude chain was restarted
     unused_samples: int = 0
@@ -60,7 +60,7 @@ def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> 
             else:
                 plan.events.append(("move", prev.i1, iv.i0, p))
         if plan.events[-1][0] != "anchor":  # an anchor is its position's contact update
-            plan.events.append(("contact", p))
+            plan.events.append(("contact", p, iv.t0))
         rates = np.hstack([log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]]) / dt
         good = _spike_mask(rates)
         plan.spikes += int((~good).sum())
@@ -77,6 +77,32 @@ def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> 
                 break
     plan.unused_samples = intervals[0].i0 + (len(log) - intervals[-1].i1)
     return plan
+
+
+def merge_rests(events: list, rejected_blocks=frozenset()) -> list:
+    """The same events with each position's accepted rest blocks merged into one block.
+
+    For a filter linearised about a fixed point the rest blocks of a position
+    share one H, so one update with their mean (weighted by length) carries
+    exactly the information of all of them.
+    """
+    out = []
+    for ev in events:
+        if ev[0] != "static":
+            out.append(ev)
+            continue
+        b = ev[1]
+        if b.i0 in rejected_blocks:
+            continue
+        last = out[-1][1] if out and out[-1][0] == "static" else None
+        if last is not None and last.position == b.position:
+            n = last.n + b.n
+            out[-1] = ("static", StaticBlock(b.position, last.i0, b.i1, b.t_end, n,
+                                             (last.accel_mean * last.n + b.accel_mean * b.n) / n,
+                                             (last.gyro_mean * last.n + b.gyro_mean * b.n) / n))
+        else:
+            out.append(ev)
+    return out
 
 
 @dataclass

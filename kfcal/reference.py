@@ -15,7 +15,7 @@ from models.rotations import exp_so3, jac_right
 from models.sensors import MISALIGNMENT_ENTRIES, triad
 
 from . import state
-from .filter import FastEngine
+from .filter import FastEngine, _nis
 
 
 class ReferenceEngine(FastEngine):
@@ -58,15 +58,15 @@ class ReferenceEngine(FastEngine):
     def update(self, meas, gate):
         H0 = meas.H(np.zeros(state.N))
         h0 = meas.h(np.zeros(state.N))
+        y, _, S = self.innovation(meas)
+        nis, parts = _nis(meas, y, S)
+        if gate is not None and nis > gate:
+            return nis, False, parts
         kf = self.kf
         kf.x, kf.P = self.x.reshape(-1, 1).copy(), self.P.copy()
-        y = meas.z - h0 - H0 @ self.x
-        S = H0 @ self.P @ H0.T + meas.R
-        nis = float(y @ np.linalg.solve(S, y))
-        if gate is not None and nis > gate:
-            return nis, False
+        kf.dim_z = meas.dim
         kf.update(meas.z.reshape(-1, 1), lambda x: H0, lambda x: (h0 + H0 @ x.ravel()).reshape(-1, 1), R=meas.R)
         self.x, self.P = kf.x.ravel().copy(), 0.5 * (kf.P + kf.P.T)
         if not self.linearized:
             self._inject()
-        return nis, True
+        return nis, True, parts

@@ -11,8 +11,8 @@ from sequences.seqfile import Sequence, load_sequence
 from sequences.static import StaticConfig, detect_static, match_positions
 
 from .errors import KfcalError
-from .filter import FastEngine, run_plan
-from .plan import Noise, build_plan, estimate_noise
+from .filter import FastEngine, RunStats, run_plan
+from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests
 
 MODELS = ("hexahedron", "traditional")
 WEAK_RATIO = 0.3  # posterior/prior sigma above this: the data say little (weakly observable)
@@ -81,6 +81,11 @@ def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin=None):
     raise KfcalError(f"unknown engine {kind!r}")
 
 
+def _replay_stats(stats: RunStats) -> RunStats:
+    """Replays keep the gating decisions and counts of the run; their innovations are those of the data."""
+    return RunStats(rejected=dict(stats.rejected), rejected_blocks=set(stats.rejected_blocks))
+
+
 def _position_ends(events) -> list[int]:
     """Indices of the last event of each position (before the next move or anchor, and the last)."""
     ends = [i - 1 for i, ev in enumerate(events) if ev[0] in ("move", "anchor") and i > 0]
@@ -109,11 +114,14 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
     def drift(eng):
         return float(np.max(np.abs(params.from_si(eng.theta - lin)) / np.where(eng.sigma > 0, eng.sigma, 1.0)))
 
+    def final_plan():
+        return Plan(events=merge_rests(events, stats.rejected_blocks))
+
     eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
     done = 0
     restarts = 0
     for end in _position_ends(events):
-        sub = prep.plan.__class__(events=events[done:end + 1])
+        sub = Plan(events=events[done:end + 1])
         stats = run_plan(eng, sub, prep.log, prep.seq, prep.noise, on_update, stats=None if done == 0 else stats,
                          gating=gating)
         done = end + 1
@@ -123,8 +131,8 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
             lin = eng.theta.copy()
             passes.append({"after_event": end, "kind": "relinearize", "moved_sigma": d})
             eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-            stats = run_plan(eng, prep.plan.__class__(events=events[:done]), prep.log, prep.seq, prep.noise,
-                             gating=gating)
+            stats = run_plan(eng, Plan(events=merge_rests(events[:done], stats.rejected_blocks)), prep.log,
+                             prep.seq, prep.noise, stats=_replay_stats(stats), gating=False)
     for _ in range(opts.max_passes):
         d = drift(eng)
         if d <= opts.converged_sigma:
@@ -132,7 +140,7 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
         lin = eng.theta.copy()
         passes.append({"after_event": len(events) - 1, "kind": "final", "moved_sigma": d})
         eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-        stats = run_plan(eng, prep.plan, prep.log, prep.seq, prep.noise, gating=gating)
+        stats = run_plan(eng, final_plan(), prep.log, prep.seq, prep.noise, stats=_replay_stats(stats), gating=False)
     d = drift(eng)
     if d > opts.converged_sigma:
         # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
@@ -143,7 +151,7 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
         lin, _, _ = solve_batch(prep, theta0, sigma0, fixed)
         passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
         eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-        stats = run_plan(eng, prep.plan, prep.log, prep.seq, prep.noise, gating=gating)
+        stats = run_plan(eng, final_plan(), prep.log, prep.seq, prep.noise, stats=_replay_stats(stats), gating=False)
         d = drift(eng)
     passes.append({"kind": "converged" if d <= opts.converged_sigma else "not_converged", "moved_sigma": d})
     return eng, stats, passes

@@ -7,6 +7,7 @@ interval that ends at ``time``.  In memory a log is always increments.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import re
 from dataclasses import dataclass, field
@@ -15,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from kfcal.errors import KfcalError
+
+from .csvfast import BAD_COUNT, OK, parse_rows
 
 HEADERS = {
     "rates": ("time", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"),
@@ -61,9 +64,6 @@ def _fail(msg, path, line=None):
     raise KfcalError(msg, path=path, line=line)
 
 
-_LOADTXT_ROW = re.compile(r"at row (\d+), column (\d+)")
-
-
 def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01) -> ImuLog:
     """Read a CSV log of either form (told apart by the header).
 
@@ -80,9 +80,11 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         _fail("no such file", spath)
     except OSError as e:
         _fail(f"cannot read: {e.strerror}", spath)
-    if not raw.strip():
+    if not raw or re.search(rb"\S", raw) is None:
         _fail("the file is empty", spath)
-    digest = hashlib.sha256(raw).hexdigest()
+    # the digest runs in a thread beside the parser (both release the GIL)
+    hasher = concurrent.futures.ThreadPoolExecutor(1)
+    digest_f = hasher.submit(lambda: hashlib.sha256(raw).hexdigest())
     nl = raw.find(b"\n")
     header = (raw if nl < 0 else raw[:nl]).decode("utf-8", "replace").strip().lstrip("\ufeff")
     cols = tuple(c.strip() for c in header.split(","))
@@ -91,34 +93,33 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         if all(_is_number(c) for c in cols):
             _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header)", spath, 1)
         _fail(f"unknown columns {header!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values()) + ")", spath, 1)
-    body = raw[nl + 1 :] if nl >= 0 else b""
+    body = memoryview(raw)[nl + 1:] if nl >= 0 else memoryview(b"")
     faults = {}
     # a last line without its newline may have been cut while being written
-    if body and not body.endswith(b"\n"):
-        last_nl = body.rfind(b"\n")
-        last = body[last_nl + 1 :].decode("utf-8", "replace")
-        n_last = 2 + body.count(b"\n")
+    if len(body) and body[-1] != 10:
+        last_nl = raw.rfind(b"\n") - (nl + 1)
+        last = bytes(body[last_nl + 1:]).decode("utf-8", "replace")
+        n_last = 2 + raw.count(b"\n", nl + 1)
         fields = last.split(",")
         if len(fields) != 7 or not all(_is_number(f) for f in fields):
             if strict:
                 _fail(f"truncated last line {last!r}", spath, n_last)
             faults["truncated_last_line"] = 1
             body = body[: last_nl + 1]
-    lines_text = body.decode("utf-8", "replace")
-    try:
-        data = np.loadtxt(lines_text.splitlines(), delimiter=",", dtype=float, ndmin=2)
-    except ValueError as e:
-        msg = str(e)
-        m = _LOADTXT_ROW.search(msg)
-        line = int(m.group(1)) + 1 if m else None
-        if "number of columns" in msg:
-            _fail("wrong number of cells (expected 7)", spath, line)
-        cell = re.search(r"could not convert string '([^']*)'", msg)
-        _fail(f"non-numeric cell {cell.group(1)!r}" if cell else f"unreadable row: {msg}", spath, line)
+    data, status, line, cell, off = parse_rows(body, 7)
+    if status != OK:
+        bad_line = bytes(body).split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
+        if status == BAD_COUNT:
+            n_cells = len(bad_line.split(","))
+            _fail(f"wrong number of cells: {n_cells} where 7 are expected", spath, line + 1)
+        bad = bad_line.split(",")[cell - 1] if cell - 1 < len(bad_line.split(",")) else ""
+        _fail(f"non-numeric cell {cell} {bad.strip()!r}", spath, line + 1)
     if data.shape[0] == 0:
         _fail("the file has a header but no samples", spath, 2)
     if data.shape[1] != 7:
         _fail(f"expected 7 cells per row, found {data.shape[1]}", spath, 2)
+    digest = digest_f.result()
+    hasher.shutdown()
     return log_from_array(data, form, spath, digest, faults, max_bad_fraction)
 
 
@@ -136,15 +137,20 @@ def log_from_array(data: np.ndarray, form: str, path: str = "<memory>", digest: 
     faults = dict(faults or {})
     n_rows = len(data)
     finite = np.isfinite(data).all(axis=1)
-    n_bad = int(n_rows - finite.sum())
+    n_bad = int(n_rows - np.count_nonzero(finite))
+    rows = None
     if n_bad:
         if n_bad > max_bad_fraction * n_rows:
             first = int(np.flatnonzero(~finite)[0]) + 2
             raise KfcalError(f"{n_bad} of {n_rows} rows hold NaN or infinite values (more than "
                              f"{max_bad_fraction:.0%}); first at this line", path=path, line=first)
         faults["non_finite_rows"] = n_bad
-    rows = np.flatnonzero(finite)
-    data = data[finite]
+        rows = np.flatnonzero(finite)
+        data = data[finite]
+
+    def line_of(k):  # file line of valid row k (header is line 1)
+        return int(rows[k] if rows is not None else k) + 2
+
     t = data[:, 0]
     if len(t) < 2:
         raise KfcalError("fewer than two valid samples", path=path)
@@ -152,13 +158,13 @@ def log_from_array(data: np.ndarray, form: str, path: str = "<memory>", digest: 
     back = np.flatnonzero(d < 0)
     if back.size:
         k = back[0] + 1
-        raise KfcalError(f"time runs backwards ({t[k - 1]!r} then {t[k]!r})", path=path, line=int(rows[k]) + 2)
+        raise KfcalError(f"time runs backwards ({t[k - 1]!r} then {t[k]!r})", path=path, line=line_of(k))
     dup = np.flatnonzero(d == 0) + 1
     if dup.size:
         same = np.all(data[dup] == data[dup - 1], axis=1)
         if not same.all():
             k = dup[~same][0]
-            raise KfcalError("two rows with the same time but different values", path=path, line=int(rows[k]) + 2)
+            raise KfcalError("two rows with the same time but different values", path=path, line=line_of(k))
         faults["duplicate_rows"] = int(dup.size)
         keep = np.ones(len(t), bool)
         keep[dup] = False
@@ -175,11 +181,11 @@ def log_from_array(data: np.ndarray, form: str, path: str = "<memory>", digest: 
     jitter = np.abs(d[d <= GAP_FACTOR * dt] - dt)
     if jitter.size and jitter.max() > 1e-3 * dt:
         faults["timestamp_jitter_max_s"] = float(jitter.max())
-    gyro, acc = data[:, 1:4], data[:, 4:7]
     if form == "rates":
-        gyro, acc = gyro * dt, acc * dt
-    return ImuLog(np.ascontiguousarray(t), dt, np.ascontiguousarray(gyro), np.ascontiguousarray(acc),
-                  form, path, digest, faults, gaps)
+        gyro, acc = data[:, 1:4] * dt, data[:, 4:7] * dt
+    else:
+        gyro, acc = np.ascontiguousarray(data[:, 1:4]), np.ascontiguousarray(data[:, 4:7])
+    return ImuLog(np.ascontiguousarray(t), dt, gyro, acc, form, path, digest, faults, gaps)
 
 
 def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 
 from kfcal.errors import KfcalError
 from models import params
@@ -39,10 +40,7 @@ class Interval:
 
 
 def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
-    c = np.cumsum(np.concatenate([np.zeros((1, x.shape[1])), x]), axis=0)
-    m = (c[w:] - c[:-w]) / w
-    pad_l = (w - 1) // 2
-    return np.concatenate([np.repeat(m[:1], pad_l, 0), m, np.repeat(m[-1:], w - 1 - pad_l, 0)])
+    return uniform_filter1d(x, w, axis=0, mode="nearest")
 
 
 def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) -> list[Interval]:
@@ -74,10 +72,10 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) 
 
 def _integrate_gyro(log: ImuLog, i0: int, i1: int) -> np.ndarray:
     """Body rotation over samples [i0, i1) from raw gyro increments (uncompensated)."""
-    C = np.eye(3)
-    for k in range(i0, i1, 1):
-        C = C @ exp_so3(log.dtheta[k])
-    return C
+    from kfcal.propagate import propagate_block
+
+    zero = np.zeros(params.N_PARAMS)
+    return propagate_block(log.dtheta[i0:i1], log.dt, zero, np.eye(3), np.zeros(3), np.zeros(3))[0]
 
 
 def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
