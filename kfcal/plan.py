@@ -36,8 +36,10 @@ class Plan:
 
 
 def _spike_mask(x: np.ndarray) -> np.ndarray:
-    med = np.median(x, axis=0)
-    mad = np.median(np.abs(x - med), axis=0) * 1.4826
+    """Samples within SPIKE_SIGMAS robust sigmas of the rest's median (statistics on <= 4000 samples)."""
+    sub = x[:: max(1, len(x) // 4000)]
+    med = np.median(sub, axis=0)
+    mad = np.median(np.abs(sub - med), axis=0) * 1.4826
     mad = np.where(mad > 0, mad, np.inf)
     return np.all(np.abs(x - med) <= SPIKE_SIGMAS * mad, axis=1)
 
@@ -63,18 +65,23 @@ def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> 
             plan.events.append(("contact", p, iv.t0))
         rates = np.hstack([log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]]) / dt
         good = _spike_mask(rates)
-        plan.spikes += int((~good).sum())
-        for b0 in range(iv.i0, iv.i1, nb):
-            b1 = min(b0 + nb, iv.i1)
-            if iv.i1 - b1 < nb // 2:  # fold a short tail into the last block
-                b1 = iv.i1
-            sel = good[b0 - iv.i0:b1 - iv.i0]
-            n = int(sel.sum())
-            if n:
-                r = rates[b0 - iv.i0:b1 - iv.i0][sel].mean(axis=0)
-                plan.events.append(("static", StaticBlock(p, b0, b1, float(log.t[b1 - 1]), n, r[:3], r[3:])))
-            if b1 == iv.i1:
-                break
+        plan.spikes += int(len(good) - np.count_nonzero(good))
+        # block edges: blocks of nb samples, a short tail folded into the last block
+        edges = list(range(0, iv.n, nb))
+        if len(edges) > 1 and iv.n - edges[-1] < nb // 2:
+            edges.pop()
+        edges.append(iv.n)
+        rates[~good] = 0.0
+        cs = np.concatenate([np.zeros((1, 6)), np.cumsum(rates, axis=0)])
+        cn = np.concatenate([[0], np.cumsum(good)])
+        e = np.array(edges)
+        sums, counts = cs[e[1:]] - cs[e[:-1]], cn[e[1:]] - cn[e[:-1]]
+        for j in range(len(e) - 1):
+            if counts[j]:
+                r = sums[j] / counts[j]
+                b1 = iv.i0 + int(e[j + 1])
+                plan.events.append(("static", StaticBlock(p, iv.i0 + int(e[j]), b1, float(log.t[b1 - 1]),
+                                                          int(counts[j]), r[:3], r[3:])))
     plan.unused_samples = intervals[0].i0 + (len(log) - intervals[-1].i1)
     return plan
 
