@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from models import params
+from models.contact import position_attitude
 from sequences.logs import ImuLog, write_log
 from sequences.schemes import preset_positions
 from sequences.seqfile import Sequence, Site
@@ -54,8 +55,12 @@ def simulate(out_dir: str | Path | None = None, truth: dict | None = None, schem
 
 
 def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: str = "hexahedron",
-              method: str = "filter", options: Options | None = None, on_update=None) -> CalibrationResult:
-    """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`."""
+              method: str = "filter", options: Options | None = None, viewer=None) -> CalibrationResult:
+    """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`.
+
+    ``viewer``: an optional stream (e.g. :class:`viz.rerun_stream.RerunStream`) told of positions,
+    updates and events as the filter runs.
+    """
     opts = options or Options()
     opts.model, opts.method = model, method
     theta0, sigma0, fixed = prior(model)
@@ -68,8 +73,25 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
         theta, cov, info = solve_batch(prep, theta0, sigma0, fixed)
         stats, passes = None, [info]
     else:
-        eng, stats, passes = run_filter(prep, opts, on_update)
+        on_update = on_note = None
+        if viewer is not None:
+            for i, ((a, b), iv) in enumerate(zip(prep.seq.positions, prep.intervals)):
+                C = position_attitude(theta0, prep.seq.site.heading_rad, a, b)
+                viewer.position(iv.t0, iv.t1, i, a, b, C, prep.seq.site.heading_rad)
+            last = {"t": 0.0, "p": 0}
+
+            def on_update(t, p, eng, kind, parts, ok, gate):
+                last["t"], last["p"] = t, p
+                viewer.update(t, p, params.from_si(eng.theta), eng.sigma, kind, parts, gate, ok)
+
+            def on_note(t, text):
+                viewer.event(last["t"] if t is None else t, last["p"], text)
+
+        eng, stats, passes = run_filter(prep, opts, on_update, on_note)
         theta, cov = eng.theta, eng.P[3:, 3:].copy()
+        if viewer is not None:
+            viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(theta), eng.sigma,
+                         f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
     values = params.from_si(theta)
     sig = np.sqrt(np.maximum(np.diag(cov), 0))
     weak = [n for n, s, s0, f in zip(params.NAMES, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]

@@ -32,7 +32,20 @@ def _calibrate(a) -> int:
     from .api import calibrate
 
     log = read_log(a.log, strict=a.strict)
-    res = calibrate(log, a.sequence, model=a.model, method=a.method)
+    viewer = None
+    if a.rerun or a.rerun_connect or a.rerun_save or a.rerun_serve:
+        try:
+            from viz.rerun_stream import RerunStream
+        except ImportError:
+            raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
+        viewer = RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
+    try:
+        res = calibrate(log, a.sequence, model=a.model, method=a.method, viewer=viewer)
+    finally:
+        if viewer is not None:
+            viewer.close()
+    if a.rerun_save:
+        res.extra["recording"] = str(Path(a.rerun_save).resolve())
     res.save(a.output)
     n = res.log["samples"]
     rej = {k: v for k, v in res.rejected.items() if v}
@@ -43,6 +56,27 @@ def _calibrate(a) -> int:
     for w in res.warnings:
         print("note: " + w)
     return 0
+
+
+def _view(a) -> int:
+    import shutil
+    import subprocess
+
+    path = Path(a.path)
+    if path.suffix == ".json":
+        from .result import load_result
+
+        rec = load_result(path).extra.get("recording")
+        if not rec:
+            raise KfcalError("this result has no recording (calibrate with --rerun-save FILE.rrd)", path=str(path))
+        path = Path(rec)
+    if not path.exists():
+        raise KfcalError("no such file", path=str(path))
+    exe = shutil.which("rerun")
+    if exe is None:
+        raise KfcalError("the rerun viewer is not installed: pip install 'kfcal[viz]'")
+    cmd = [exe, "--serve-web", "--bind", "127.0.0.1", str(path)] if a.web else [exe, str(path)]
+    return subprocess.call(cmd)
 
 
 def _show(a) -> int:
@@ -130,7 +164,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--model", default="hexahedron", choices=["hexahedron", "traditional"])
     c.add_argument("--method", default="filter", choices=["filter", "batch"])
     c.add_argument("--strict", action="store_true", help="a truncated last line is an error")
+    c.add_argument("--rerun", action="store_true", help="spawn a Rerun viewer and stream the convergence to it")
+    c.add_argument("--rerun-connect", metavar="URL", help="stream to a running Rerun viewer")
+    c.add_argument("--rerun-save", metavar="FILE.rrd", help="write a Rerun recording (no viewer)")
+    c.add_argument("--rerun-serve", action="store_true", help="serve the web viewer on localhost")
     c.set_defaults(func=_calibrate)
+    v = sub.add_parser("view", help="reopen a recording (.rrd) or a result's recording in the Rerun viewer")
+    v.add_argument("path")
+    v.add_argument("--web", action="store_true", help="serve it to a browser instead of spawning the viewer")
+    v.set_defaults(func=_view)
     sh = sub.add_parser("show", help="print a result as a table")
     sh.add_argument("result")
     sh.add_argument("--truth", help="truth.json: adds error and error/sigma columns")

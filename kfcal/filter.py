@@ -86,9 +86,12 @@ class FastEngine:
 
     def innovation(self, meas):
         """(y, H, S) of ``meas`` (built on this engine's nominal) against the current state."""
-        x0 = np.zeros(state.N)
-        H = meas.H(x0)
-        y = meas.z - meas.h(x0) - H @ self.x
+        if hasattr(meas, "linearize"):
+            h0, H = meas.linearize()
+        else:
+            x0 = np.zeros(state.N)
+            h0, H = meas.h(x0), meas.H(x0)
+        y = meas.z - h0 - H @ self.x
         S = H @ self.P @ H.T + meas.R
         return y, H, 0.5 * (S + S.T)
 
@@ -138,8 +141,8 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
              gating: bool = True) -> RunStats:
     """Run ``engine`` through ``plan``.
 
-    ``on_update(t, position, engine, kind, nis, accepted)`` is called after
-    each update.  Rest blocks whose innovation fails the gate are rejected
+    ``on_update(t, position, engine, kind, {part: NIS}, accepted, gate)`` is
+    called after each update.  Rest blocks whose innovation fails the gate are rejected
     and their first sample index recorded in ``stats.rejected_blocks``.
     """
     site = seq.site
@@ -182,5 +185,5 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             stats.rejected[m.kind] = stats.rejected.get(m.kind, 0) + 1
             stats.rejected_blocks.add(blk.i0)
         if on_update is not None:
-            on_update(t, p, engine, m.kind, nis, ok)
+            on_update(t, p, engine, m.kind, parts, ok, gate if m.kind == "rest" else None)
     return stats

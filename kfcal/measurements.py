@@ -83,16 +83,24 @@ class StaticMeasurement:
         C, theta = _true_of(x, self.C_nom, self.theta_nom)
         return forward(theta, self.sensor, C.T @ self.ref_n) / self.unit
 
+    def linearize(self):
+        """(h(0), H(0)): the update's linearisation at the nominal, without the general x path."""
+        return self._hH(self.C_nom, self.theta_nom, np.eye(3))
+
     def H(self, x):
         C, theta = _true_of(x, self.C_nom, self.theta_nom)
-        dK, _, M = triad(theta, self.sensor)
+        return self._hH(C, theta, _jl_phi(x))[1]
+
+    def _hH(self, C, theta, Jl):
+        dK, B, M = triad(theta, self.sensor)
         f_b = C.T @ self.ref_n
         Hm = np.zeros((3, state.N))
         # C_true^T ref = C^T Exp(-phi) ref ~ C^T (ref + ref x phi)
-        Hm[:, state.ATT] = (dK[:, None] + 1.0) * (M @ C.T @ skew(self.ref_n) @ _jl_phi(x)) * (ARCSEC / self.unit)
+        Hm[:, state.ATT] = (dK[:, None] + 1.0) * (M @ C.T @ skew(self.ref_n) @ Jl) * (ARCSEC / self.unit)
         J = forward_jacobian(theta, self.sensor, f_b)
         Hm[:, self.col0:self.col0 + 12] = J * (params.SCALE[self.col0 - 3:self.col0 + 9] / self.unit)
-        return Hm
+        h = ((1.0 + dK) * (M @ f_b) + B) / self.unit
+        return h, Hm
 
 
 def contact_attitude(theta, heading_rad, face_on_slab, face_on_block):
@@ -118,6 +126,10 @@ class RestMeasurement:
 
     def h(self, x):
         return np.concatenate([self.accel.h(x), self.gyro.h(x)])
+
+    def linearize(self):
+        (ha, Ha), (hg, Hg) = self.accel.linearize(), self.gyro.linearize()
+        return np.concatenate([ha, hg]), np.vstack([Ha, Hg])
 
     def H(self, x):
         return np.vstack([self.accel.H(x), self.gyro.H(x)])

@@ -70,7 +70,7 @@ class CalibrationResult:
             },
             "covariance": {"names": list(params.NAMES), "matrix": np.asarray(self.covariance).tolist()},
             "site": self.site,
-            "positions": [list(p) for p in self.positions],
+            "positions": [dict(p) if isinstance(p, dict) else list(p) for p in self.positions],
             "log": self.log,
             "noise": self.noise,
             "samples_rejected": self.rejected,
@@ -110,7 +110,7 @@ class CalibrationResult:
             if cov.shape != (params.N_PARAMS, params.N_PARAMS):
                 raise ValueError("covariance shape")
             return cls(values, cov, d["model"], d["method"], d["scheme"], d["site"],
-                       [tuple(p) for p in d["positions"]], d.get("log", {}), d.get("noise", {}),
+                       list(d["positions"]), d.get("log", {}), d.get("noise", {}),
                        d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
                        d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
                        d.get("kfcal_version", ""), d.get("extra", {}))

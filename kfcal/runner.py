@@ -92,7 +92,7 @@ def _position_ends(events) -> list[int]:
     return ends + [len(events) - 1]
 
 
-def run_filter(prep: Prepared, opts: Options, on_update=None):
+def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
     """The filter over the log, relinearised as needed.
 
     The engine runs linearised about theta_lin (see :mod:`kfcal.filter`).
@@ -129,6 +129,11 @@ def run_filter(prep: Prepared, opts: Options, on_update=None):
         if d > opts.relinearize_sigma and restarts < opts.max_restarts:
             restarts += 1
             lin = eng.theta.copy()
+            if on_note is not None:
+                ev = events[end]
+                on_note(ev[1].t_end if ev[0] == "static" else None,
+                        f"relinearised: the estimate moved {d:.3g} sigma from the linearisation point; "
+                        f"data so far run again about it")
             passes.append({"after_event": end, "kind": "relinearize", "moved_sigma": d})
             eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
             stats = run_plan(eng, Plan(events=merge_rests(events[:done], stats.rejected_blocks)), prep.log,

@@ -96,6 +96,7 @@ def test_result_roundtrip(tmp_path):
     assert not list(tmp_path.glob("*.part"))
     d = res.to_json()
     assert set(d["parameters"]) == set(params.NAMES)
+    assert d["positions"][0]["face_on_slab"] == 1 and d["positions"][0]["t_end"] > d["positions"][0]["t_start"]
     assert all(set(v) >= {"value", "sigma", "unit"} for v in d["parameters"].values())
     d["version"] = 99
     from kfcal.errors import KfcalError
