@@ -169,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--rerun-save", metavar="FILE.rrd", help="write a Rerun recording (no viewer)")
     c.add_argument("--rerun-serve", action="store_true", help="serve the web viewer on localhost")
     c.set_defaults(func=_calibrate)
+    sub.add_parser("bench", help="the benchmark (kfcal bench --help)", add_help=False)
     v = sub.add_parser("view", help="reopen a recording (.rrd) or a result's recording in the Rerun viewer")
     v.add_argument("path")
     v.add_argument("--web", action="store_true", help="serve it to a browser instead of spawning the viewer")
@@ -187,6 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["bench"]:
+        from .bench import main as bench
+
+        return bench(argv[1:])
     parser = build_parser()
     a = parser.parse_args(argv)
     try:

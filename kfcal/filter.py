@@ -14,13 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
 
 from models import params
 from models.contact import position_attitude
 from models.rotations import exp_so3
 
-from . import state
+from . import chi2, state
 from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
 from .plan import Noise, Plan
 from .propagate import propagate_block
@@ -150,7 +149,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
 
     w_ie = omega_ie_n(site.latitude_rad)
     g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    gate = float(chi2.ppf(1.0 - GATE_PROBABILITY, 6)) if gating else None
+    gate = chi2.isf(GATE_PROBABILITY, 6) if gating else None
     stats = stats or RunStats()
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
     accel_R = np.diag(noise.accel_psd)

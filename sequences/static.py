@@ -3,8 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from scipy.ndimage import uniform_filter1d
 
 from kfcal.errors import KfcalError
 from models import params
@@ -39,8 +39,22 @@ class Interval:
         return self.i1 - self.i0
 
 
-def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
-    return uniform_filter1d(x, w, axis=0, mode="nearest")
+@numba.njit(cache=True, nogil=True)
+def _moving_mean(x, w):
+    """Centred moving mean over w samples of each column (edges: the window is clipped)."""
+    n, m = x.shape
+    out = np.empty_like(x)
+    lo_off = (w - 1) // 2
+    for j in range(m):
+        c = np.zeros(n + 1)
+        for i in range(n):
+            c[i + 1] = c[i] + x[i, j]
+        for i in range(n):
+            lo = max(0, i - lo_off)
+            hi = min(n, lo + w)
+            lo = max(0, hi - w)
+            out[i, j] = (c[hi] - c[lo]) / (hi - lo)
+    return out
 
 
 def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) -> list[Interval]:

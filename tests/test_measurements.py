@@ -70,3 +70,14 @@ def test_propagation_G_matches_finite_differences():
     # Q: isotropic white noise over n samples integrates to n psd dt (rotation invariant)
     _, _, _, Q1 = propagate_block(d, dt, np.zeros(params.N_PARAMS), C0, w, np.ones(3) * 4e-14)
     np.testing.assert_allclose(Q1, np.eye(3) * n * 4e-14 * dt, rtol=1e-6, atol=1e-19)
+
+
+def test_chi2_against_scipy():
+    from scipy.stats import chi2 as ref
+
+    from kfcal import chi2
+
+    for k in (1, 2, 3, 6, 7, 36):
+        for x in (0.3, 3.0, 12.0, 45.0):
+            assert abs(chi2.sf(x, k) - ref.sf(x, k)) <= 1e-12 * ref.sf(x, k) + 1e-16
+        assert abs(chi2.isf(1e-6, k) - ref.isf(1e-6, k)) < 1e-9 * k

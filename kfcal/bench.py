@@ -1,0 +1,181 @@
+"""The benchmark: samples per second and peak memory, by rate and log length.
+
+    kfcal bench [--rates 200 1000 2000] [--sizes 1e5 1e6 1e7] [--repeat 3]
+
+Each case runs in a fresh process (so that its peak memory is its own)
+and reports the median of ``--repeat`` runs after a warm-up:
+- filter: the whole filter (all linearisation passes) on a log in memory;
+- end to end: ``kfcal calibrate`` on the CSV file, reading included;
+- filterpy: a straightforward per-sample filterpy ExtendedKalmanFilter
+  (one 39-state predict per sample, one 6-dim update per rest sample) over
+  the first 20 000 samples of the same log (it is too slow for the whole);
+- batch: the batch least-squares solver.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _make_log(rate: float, n: float, out: Path):
+    from sequences.schemes import preset_positions
+    from sequences.simulate import SimConfig
+
+    from .api import simulate
+
+    pos = preset_positions("48-rotation")
+    moves = 48 * 4.0 + 5 * 8.0
+    T = n / rate
+    static = max(5.0, (T - moves) / len(pos))
+    while len(pos) > 3 and len(pos) * static + (len(pos) - 1) * 5.0 > T * 1.05:
+        pos = pos[:-1]
+    cfg = SimConfig(rate_hz=rate, static_s=static, seed=11)
+    log, seq, _ = simulate(out, positions=pos, config=cfg)
+    return len(log)
+
+
+def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
+    """A straightforward filterpy EKF: one 39-state predict per sample, one update per rest sample.
+
+    Returns (samples processed, seconds).
+    """
+    import numpy as np
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    from models import params
+    from models.contact import position_attitude
+    from models.earth import omega_ie_n
+
+    from . import state
+    from .filter import FastEngine
+    from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
+    from .reference import ReferenceEngine
+    from .runner import prior
+
+    log, seq, noise = prep.log, prep.seq, prep.noise
+    t0, s0, fixed = prior("hexahedron")
+    eng = ReferenceEngine(t0, s0, fixed, theta_lin=t0.copy())
+    kf = ExtendedKalmanFilter(dim_x=state.N, dim_z=6)
+    site = seq.site
+    w_ie, g_n = omega_ie_n(site.latitude_rad), np.array([0.0, 0.0, site.gravity_mps2])
+    Ra, Rg = np.diag(noise.accel_psd) / log.dt, np.diag(noise.gyro_psd) / log.dt
+    rest_of = np.full(len(log), -1)
+    for p, iv in enumerate(prep.intervals):
+        rest_of[iv.i0:iv.i1] = p
+    first = prep.intervals[0].i0
+    C = position_attitude(t0, site.heading_rad, *seq.positions[0])
+    FastEngine.anchor(eng, ContactMeasurement(C, t0, site.heading_rad, *seq.positions[0], 0.01))
+    n = min(len(log) - first, max_samples)
+    tic = time.perf_counter()
+    for k in range(first, first + n):
+        p = rest_of[k]
+        if p < 0:  # moving: one predict
+            eng.propagate(log.dtheta[k:k + 1], log.dt, w_ie, noise.gyro_psd)
+            continue
+        if k == prep.intervals[p].i0 and p > 0:
+            eng.update(ContactMeasurement(eng.C_nom, eng.theta_nom, site.heading_rad, *seq.positions[p], 0.01), None)
+        kf.F, kf.Q = np.eye(state.N), np.zeros((state.N, state.N))  # at rest: a predict with no motion
+        kf.x, kf.P = eng.x.reshape(-1, 1), eng.P
+        kf.predict()
+        eng.x, eng.P = kf.x.ravel(), kf.P
+        m = RestMeasurement(StaticMeasurement("accel", g_n, eng.C_nom, eng.theta_nom, log.dvel[k] / log.dt, Ra),
+                            StaticMeasurement("gyro", w_ie, eng.C_nom, eng.theta_nom, log.dtheta[k] / log.dt, Rg))
+        eng.update(m, None)
+    return n, time.perf_counter() - tic
+
+
+def _case(what: str, d: Path, repeat: int) -> dict:
+    from .api import calibrate
+    from .runner import Options, prepare, run_filter
+
+    log_p, seq_p = d / "log.csv", d / "sequence.toml"
+    times = []
+    prep = prepare(str(log_p), str(seq_p), Options()) if what in ("filter", "filterpy", "batch") else None
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    n_samples = len(prep.log) if prep else None
+    if what == "filter":
+        run_filter(prep, Options())  # warm-up (JIT cache)
+        for _ in range(repeat):
+            t = time.perf_counter()
+            run_filter(prep, Options())
+            times.append(time.perf_counter() - t)
+        samples = n_samples
+    elif what in ("end_to_end", "end_to_end_rerun"):
+        extra = ["--rerun-save", str(d / "r.rrd")] if what == "end_to_end_rerun" else []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            p = subprocess.run([sys.executable, "-m", "kfcal", "calibrate", str(log_p), "--sequence", str(seq_p),
+                                "-o", str(d / "r.json"), *extra], check=True, capture_output=True, text=True)
+            times.append(time.perf_counter() - t)
+        samples = int(p.stdout.split(": ", 1)[1].split(" samples")[0])
+    elif what == "filterpy":
+        for _ in range(repeat):
+            samples, dt = _baseline(prep)
+            times.append(dt)
+    elif what == "batch":
+        for _ in range(repeat):
+            t = time.perf_counter()
+            calibrate(prep.log, prep.seq, method="batch")
+            times.append(time.perf_counter() - t)
+        samples = n_samples
+    else:
+        raise ValueError(what)
+    med = statistics.median(times)
+    who = resource.RUSAGE_CHILDREN if what.startswith("end_to_end") else resource.RUSAGE_SELF
+    return {"what": what, "samples": samples, "median_s": med, "samples_per_s": samples / med,
+            "peak_rss_mb": resource.getrusage(who).ru_maxrss / 1024,
+            "log_rss_mb": base_rss / 1024}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="kfcal bench", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--rates", type=float, nargs="+", default=[200.0, 1000.0, 2000.0])
+    ap.add_argument("--sizes", type=float, nargs="+", default=[1e5, 1e6, 1e7])
+    ap.add_argument("--what", nargs="+", default=["filter", "end_to_end", "end_to_end_rerun", "filterpy", "batch"])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--json", help="also write the rows to this file")
+    ap.add_argument("--case", nargs=2, metavar=("WHAT", "DIR"), help=argparse.SUPPRESS)
+    ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.case:
+        print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat)))
+        return 0
+    if a.make:
+        print(_make_log(float(a.make[0]), float(a.make[1]), Path(a.make[2])))
+        return 0
+    rows = []
+    print(f"{'what':18s} {'rate Hz':>8s} {'samples':>10s} {'median s':>9s} {'samples/s':>11s} {'peak MB':>8s}")
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    for rate in a.rates:
+        for n in a.sizes:
+            with tempfile.TemporaryDirectory() as td:
+                subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", str(rate), str(n), td], check=True,
+                               capture_output=True, env=env)
+                for what in a.what:
+                    if what == "batch" and n > 1e6 + 1:
+                        continue  # its rate is shown on the smaller logs
+                    p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, td,
+                                        "--repeat", str(a.repeat)], capture_output=True, text=True, env=env)
+                    if p.returncode:
+                        print(f"{what:18s} {rate:8.0f} failed: {p.stderr.strip().splitlines()[-1:]}")
+                        continue
+                    r = json.loads(p.stdout.strip().splitlines()[-1])
+                    r["rate_hz"] = rate
+                    rows.append(r)
+                    print(f"{what:18s} {rate:8.0f} {r['samples']:10d} {r['median_s']:9.3f} "
+                          f"{r['samples_per_s']:11.3g} {r['peak_rss_mb']:8.0f}", flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
