@@ -32,12 +32,19 @@ def state_entity(name: str) -> str:
 
 
 def blueprint() -> rrb.Blueprint:
-    views = [rrb.TimeSeriesView(origin=f"states/{g.key}", name=f"{g.title} [{g.unit}]") for g in params.GROUPS]
-    views += [rrb.TimeSeriesView(origin="innovations", name="normalised innovations (NIS/dof) and gate"),
-              rrb.TimeSeriesView(origin="motion", name="rest (1) / moving (0)"),
-              rrb.Spatial3DView(origin="world", name="cube on the slab"),
+    hide = rrb.PlotLegend(visible=False)  # 9 to 27 series a panel: names show on hover
+    whole = rrb.VisibleTimeRange(TIME, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    axis = rrb.TimeAxis(view_range=rrb.TimeRange(rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.infinite()))
+    views = [rrb.TimeSeriesView(origin=f"states/{g.key}", name=f"{g.title} [{g.unit}], ±3σ", plot_legend=hide,
+                                time_ranges=whole, axis_x=axis)
+             for g in params.GROUPS]
+    views += [rrb.TimeSeriesView(origin="innovations", name="normalised innovations NIS/dof, and the gate",
+                                 plot_legend=rrb.PlotLegend(corner="LeftTop"), time_ranges=whole, axis_x=axis),
+              rrb.TimeSeriesView(origin="motion", name="at rest (1) / moving (0)", plot_legend=hide,
+                                 time_ranges=whole, axis_x=axis),
+              rrb.Spatial3DView(origin="world", name="cube on the slab (faces numbered)"),
               rrb.TextLogView(origin="events", name="events")]
-    return rrb.Blueprint(rrb.Grid(*views), rrb.TimePanel(state="collapsed"), collapse_panels=True)
+    return rrb.Blueprint(rrb.Grid(*views), rrb.TimePanel(timeline=TIME, state="collapsed"), collapse_panels=True)
 
 
 def _ns(t_s):
@@ -71,7 +78,12 @@ class RerunStream:
             c = COLORS[i % len(COLORS)]
             self.rec.log(state_entity(n), rr.SeriesLines(names=[f"{n} [{u}]", f"{n} +3σ", f"{n} -3σ"],
                                                          colors=[c, c, c], widths=[2.0, 0.8, 0.8]), static=True)
-        self.rec.log("motion", rr.SeriesLines(names=["at rest"], colors=[[90, 90, 90]]), static=True)
+        self.rec.log("motion", rr.SeriesLines(names=["at rest"], colors=[[90, 90, 90]],
+                                              interpolation_mode="StepAfter"), static=True)
+        for part, c in (("accel", [31, 119, 180]), ("gyro", [214, 39, 40]), ("contact", [44, 160, 44])):
+            self.rec.log(f"innovations/{part}", rr.SeriesLines(names=[f"{part} NIS/dof", f"{part} gate/dof"],
+                                                               colors=[c, [120, 120, 120]], widths=[1.5, 0.8]),
+                         static=True)
         self.rec.log("world/slab", rr.Boxes3D(centers=[[0, 0, -0.55]], half_sizes=[[2.0, 2.0, 0.05]],
                                               colors=[[160, 160, 160]]), static=True)
         self.rec.log("world/block", rr.Boxes3D(centers=[[0, -0.75, 0]], half_sizes=[[0.8, 0.1, 0.5]],
@@ -110,6 +122,7 @@ class RerunStream:
                nis: dict, gate: float | None, accepted: bool):
         self.rows.append((t, position, np.array(values), np.array(sigmas)))
         for part, v in nis.items():
+            # the gate is on the 6-dof rest update; shown per 3-dof part as gate/6 for scale
             self.nis.setdefault(part, []).append((t, position, v / 3.0, (gate or np.nan) / 6.0))
         if not accepted:
             self.event(t, position, f"{kind} block at t={t:.1f} s rejected by the gate (NIS {sum(nis.values()):.1f})",
