@@ -55,7 +55,8 @@ def simulate(out_dir: str | Path | None = None, truth: dict | None = None, schem
 
 
 def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: str = "hexahedron",
-              method: str = "filter", options: Options | None = None, viewer=None) -> CalibrationResult:
+              method: str = "filter", options: Options | None = None, viewer=None,
+              auto_positions: bool = False) -> CalibrationResult:
     """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`.
 
     ``viewer``: an optional stream (e.g. :class:`viz.rerun_stream.RerunStream`) told of positions,
@@ -63,6 +64,7 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     """
     opts = options or Options()
     opts.model, opts.method = model, method
+    opts.auto_positions = opts.auto_positions or auto_positions
     theta0, sigma0, fixed = prior(model)
     prep = prepare(log if isinstance(log, ImuLog) else str(log),
                    sequence if isinstance(sequence, Sequence) else str(sequence), opts)
@@ -113,7 +115,13 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
         if v["mean_nis"] is not None and v["mean_nis"] > HEALTH_NIS_RATIO * v["dof"]:
             warnings.append(f"NOT TO BE TRUSTED: the filter disagrees with its data: mean NIS of the {kind} updates "
                             f"is {v['mean_nis']:.3g} where {v['dof']} is expected (wrong model or noise levels)")
-    if passes and passes[-1].get("kind") == "not_converged":
+    complete = True
+    if passes and passes[-1].get("kind") == "interrupted":
+        complete = False
+        ip = passes[-1]
+        warnings.append(f"INCOMPLETE: interrupted at t={ip['t_reached']:.1f} s of {prep.log.t[-1]:.1f} s; "
+                        "the result holds the data up to there")
+    if any(p.get("kind") == "not_converged" for p in passes):
         warnings.append("NOT TO BE TRUSTED: relinearisation did not converge")
     if weak:
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
@@ -132,5 +140,5 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
                "gyro_arw_deg_rth": (np.sqrt(prep.noise.gyro_psd) * 180 / np.pi * 60).tolist(),
                "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
                "placement_arcsec": prep.noise.placement_arcsec},
-        rejected=rejected, innovations=innov, weak=weak, linearization=passes, complete=True,
+        rejected=rejected, innovations=innov, weak=weak, linearization=passes, complete=complete,
         warnings=warnings, kfcal_version=__version__, extra=extra)

@@ -5,6 +5,7 @@ Exit 0 on success; 2 with a one-line error on bad input or usage.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -31,6 +32,14 @@ def _calibrate(a) -> int:
 
     from .api import calibrate
 
+    from .runner import STOP
+
+    def stop(signum, frame):  # end at the next event and keep what the run has
+        STOP.set()
+
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    if not a.quiet:
+        print(f"reading {a.log}", flush=True)
     log = read_log(a.log, strict=a.strict)
     viewer = None
     if a.rerun or a.rerun_connect or a.rerun_save or a.rerun_serve:
@@ -40,8 +49,11 @@ def _calibrate(a) -> int:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         viewer = RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
     try:
-        res = calibrate(log, a.sequence, model=a.model, method=a.method, viewer=viewer)
+        res = calibrate(log, a.sequence, model=a.model, method=a.method, viewer=viewer,
+                        auto_positions=a.auto_positions)
     finally:
+        for s_, h in old.items():
+            signal.signal(s_, h)
         if viewer is not None:
             viewer.close()
     if a.rerun_save:
@@ -55,6 +67,9 @@ def _calibrate(a) -> int:
         print("handled: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
     for w in res.warnings:
         print("note: " + w)
+    if not res.complete:
+        print(f"kfcal: interrupted; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -164,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--model", default="hexahedron", choices=["hexahedron", "traditional"])
     c.add_argument("--method", default="filter", choices=["filter", "batch"])
     c.add_argument("--strict", action="store_true", help="a truncated last line is an error")
+    c.add_argument("--quiet", action="store_true", help="no progress messages")
+    c.add_argument("--auto-positions", action="store_true",
+                   help="identify each position from the data (the sequence file needs only the first)")
     c.add_argument("--rerun", action="store_true", help="spawn a Rerun viewer and stream the convergence to it")
     c.add_argument("--rerun-connect", metavar="URL", help="stream to a running Rerun viewer")
     c.add_argument("--rerun-save", metavar="FILE.rrd", help="write a Rerun recording (no viewer)")

@@ -133,11 +133,12 @@ class RunStats:
     nis: dict = field(default_factory=dict)  # kind -> list of (t, NIS)
     rejected: dict = field(default_factory=dict)  # kind -> count of gated updates
     rejected_blocks: set = field(default_factory=set)  # first sample index of each gated rest block
+    stopped_at: int | None = None  # index of the first event not run, when asked to stop
     history: list = field(default_factory=list)  # (t, position, theta display, sigma display)
 
 
 def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None,
-             gating: bool = True) -> RunStats:
+             gating: bool = True, should_stop=None) -> RunStats:
     """Run ``engine`` through ``plan``.
 
     ``on_update(t, position, engine, kind, {part: NIS}, accepted, gate)`` is
@@ -154,7 +155,11 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
     accel_R = np.diag(noise.accel_psd)
     gyro_R = np.diag(noise.gyro_psd)
-    for ev in plan.events:
+    stats.stopped_at = None
+    for k, ev in enumerate(plan.events):
+        if should_stop is not None and should_stop():
+            stats.stopped_at = k  # between events: the engine is consistent
+            break
         kind = ev[0]
         if kind == "move":
             engine.propagate(log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.gyro_psd)

@@ -1,14 +1,15 @@
 """The runner over a log: detection, matching, noise, the filter passes, the result."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import threading
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from models import params
-from sequences.logs import ImuLog, read_log
+from sequences.logs import ImuLog, read_log, repair_spikes
 from sequences.seqfile import Sequence, load_sequence
-from sequences.static import StaticConfig, detect_static, match_positions
+from sequences.static import StaticConfig, detect_static, identify_positions, match_positions
 
 from .errors import KfcalError
 from .filter import FastEngine, RunStats, run_plan
@@ -23,12 +24,15 @@ class Options:
     model: str = "hexahedron"
     method: str = "filter"  # or "batch"
     block_s: float = 1.0
+    block_samples: int = 1000
     max_passes: int = 4
     max_restarts: int = 20  # bound on reruns of the data so far during the run
     relinearize_sigma: float = 3.0  # rerun the data so far when the estimate moved this far from theta_lin
     converged_sigma: float = 1e-2  # stop relinearising when no estimate moved more than this many sigma
     static: StaticConfig = field(default_factory=StaticConfig)
     engine: str = "fast"  # or "reference" (filterpy, slow)
+    auto_positions: bool = False  # identify positions from the data, given the first
+    repair_spikes: bool = True  # replace isolated one-sample glitches (counted in the result)
 
 
 @dataclass
@@ -55,9 +59,19 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         seq = load_sequence(seq)
     if not isinstance(log, ImuLog):
         log = read_log(log)
+    if opts.repair_spikes:
+        n = repair_spikes(log)
+        if n:
+            log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
     intervals = detect_static(log, seq.site.gravity_mps2, opts.static)
+    if opts.auto_positions:
+        if not intervals:
+            raise KfcalError("no rest found in the log", path=log.path)
+        seq = replace(seq, positions=identify_positions(log, seq, intervals), scheme="auto")
     match_positions(log, seq, intervals)
-    plan = build_plan(log, intervals, opts.block_s)
+    # rest blocks of at least opts.block_s and opts.block_samples: the live view's cadence at
+    # high rates, and a bounded number of updates a second of log at low rates
+    plan = build_plan(log, intervals, max(opts.block_s, opts.block_samples * log.dt))
     gyro_psd, accel_psd = estimate_noise(log, intervals)
     source = "estimated from the rests"
     nz = seq.noise
@@ -92,6 +106,9 @@ def _position_ends(events) -> list[int]:
     return ends + [len(events) - 1]
 
 
+STOP = threading.Event()  # set (by a signal handler) to end a run at the next event, keeping what it has
+
+
 def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
     """The filter over the log, relinearised as needed.
 
@@ -102,6 +119,10 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
     the start, when the estimate moves by thousands of sigma).  At the end,
     full passes are repeated until no estimate moves by more than
     ``opts.converged_sigma``.  Returns (engine, stats, passes).
+
+    If :data:`STOP` is set during the run, the run ends at the next event;
+    the data processed so far are then relinearised as above and the last
+    entry of ``passes`` says ``interrupted`` with the time reached.
     """
     theta0, sigma0, fixed = prior(opts.model)
     # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
@@ -120,10 +141,16 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
     eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
     done = 0
     restarts = 0
+    interrupted = False
     for end in _position_ends(events):
         sub = Plan(events=events[done:end + 1])
         stats = run_plan(eng, sub, prep.log, prep.seq, prep.noise, on_update, stats=None if done == 0 else stats,
-                         gating=gating)
+                         gating=gating, should_stop=STOP.is_set)
+        if stats.stopped_at is not None:
+            done += stats.stopped_at
+            interrupted = True
+            events = events[:done]
+            break
         done = end + 1
         d = drift(eng)
         if d > opts.relinearize_sigma and restarts < opts.max_restarts:
@@ -159,4 +186,17 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
         stats = run_plan(eng, final_plan(), prep.log, prep.seq, prep.noise, stats=_replay_stats(stats), gating=False)
         d = drift(eng)
     passes.append({"kind": "converged" if d <= opts.converged_sigma else "not_converged", "moved_sigma": d})
+    if interrupted:
+        passes.append({"kind": "interrupted", "events_done": done, "events_total": len(prep.plan.events),
+                       "t_reached": _time_of(prep, events)})
     return eng, stats, passes
+
+
+def _time_of(prep: Prepared, events) -> float:
+    """The log time reached after ``events``."""
+    for ev in reversed(events):
+        if ev[0] == "static":
+            return float(ev[1].t_end)
+        if ev[0] == "move":
+            return float(prep.log.t[ev[2] - 1])
+    return float(prep.log.t[0])

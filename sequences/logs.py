@@ -13,6 +13,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from kfcal.errors import KfcalError
@@ -24,6 +25,7 @@ HEADERS = {
     "increments": ("time", "dtheta_x", "dtheta_y", "dtheta_z", "dvel_x", "dvel_y", "dvel_z"),
 }
 GAP_FACTOR = 1.5  # a time step above 1.5 nominal intervals is a gap of missing samples
+BRIDGE_MAX = 2  # gaps of up to this many missing samples are bridged by interpolation
 
 
 @dataclass
@@ -174,6 +176,22 @@ def log_from_array(data: np.ndarray, form: str, path: str = "<memory>", digest: 
     if not dt > 0:
         raise KfcalError("cannot find the sample interval from the time column", path=path)
     gap_idx = np.flatnonzero(d > GAP_FACTOR * dt) + 1
+    missing = np.rint(d[gap_idx - 1] / dt).astype(int) - 1
+    short = (missing >= 1) & (missing <= BRIDGE_MAX)
+    if short.any():
+        # one or two lost samples (a dropped NaN row, a lost packet) are bridged by interpolation:
+        # far better than restarting the attitude chain if the cube moves (counted, reported)
+        at, vals = [], []
+        for k, m in zip(gap_idx[short], missing[short]):
+            for j in range(1, m + 1):
+                w = j / (m + 1)
+                at.append(k)
+                vals.append((1 - w) * data[k - 1] + w * data[k])
+        data = np.insert(data, at, np.array(vals), axis=0)
+        faults["bridged_samples"] = int(missing[short].sum())
+        t = data[:, 0]
+        d = np.diff(t)
+        gap_idx = np.flatnonzero(d > GAP_FACTOR * dt) + 1
     gaps = [(int(k), float(d[k - 1] - dt)) for k in gap_idx]
     if gaps:
         faults["gaps"] = len(gaps)
@@ -201,3 +219,44 @@ def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:
         f.write(header + "\n")
         np.savetxt(f, data, fmt="%.17g", delimiter=",")
     tmp.replace(path)
+
+
+SPIKE_K = 20.0  # a sample this many robust sigmas off its neighbours' fit is a glitch
+
+
+def repair_spikes(log: ImuLog) -> int:
+    """Replace isolated one-sample glitches of the outputs by the cubic fit of their neighbours.
+
+    A sample is a glitch when, on some channel, its deviation from the cubic
+    through samples k-2, k-1, k+1, k+2 exceeds SPIKE_K robust sigmas (of that
+    deviation over the log) and four times the local curvature on either
+    side (so it is not motion: even the start of a tumble is smooth at the
+    sample rate, and a real knock rings over several samples).  A glitch
+    corrupts the whole row, so all six channels of that sample are replaced.
+    Returns the number of samples repaired (counted in the result).
+    """
+    if len(log) < 8:
+        return 0
+    hit = np.zeros(len(log), np.bool_)
+    for x in (log.dtheta, log.dvel):
+        r = x[2:-2] - (-x[:-4] + 4 * x[1:-3] + 4 * x[3:-1] - x[4:]) / 6.0
+        sig = np.median(np.abs(r[:: max(1, len(r) // 200000)]), axis=0) * 1.4826
+        sig = np.where(sig > 0, sig, np.finfo(float).tiny)
+        _flag(x, sig * SPIKE_K, hit)
+    k = np.flatnonzero(hit)
+    for x in (log.dtheta, log.dvel):
+        x[k] = (-x[k - 2] + 4 * x[k - 1] + 4 * x[k + 1] - x[k + 2]) / 6.0
+    return int(k.size)
+
+
+@numba.njit(cache=True, nogil=True)
+def _flag(x, lim, hit):
+    for k in range(3, x.shape[0] - 3):
+        for j in range(x.shape[1]):
+            p = (-x[k - 2, j] + 4.0 * x[k - 1, j] + 4.0 * x[k + 1, j] - x[k + 2, j]) / 6.0
+            r = abs(x[k, j] - p)
+            if r > lim[j]:
+                c1 = abs(x[k - 3, j] - 2.0 * x[k - 2, j] + x[k - 1, j])
+                c2 = abs(x[k + 1, j] - 2.0 * x[k + 2, j] + x[k + 3, j])
+                if r > 4.0 * max(c1, c2):
+                    hit[k] = True

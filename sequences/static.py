@@ -25,6 +25,8 @@ class StaticConfig:
     accel_threshold_mps2: float = 0.2  # | |mean f| - g | above this is motion (20 mg: above any bias)
     min_static_s: float = 3.0  # shorter rests are not positions
     trim_s: float = 0.5  # cut from each end of a rest (settling); those samples still propagate
+    merge_gap_s: float = 1.0  # rests this close are one if the cube did not turn between them
+    merge_angle_deg: float = 0.1
 
 
 @dataclass
@@ -72,9 +74,24 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) 
     )
     # a gap of missing samples ends a static run only if the cube moved across it
     edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
+    runs = [[int(s), int(e)] for s, e in zip(edges[::2], edges[1::2])]
+    # a short blip (a spike, a knock) between two rests of the same attitude does not end the rest
+    merged: list = []
+    max_gap = int(round(cfg.merge_gap_s * fs))
+    for r in runs:
+        if merged and r[0] - merged[-1][1] <= max_gap:
+            s0, e0 = merged[-1]
+            turned = np.linalg.norm(log.dtheta[e0:r[0]].sum(axis=0))
+            a0 = log.dvel[max(s0, e0 - int(fs)):e0].mean(axis=0)
+            a1 = log.dvel[r[0]:min(r[1], r[0] + int(fs))].mean(axis=0)
+            cosang = a0 @ a1 / (np.linalg.norm(a0) * np.linalg.norm(a1))
+            if turned < np.radians(cfg.merge_angle_deg) and cosang > np.cos(np.radians(cfg.merge_angle_deg)):
+                merged[-1][1] = r[1]
+                continue
+        merged.append(r)
     out = []
     trim = int(round(cfg.trim_s * fs))
-    for s, e in zip(edges[::2], edges[1::2]):
+    for s, e in merged:
         if (log.t[e - 1] - log.t[s]) < cfg.min_static_s:
             continue
         s2, e2 = s + trim, e - trim
@@ -82,6 +99,11 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) 
             continue
         out.append(Interval(int(s2), int(e2), float(log.t[s2] - log.dt), float(log.t[e2 - 1])))
     return out
+
+
+def _gap_between(log: ImuLog, i0: int, i1: int) -> bool:
+    """Is a gap of missing samples among samples i0..i1 (a move)?"""
+    return any(i0 < k <= i1 for k, _ in log.gaps)
 
 
 def _integrate_gyro(log: ImuLog, i0: int, i1: int) -> np.ndarray:
@@ -104,7 +126,7 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
     if len(intervals) != P:
         detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
         raise KfcalError(f"found {len(intervals)} static intervals in the log but the sequence has {P} positions"
-                         f" (static at: {detail})", path=log.path)
+                         f" (static at: {detail}); --auto-positions identifies them from the data", path=log.path)
     theta0 = np.zeros(params.N_PARAMS)
     w_ie = omega_ie_n(seq.site.latitude_rad)
     C_nom = [position_attitude(theta0, seq.site.heading_rad, a, b) for a, b in seq.positions]
@@ -118,6 +140,8 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
         if i == 0:
             continue
         prev = intervals[i - 1]
+        if _gap_between(log, prev.i1, iv.i0):
+            continue  # the attitude chain is broken: the filter re-anchors here, nothing to check
         dC_b = _integrate_gyro(log, prev.i1, iv.i0)
         T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
         R_meas = exp_so3(-w_ie * T) @ C_nom[i - 1] @ dC_b @ C_nom[i - 1].T  # measured rotation in n
@@ -133,3 +157,33 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
                       else f"the tumble from {seq.positions[i - 1]} to {seq.positions[i]}")
             raise KfcalError(f"position {i + 1} ({a}, {b}): the gyros show {what} since the previous position,"
                              f" the sequence expects {expect} (mismatch {err:.1f} deg)", path=log.path, time=iv.t0)
+
+
+def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
+                       max_angle_deg: float = 10.0) -> list[tuple[int, int]]:
+    """Each rest's position from the data, given the first: the face on the slab from gravity,
+    the face on the block from the rotation the gyros show since the previous rest."""
+    from .schemes import position_problem
+
+    theta0 = np.zeros(params.N_PARAMS)
+    h = seq.site.heading_rad
+    w_ie = omega_ie_n(seq.site.latitude_rad)
+    candidates = [(a, b) for a in range(1, 7) for b in range(1, 7) if position_problem(a, b) is None]
+    C_of = {p: position_attitude(theta0, h, *p) for p in candidates}
+    out = [tuple(seq.positions[0])]
+    for i in range(1, len(intervals)):
+        prev, iv = intervals[i - 1], intervals[i]
+        if _gap_between(log, prev.i1, iv.i0):
+            raise KfcalError(f"rest {i + 1}: samples are missing while the cube moved before it, so its position "
+                             "cannot be identified from the data: list the positions", path=log.path, time=iv.t0)
+        T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
+        C_meas = exp_so3(-w_ie * T) @ C_of[out[-1]] @ _integrate_gyro(log, prev.i1, iv.i0)
+        f = log.dvel[iv.i0:iv.i1].sum(axis=0) / (iv.n * log.dt)
+        a = face_on_slab_from_gravity(f)
+        best = min((p for p in candidates if p[0] == a), key=lambda p: np.linalg.norm(log_so3(C_of[p].T @ C_meas)))
+        err = np.degrees(np.linalg.norm(log_so3(C_of[best].T @ C_meas)))
+        if err > max_angle_deg:
+            raise KfcalError(f"rest {i + 1}: no position of the cube fits the data (gravity says face {a} is on the "
+                             f"slab; the nearest position, {best}, is {err:.1f} deg off)", path=log.path, time=iv.t0)
+        out.append(best)
+    return out
