@@ -100,103 +100,131 @@ def _replay_stats(stats: RunStats) -> RunStats:
     return RunStats(rejected=dict(stats.rejected), rejected_blocks=set(stats.rejected_blocks))
 
 
-def _position_ends(events) -> list[int]:
-    """Indices of the last event of each position (before the next move or anchor, and the last)."""
-    ends = [i - 1 for i, ev in enumerate(events) if ev[0] in ("move", "anchor") and i > 0]
-    return ends + [len(events) - 1]
-
-
 STOP = threading.Event()  # set (by a signal handler) to end a run at the next event, keeping what it has
 
 
-def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
-    """The filter over the log, relinearised as needed.
+class OnlineFilter:
+    """The filter over a log position by position, relinearised as needed.
 
     The engine runs linearised about theta_lin (see :mod:`kfcal.filter`).
     After each position, if the estimate has moved more than
     ``opts.relinearize_sigma`` of its sigma away from theta_lin, the data so
     far are run again about the new estimate (this happens a few times at
-    the start, when the estimate moves by thousands of sigma).  At the end,
-    full passes are repeated until no estimate moves by more than
-    ``opts.converged_sigma``.  Returns (engine, stats, passes).
+    the start, when the estimate moves by thousands of sigma).
+    :meth:`finish` then repeats full passes until no estimate moves by more
+    than ``opts.converged_sigma``.  Batch runs and followed logs both go
+    through here, so they give the same result on the same data.
 
-    If :data:`STOP` is set during the run, the run ends at the next event;
-    the data processed so far are then relinearised as above and the last
-    entry of ``passes`` says ``interrupted`` with the time reached.
+    If :data:`STOP` is set during :meth:`add`, the run ends at the next event
+    and :meth:`add` returns False; :meth:`finish` then relinearises the data
+    processed so far and the last entry of ``passes`` says ``interrupted``.
     """
-    theta0, sigma0, fixed = prior(opts.model)
-    # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
-    # traditional model runs ungated (its innovation statistics then say how badly it fits).
-    gating = opts.model != "traditional"
-    events = prep.plan.events
-    lin = theta0.copy()
-    passes = []
 
-    def drift(eng):
-        return float(np.max(np.abs(params.from_si(eng.theta - lin)) / np.where(eng.sigma > 0, eng.sigma, 1.0)))
+    def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
+        self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
+        self.on_update, self.on_note = on_update, on_note
+        self.theta0, self.sigma0, self.fixed = prior(opts.model)
+        # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
+        # traditional model runs ungated (its innovation statistics then say how badly it fits).
+        self.gating = opts.model != "traditional"
+        self.events: list = []
+        self.lin = self.theta0.copy()
+        self.passes: list = []
+        self.restarts = 0
+        self.interrupted = False
+        self.sigma_history: list = []  # sigma (display units) after each position
+        self.stats = RunStats()
+        self.eng = self._engine()
 
-    def final_plan():
-        return Plan(events=merge_rests(events, stats.rejected_blocks))
+    def _engine(self):
+        return make_engine(self.opts.engine, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin)
 
-    eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-    done = 0
-    restarts = 0
-    interrupted = False
-    for end in _position_ends(events):
-        sub = Plan(events=events[done:end + 1])
-        stats = run_plan(eng, sub, prep.log, prep.seq, prep.noise, on_update, stats=None if done == 0 else stats,
-                         gating=gating, should_stop=STOP.is_set)
-        if stats.stopped_at is not None:
-            done += stats.stopped_at
-            interrupted = True
-            events = events[:done]
+    def drift(self) -> float:
+        e = self.eng
+        return float(np.max(np.abs(params.from_si(e.theta - self.lin)) / np.where(e.sigma > 0, e.sigma, 1.0)))
+
+    def _replay(self, events):
+        self.eng = self._engine()
+        self.stats = run_plan(self.eng, Plan(events=merge_rests(events, self.stats.rejected_blocks)), self.log,
+                              self.seq, self.noise, stats=_replay_stats(self.stats), gating=False)
+
+    def add(self, new_events: list) -> bool:
+        """Run one position's events (its move, anchor or contact, and rest blocks)."""
+        st = run_plan(self.eng, Plan(events=new_events), self.log, self.seq, self.noise, self.on_update,
+                      stats=self.stats, gating=self.gating, should_stop=STOP.is_set)
+        self.stats = st
+        if st.stopped_at is not None:
+            self.events += new_events[:st.stopped_at]
+            self.interrupted = True
+            return False
+        self.events += new_events
+        d = self.drift()
+        if d > self.opts.relinearize_sigma and self.restarts < self.opts.max_restarts:
+            self.restarts += 1
+            self.lin = self.eng.theta.copy()
+            if self.on_note is not None:
+                ev = self.events[-1]
+                self.on_note(ev[1].t_end if ev[0] == "static" else None,
+                             f"relinearised: the estimate moved {d:.3g} sigma from the linearisation point; "
+                             f"data so far run again about it")
+            self.passes.append({"after_event": len(self.events) - 1, "kind": "relinearize", "moved_sigma": d})
+            self._replay(self.events)
+        self.sigma_history.append(self.eng.sigma.copy())
+        return True
+
+    def finish(self):
+        """Relinearise to convergence. Returns (engine, stats, passes)."""
+        opts = self.opts
+        for _ in range(opts.max_passes):
+            d = self.drift()
+            if d <= opts.converged_sigma:
+                break
+            self.lin = self.eng.theta.copy()
+            self.passes.append({"after_event": len(self.events) - 1, "kind": "final", "moved_sigma": d})
+            self._replay(self.events)
+        d = self.drift()
+        if d > opts.converged_sigma and not self.interrupted:
+            # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
+            # (large residuals, e.g. the traditional model on a real cube): take the damped batch
+            # solution as the linearisation point; one pass about it stays there.
+            from .batch import solve_batch
+
+            prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
+            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed)
+            self.passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
+            self._replay(self.events)
+            d = self.drift()
+        self.passes.append({"kind": "converged" if d <= opts.converged_sigma else "not_converged", "moved_sigma": d})
+        if self.interrupted:
+            self.passes.append({"kind": "interrupted", "events_done": len(self.events),
+                                "t_reached": _time_of(self.log, self.events)})
+        return self.eng, self.stats, self.passes
+
+
+def split_by_position(events: list) -> list[list]:
+    """The plan's events grouped per position (each group starts with its move or anchor)."""
+    groups: list = []
+    for ev in events:
+        if ev[0] in ("move", "anchor") or not groups:
+            groups.append([])
+        groups[-1].append(ev)
+    return groups
+
+
+def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
+    """The filter over a prepared log (see :class:`OnlineFilter`). Returns (engine, stats, passes)."""
+    of = OnlineFilter(prep.log, prep.seq, prep.noise, opts, on_update, on_note)
+    for group in split_by_position(prep.plan.events):
+        if not of.add(group):
             break
-        done = end + 1
-        d = drift(eng)
-        if d > opts.relinearize_sigma and restarts < opts.max_restarts:
-            restarts += 1
-            lin = eng.theta.copy()
-            if on_note is not None:
-                ev = events[end]
-                on_note(ev[1].t_end if ev[0] == "static" else None,
-                        f"relinearised: the estimate moved {d:.3g} sigma from the linearisation point; "
-                        f"data so far run again about it")
-            passes.append({"after_event": end, "kind": "relinearize", "moved_sigma": d})
-            eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-            stats = run_plan(eng, Plan(events=merge_rests(events[:done], stats.rejected_blocks)), prep.log,
-                             prep.seq, prep.noise, stats=_replay_stats(stats), gating=False)
-    for _ in range(opts.max_passes):
-        d = drift(eng)
-        if d <= opts.converged_sigma:
-            break
-        lin = eng.theta.copy()
-        passes.append({"after_event": len(events) - 1, "kind": "final", "moved_sigma": d})
-        eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-        stats = run_plan(eng, final_plan(), prep.log, prep.seq, prep.noise, stats=_replay_stats(stats), gating=False)
-    d = drift(eng)
-    if d > opts.converged_sigma:
-        # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
-        # (large residuals, e.g. the traditional model on a real cube): take the damped batch
-        # solution as the linearisation point; one pass about it stays there.
-        from .batch import solve_batch
-
-        lin, _, _ = solve_batch(prep, theta0, sigma0, fixed)
-        passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
-        eng = make_engine(opts.engine, theta0, sigma0, fixed, theta_lin=lin)
-        stats = run_plan(eng, final_plan(), prep.log, prep.seq, prep.noise, stats=_replay_stats(stats), gating=False)
-        d = drift(eng)
-    passes.append({"kind": "converged" if d <= opts.converged_sigma else "not_converged", "moved_sigma": d})
-    if interrupted:
-        passes.append({"kind": "interrupted", "events_done": done, "events_total": len(prep.plan.events),
-                       "t_reached": _time_of(prep, events)})
-    return eng, stats, passes
+    return of.finish()
 
 
-def _time_of(prep: Prepared, events) -> float:
+def _time_of(log, events) -> float:
     """The log time reached after ``events``."""
     for ev in reversed(events):
         if ev[0] == "static":
             return float(ev[1].t_end)
         if ev[0] == "move":
-            return float(prep.log.t[ev[2] - 1])
-    return float(prep.log.t[0])
+            return float(log.t[ev[2] - 1])
+    return float(log.t[0])

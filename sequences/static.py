@@ -27,6 +27,7 @@ class StaticConfig:
     trim_s: float = 0.5  # cut from each end of a rest (settling); those samples still propagate
     merge_gap_s: float = 1.0  # rests this close are one if the cube did not turn between them
     merge_angle_deg: float = 0.1
+    resting_rate_s: float = 5.0  # the first seconds of the log give the gyro output at rest
 
 
 @dataclass
@@ -59,22 +60,41 @@ def _moving_mean(x, w):
     return out
 
 
-def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None) -> list[Interval]:
-    """Static intervals (trimmed) from the gyro rate and the accelerometer norm."""
+def resting_rate(log: ImuLog, cfg: StaticConfig | None = None) -> np.ndarray:
+    """The gyro output at rest (bias plus Earth rate), rad/s: the median over the log's first seconds.
+
+    A log starts at rest in its first position; taking the start (not the
+    whole log) keeps the detection causal, so that following a growing log
+    finds the same rests as reading the whole file.
+    """
+    cfg = cfg or StaticConfig()
+    n = max(1, int(round(cfg.resting_rate_s * log.rate_hz)))
+    return np.median(log.gyro_rate[:n], axis=0)
+
+
+def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
+                  rest_rate: np.ndarray | None = None, start: int = 0) -> list[Interval]:
+    """Static intervals (trimmed) from the gyro rate and the accelerometer norm.
+
+    ``start``: look only at samples from there on (following a log: after
+    the last rest already found); ``rest_rate``: see :func:`resting_rate`.
+    The rule needs at most ``merge_gap_s`` + 1 s of data after a rest's end.
+    """
     cfg = cfg or StaticConfig()
     fs = log.rate_hz
+    if rest_rate is None:
+        rest_rate = resting_rate(log, cfg)
     w = max(1, int(round(cfg.window_s * fs)))
-    wm = _moving_mean(log.gyro_rate, w)
-    am = _moving_mean(log.accel_rate, w)
-    # the resting rate (bias plus Earth rate, up to its 15 deg/h change between positions) is the
-    # median: most of a tumbling log is at rest
-    wm -= np.median(wm, axis=0)
+    wm = _moving_mean(log.gyro_rate[start:], w)
+    am = _moving_mean(log.accel_rate[start:], w)
+    # the resting rate is removed so that a tactical-grade bias does not look like motion
+    wm -= rest_rate
     still = (np.linalg.norm(wm, axis=1) < np.radians(cfg.gyro_threshold_deg_s)) & (
         np.abs(np.linalg.norm(am, axis=1) - gravity) < cfg.accel_threshold_mps2
     )
     # a gap of missing samples ends a static run only if the cube moved across it
     edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
-    runs = [[int(s), int(e)] for s, e in zip(edges[::2], edges[1::2])]
+    runs = [[int(s) + start, int(e) + start] for s, e in zip(edges[::2], edges[1::2])]
     # a short blip (a spike, a knock) between two rests of the same attitude does not end the rest
     merged: list = []
     max_gap = int(round(cfg.merge_gap_s * fs))
