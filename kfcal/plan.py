@@ -44,44 +44,57 @@ def _spike_mask(x: np.ndarray) -> np.ndarray:
     return np.all(np.abs(x - med) <= SPIKE_SIGMAS * mad, axis=1)
 
 
+def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int) -> tuple[list, int, bool]:
+    """The events of position p: its move from p-1 (or an anchor), contact, rest blocks of nb samples.
+
+    Returns (events, spike samples dropped, re-anchored).
+    """
+    iv = intervals[p]
+    events = []
+    reanchored = False
+    if p == 0:
+        events.append(("anchor", 0))
+    else:
+        prev = intervals[p - 1]
+        if any(prev.i1 < k <= iv.i0 for k, _ in log.gaps):  # a gap while moving breaks the chain
+            reanchored = True
+            events.append(("anchor", p))
+        else:
+            events.append(("move", prev.i1, iv.i0, p))
+    if events[-1][0] != "anchor":  # an anchor is its position's contact update
+        events.append(("contact", p, iv.t0))
+    dt = log.dt
+    rates = np.hstack([log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]]) / dt
+    good = _spike_mask(rates)
+    spikes = int(len(good) - np.count_nonzero(good))
+    # block edges: blocks of nb samples, a short tail folded into the last block
+    edges = list(range(0, iv.n, nb))
+    if len(edges) > 1 and iv.n - edges[-1] < nb // 2:
+        edges.pop()
+    edges.append(iv.n)
+    rates[~good] = 0.0
+    cs = np.concatenate([np.zeros((1, 6)), np.cumsum(rates, axis=0)])
+    cn = np.concatenate([[0], np.cumsum(good)])
+    e = np.array(edges)
+    sums, counts = cs[e[1:]] - cs[e[:-1]], cn[e[1:]] - cn[e[:-1]]
+    for j in range(len(e) - 1):
+        if counts[j]:
+            r = sums[j] / counts[j]
+            b1 = iv.i0 + int(e[j + 1])
+            events.append(("static", StaticBlock(p, iv.i0 + int(e[j]), b1, float(log.t[b1 - 1]),
+                                                 int(counts[j]), r[:3], r[3:])))
+    return events, spikes, reanchored
+
+
 def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> Plan:
     plan = Plan()
-    dt = log.dt
-    gap_after = np.zeros(len(log), bool)  # sample k follows a gap
-    for k, _ in log.gaps:
-        gap_after[k] = True
-    nb = max(1, int(round(block_s / dt)))
-    for p, iv in enumerate(intervals):
-        if p == 0:
-            plan.events.append(("anchor", 0))
-        else:
-            prev = intervals[p - 1]
-            if gap_after[prev.i1: iv.i0 + 1].any():
-                plan.reanchored.append(p)
-                plan.events.append(("anchor", p))
-            else:
-                plan.events.append(("move", prev.i1, iv.i0, p))
-        if plan.events[-1][0] != "anchor":  # an anchor is its position's contact update
-            plan.events.append(("contact", p, iv.t0))
-        rates = np.hstack([log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]]) / dt
-        good = _spike_mask(rates)
-        plan.spikes += int(len(good) - np.count_nonzero(good))
-        # block edges: blocks of nb samples, a short tail folded into the last block
-        edges = list(range(0, iv.n, nb))
-        if len(edges) > 1 and iv.n - edges[-1] < nb // 2:
-            edges.pop()
-        edges.append(iv.n)
-        rates[~good] = 0.0
-        cs = np.concatenate([np.zeros((1, 6)), np.cumsum(rates, axis=0)])
-        cn = np.concatenate([[0], np.cumsum(good)])
-        e = np.array(edges)
-        sums, counts = cs[e[1:]] - cs[e[:-1]], cn[e[1:]] - cn[e[:-1]]
-        for j in range(len(e) - 1):
-            if counts[j]:
-                r = sums[j] / counts[j]
-                b1 = iv.i0 + int(e[j + 1])
-                plan.events.append(("static", StaticBlock(p, iv.i0 + int(e[j]), b1, float(log.t[b1 - 1]),
-                                                          int(counts[j]), r[:3], r[3:])))
+    nb = max(1, int(round(block_s / log.dt)))
+    for p in range(len(intervals)):
+        ev, spikes, re = position_events(log, intervals, p, nb)
+        plan.events += ev
+        plan.spikes += spikes
+        if re:
+            plan.reanchored.append(p)
     plan.unused_samples = intervals[0].i0 + (len(log) - intervals[-1].i1)
     return plan
 

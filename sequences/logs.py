@@ -133,77 +133,133 @@ def _is_number(s: str) -> bool:
         return False
 
 
+DT_STEPS = 1000  # the nominal interval is the median of the first time steps (a followed log has no more)
+
+
+class RowCleaner:
+    """Turns parsed rows [time, 3 gyro, 3 accel] into samples, chunk by chunk, handling faults.
+
+    NaN or infinite rows are dropped and counted (above ``max_bad_fraction``
+    of the rows, an error); exact duplicates are dropped and counted; one or
+    two lost samples are bridged by interpolation; longer gaps are recorded
+    (a gap while moving restarts the attitude chain); time running backwards
+    or a duplicate time with other values is an error naming the line.  The
+    same object serves a whole file and a followed, growing one.
+    """
+
+    def __init__(self, path: str, form: str, max_bad_fraction: float = 0.01):
+        self.path, self.form, self.max_bad = path, form, max_bad_fraction
+        self.dt: float | None = None
+        self.prev: np.ndarray | None = None  # last valid row
+        self.n_out = 0  # samples emitted
+        self.n_in = 0  # rows seen
+        self.n_bad = 0
+        self.faults: dict = {}
+        self.gaps: list = []  # (sample index after the gap, missing seconds)
+        self.first_bad_line: int | None = None
+
+    def set_dt(self, data: np.ndarray) -> None:
+        t = data[np.isfinite(data).all(axis=1), 0][:DT_STEPS + 1]
+        d = np.diff(t)
+        d = d[d > 0]
+        if not d.size:
+            raise KfcalError("cannot find the sample interval from the time column", path=self.path)
+        self.dt = float(np.median(d))
+
+    def _add(self, key, n=1):
+        self.faults[key] = self.faults.get(key, 0) + n
+
+    def feed(self, data: np.ndarray, first_line: int) -> np.ndarray:
+        """Clean rows whose first is file line ``first_line``; returns the sample rows (time, 6 values)."""
+        if self.dt is None:
+            self.set_dt(data)
+        dt, path = self.dt, self.path
+        n = len(data)
+        line = first_line + np.arange(n)
+        finite = np.isfinite(data).all(axis=1)
+        n_bad = int(n - np.count_nonzero(finite))
+        self.n_in += n
+        if n_bad:
+            if self.first_bad_line is None:
+                self.first_bad_line = int(line[~finite][0])
+            self.n_bad += n_bad
+            self._add("non_finite_rows", n_bad)
+            data, line = data[finite], line[finite]
+        if self.n_bad > self.max_bad * max(self.n_in, 1000):
+            raise KfcalError(f"{self.n_bad} of {self.n_in} rows hold NaN or infinite values (more than "
+                             f"{self.max_bad:.0%}); first at this line", path=path, line=self.first_bad_line)
+        if not len(data):
+            return data
+        ext = data if self.prev is None else np.vstack([self.prev, data])
+        t = ext[:, 0]
+        d = np.diff(t)
+        off = 0 if self.prev is None else 1  # ext row i is data row i - off
+        back = np.flatnonzero(d < 0)
+        if back.size:
+            k = back[0] + 1
+            raise KfcalError(f"time runs backwards ({t[k - 1]!r} then {t[k]!r})", path=path, line=int(line[k - off]))
+        dup = np.flatnonzero(d == 0) + 1
+        if dup.size:
+            same = np.all(ext[dup] == ext[dup - 1], axis=1)
+            if not same.all():
+                k = dup[~same][0]
+                raise KfcalError("two rows with the same time but different values", path=path,
+                                 line=int(line[k - off]))
+            self._add("duplicate_rows", int(dup.size))
+            keep = np.ones(len(ext), bool)
+            keep[dup] = False
+            ext = ext[keep]
+            d = np.diff(ext[:, 0])
+        gap_idx = np.flatnonzero(d > GAP_FACTOR * dt) + 1
+        missing = np.rint(d[gap_idx - 1] / dt).astype(int) - 1
+        short = (missing >= 1) & (missing <= BRIDGE_MAX)
+        if short.any():
+            # one or two lost samples (a dropped NaN row, a lost packet) are bridged by interpolation:
+            # far better than restarting the attitude chain if the cube moves (counted, reported)
+            at, vals = [], []
+            for k, m in zip(gap_idx[short], missing[short]):
+                for j in range(1, m + 1):
+                    w = j / (m + 1)
+                    at.append(k)
+                    vals.append((1 - w) * ext[k - 1] + w * ext[k])
+            ext = np.insert(ext, at, np.array(vals), axis=0)
+            self._add("bridged_samples", int(missing[short].sum()))
+            d = np.diff(ext[:, 0])
+            gap_idx = np.flatnonzero(d > GAP_FACTOR * dt) + 1
+        base = self.n_out - off  # global sample index of ext row 0
+        for k in gap_idx:
+            self.gaps.append((int(base + k), float(d[k - 1] - dt)))
+        if self.gaps:
+            self.faults["gaps"] = len(self.gaps)
+            self.faults["missing_samples"] = int(round(sum(g for _, g in self.gaps) / dt))
+        jit = np.abs(d[d <= GAP_FACTOR * dt] - dt)
+        if jit.size and jit.max() > 1e-3 * dt:
+            self.faults["timestamp_jitter_max_s"] = max(self.faults.get("timestamp_jitter_max_s", 0.0),
+                                                        float(jit.max()))
+        out = ext[off:]
+        if len(out):
+            self.prev = out[-1].copy()
+            self.n_out += len(out)
+        return out
+
+    def to_increments(self, rows: np.ndarray):
+        """(t, dtheta, dvel) of cleaned rows."""
+        if self.form == "rates":
+            return rows[:, 0].copy(), rows[:, 1:4] * self.dt, rows[:, 4:7] * self.dt
+        return rows[:, 0].copy(), np.ascontiguousarray(rows[:, 1:4]), np.ascontiguousarray(rows[:, 4:7])
+
+
 def log_from_array(data: np.ndarray, form: str, path: str = "<memory>", digest: str = "", faults=None,
                    max_bad_fraction: float = 0.01) -> ImuLog:
-    """Build an :class:`ImuLog` from rows [time, 3 gyro, 3 accel] of ``form``; handles faults."""
-    faults = dict(faults or {})
-    n_rows = len(data)
-    finite = np.isfinite(data).all(axis=1)
-    n_bad = int(n_rows - np.count_nonzero(finite))
-    rows = None
-    if n_bad:
-        if n_bad > max_bad_fraction * n_rows:
-            first = int(np.flatnonzero(~finite)[0]) + 2
-            raise KfcalError(f"{n_bad} of {n_rows} rows hold NaN or infinite values (more than "
-                             f"{max_bad_fraction:.0%}); first at this line", path=path, line=first)
-        faults["non_finite_rows"] = n_bad
-        rows = np.flatnonzero(finite)
-        data = data[finite]
-
-    def line_of(k):  # file line of valid row k (header is line 1)
-        return int(rows[k] if rows is not None else k) + 2
-
-    t = data[:, 0]
-    if len(t) < 2:
+    """Build an :class:`ImuLog` from rows [time, 3 gyro, 3 accel] of ``form``; handles faults (RowCleaner)."""
+    c = RowCleaner(path, form, max_bad_fraction)
+    c.faults.update(faults or {})
+    c.set_dt(data)
+    rows = c.feed(data, 2)
+    if len(rows) < 2:
         raise KfcalError("fewer than two valid samples", path=path)
-    d = np.diff(t)
-    back = np.flatnonzero(d < 0)
-    if back.size:
-        k = back[0] + 1
-        raise KfcalError(f"time runs backwards ({t[k - 1]!r} then {t[k]!r})", path=path, line=line_of(k))
-    dup = np.flatnonzero(d == 0) + 1
-    if dup.size:
-        same = np.all(data[dup] == data[dup - 1], axis=1)
-        if not same.all():
-            k = dup[~same][0]
-            raise KfcalError("two rows with the same time but different values", path=path, line=line_of(k))
-        faults["duplicate_rows"] = int(dup.size)
-        keep = np.ones(len(t), bool)
-        keep[dup] = False
-        data, t = data[keep], t[keep]
-        d = np.diff(t)
-    dt = float(np.median(d))
-    if not dt > 0:
-        raise KfcalError("cannot find the sample interval from the time column", path=path)
-    gap_idx = np.flatnonzero(d > GAP_FACTOR * dt) + 1
-    missing = np.rint(d[gap_idx - 1] / dt).astype(int) - 1
-    short = (missing >= 1) & (missing <= BRIDGE_MAX)
-    if short.any():
-        # one or two lost samples (a dropped NaN row, a lost packet) are bridged by interpolation:
-        # far better than restarting the attitude chain if the cube moves (counted, reported)
-        at, vals = [], []
-        for k, m in zip(gap_idx[short], missing[short]):
-            for j in range(1, m + 1):
-                w = j / (m + 1)
-                at.append(k)
-                vals.append((1 - w) * data[k - 1] + w * data[k])
-        data = np.insert(data, at, np.array(vals), axis=0)
-        faults["bridged_samples"] = int(missing[short].sum())
-        t = data[:, 0]
-        d = np.diff(t)
-        gap_idx = np.flatnonzero(d > GAP_FACTOR * dt) + 1
-    gaps = [(int(k), float(d[k - 1] - dt)) for k in gap_idx]
-    if gaps:
-        faults["gaps"] = len(gaps)
-        faults["missing_samples"] = int(round(sum(g for _, g in gaps) / dt))
-    jitter = np.abs(d[d <= GAP_FACTOR * dt] - dt)
-    if jitter.size and jitter.max() > 1e-3 * dt:
-        faults["timestamp_jitter_max_s"] = float(jitter.max())
-    if form == "rates":
-        gyro, acc = data[:, 1:4] * dt, data[:, 4:7] * dt
-    else:
-        gyro, acc = np.ascontiguousarray(data[:, 1:4]), np.ascontiguousarray(data[:, 4:7])
-    return ImuLog(np.ascontiguousarray(t), dt, gyro, acc, form, path, digest, faults, gaps)
+    t, g, a = c.to_increments(rows)
+    return ImuLog(t, c.dt, g, a, form, path, digest, c.faults, c.gaps)
 
 
 def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:
@@ -222,27 +278,41 @@ def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:
 
 
 SPIKE_K = 20.0  # a sample this many robust sigmas off its neighbours' fit is a glitch
+SPIKE_STAT_SAMPLES = 20000  # the robust sigma of the spike test comes from the log's first samples
 
 
-def repair_spikes(log: ImuLog) -> int:
+def spike_limits(log: ImuLog) -> tuple[np.ndarray, np.ndarray]:
+    """The spike test's limits (gyro, accel increments): SPIKE_K robust sigmas of the cubic-fit residual,
+    from the first SPIKE_STAT_SAMPLES samples (so a followed log gets the same as the whole file)."""
+    out = []
+    for x in (log.dtheta[:SPIKE_STAT_SAMPLES], log.dvel[:SPIKE_STAT_SAMPLES]):
+        r = x[2:-2] - (-x[:-4] + 4 * x[1:-3] + 4 * x[3:-1] - x[4:]) / 6.0
+        sig = np.median(np.abs(r), axis=0) * 1.4826 if len(r) else np.zeros(3)
+        out.append(np.where(sig > 0, sig, np.finfo(float).tiny) * SPIKE_K)
+    return out[0], out[1]
+
+
+def repair_spikes(log: ImuLog, i0: int = 0, i1: int | None = None, limits=None) -> int:
     """Replace isolated one-sample glitches of the outputs by the cubic fit of their neighbours.
 
     A sample is a glitch when, on some channel, its deviation from the cubic
     through samples k-2, k-1, k+1, k+2 exceeds SPIKE_K robust sigmas (of that
-    deviation over the log) and four times the local curvature on either
-    side (so it is not motion: even the start of a tumble is smooth at the
-    sample rate, and a real knock rings over several samples).  A glitch
-    corrupts the whole row, so all six channels of that sample are replaced.
+    deviation) and four times the local curvature on either side (so it is
+    not motion: even the start of a tumble is smooth at the sample rate, and
+    a real knock rings over several samples).  A glitch corrupts the whole
+    row, so all six channels of that sample are replaced.  Samples
+    [i0, i1) are examined (each needs three neighbours on either side).
     Returns the number of samples repaired (counted in the result).
     """
-    if len(log) < 8:
+    n = len(log)
+    i1 = n if i1 is None else i1
+    lo, hi = max(3, i0), min(n - 3, i1)
+    if hi <= lo:
         return 0
-    hit = np.zeros(len(log), np.bool_)
-    for x in (log.dtheta, log.dvel):
-        r = x[2:-2] - (-x[:-4] + 4 * x[1:-3] + 4 * x[3:-1] - x[4:]) / 6.0
-        sig = np.median(np.abs(r[:: max(1, len(r) // 200000)]), axis=0) * 1.4826
-        sig = np.where(sig > 0, sig, np.finfo(float).tiny)
-        _flag(x, sig * SPIKE_K, hit)
+    limits = limits or spike_limits(log)
+    hit = np.zeros(n, np.bool_)
+    for x, lim in zip((log.dtheta, log.dvel), limits):
+        _flag(x, lim, hit, lo, hi)
     k = np.flatnonzero(hit)
     for x in (log.dtheta, log.dvel):
         x[k] = (-x[k - 2] + 4 * x[k - 1] + 4 * x[k + 1] - x[k + 2]) / 6.0
@@ -250,8 +320,8 @@ def repair_spikes(log: ImuLog) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
-def _flag(x, lim, hit):
-    for k in range(3, x.shape[0] - 3):
+def _flag(x, lim, hit, lo, hi):
+    for k in range(lo, hi):
         for j in range(x.shape[1]):
             p = (-x[k - 2, j] + 4.0 * x[k - 1, j] + 4.0 * x[k + 1, j] - x[k + 2, j]) / 6.0
             r = abs(x[k, j] - p)

@@ -138,45 +138,54 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
                     max_angle_deg: float = 10.0) -> None:
     """Check detected rests against the sequence; raise KfcalError naming the position on mismatch.
 
-    Checks: the count; the face on the slab from the gravity direction; the
-    rotation between consecutive rests, from the integrated gyro, against the
-    nominal (ideal cube) rotation of the sequence.
+    Checks: the count; then each rest (:func:`check_position`).
     """
     P = len(seq.positions)
     if len(intervals) != P:
         detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
         raise KfcalError(f"found {len(intervals)} static intervals in the log but the sequence has {P} positions"
                          f" (static at: {detail}); --auto-positions identifies them from the data", path=log.path)
+    for i in range(P):
+        check_position(log, seq, intervals, i, max_angle_deg)
+
+
+def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, max_angle_deg: float = 10.0):
+    """Rest i against position i of the sequence: the face on the slab from the gravity direction, and
+    the rotation since rest i-1, from the integrated gyro, against the nominal (ideal cube) one."""
     theta0 = np.zeros(params.N_PARAMS)
     w_ie = omega_ie_n(seq.site.latitude_rad)
-    C_nom = [position_attitude(theta0, seq.site.heading_rad, a, b) for a, b in seq.positions]
-    for i, iv in enumerate(intervals):
-        f = log.dvel[iv.i0:iv.i1].sum(axis=0) / (iv.n * log.dt)
-        face = face_on_slab_from_gravity(f)
-        a, b = seq.positions[i]
-        if face != a:
-            raise KfcalError(f"position {i + 1} ({a}, {b}): gravity says face {face} is on the slab, "
-                             f"the sequence says face {a}", path=log.path, time=iv.t0)
-        if i == 0:
-            continue
-        prev = intervals[i - 1]
-        if _gap_between(log, prev.i1, iv.i0):
-            continue  # the attitude chain is broken: the filter re-anchors here, nothing to check
-        dC_b = _integrate_gyro(log, prev.i1, iv.i0)
-        T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-        R_meas = exp_so3(-w_ie * T) @ C_nom[i - 1] @ dC_b @ C_nom[i - 1].T  # measured rotation in n
-        R_nom = C_nom[i] @ C_nom[i - 1].T
-        err = np.degrees(np.linalg.norm(log_so3(R_nom.T @ R_meas)))
-        if err > max_angle_deg:
-            rv = log_so3(R_meas)
-            q = turn_quarters(seq.positions[i - 1], seq.positions[i])
-            what = (f"a turn of {np.degrees(rv[2]):+.1f} deg about up" if abs(rv[2]) > 0.9 * np.linalg.norm(rv)
-                    else f"a rotation of {np.degrees(np.linalg.norm(rv)):.1f} deg about "
-                         f"[{', '.join(f'{c:.2f}' for c in rv / np.linalg.norm(rv))}] (ENU)")
-            expect = (f"a turn of {(q if q != 3 else -1) * 90:+d} deg" if q is not None
-                      else f"the tumble from {seq.positions[i - 1]} to {seq.positions[i]}")
-            raise KfcalError(f"position {i + 1} ({a}, {b}): the gyros show {what} since the previous position,"
-                             f" the sequence expects {expect} (mismatch {err:.1f} deg)", path=log.path, time=iv.t0)
+    iv = intervals[i]
+    if i >= len(seq.positions):
+        raise KfcalError(f"rest {i + 1} found but the sequence has only {len(seq.positions)} positions",
+                         path=log.path, time=iv.t0)
+    f = log.dvel[iv.i0:iv.i1].sum(axis=0) / (iv.n * log.dt)
+    face = face_on_slab_from_gravity(f)
+    a, b = seq.positions[i]
+    if face != a:
+        raise KfcalError(f"position {i + 1} ({a}, {b}): gravity says face {face} is on the slab, "
+                         f"the sequence says face {a}", path=log.path, time=iv.t0)
+    if i == 0:
+        return
+    prev = intervals[i - 1]
+    if _gap_between(log, prev.i1, iv.i0):
+        return  # the attitude chain is broken: the filter re-anchors here, nothing to check
+    C_prev = position_attitude(theta0, seq.site.heading_rad, *seq.positions[i - 1])
+    C_this = position_attitude(theta0, seq.site.heading_rad, a, b)
+    dC_b = _integrate_gyro(log, prev.i1, iv.i0)
+    T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
+    R_meas = exp_so3(-w_ie * T) @ C_prev @ dC_b @ C_prev.T  # measured rotation in n
+    R_nom = C_this @ C_prev.T
+    err = np.degrees(np.linalg.norm(log_so3(R_nom.T @ R_meas)))
+    if err > max_angle_deg:
+        rv = log_so3(R_meas)
+        q = turn_quarters(seq.positions[i - 1], seq.positions[i])
+        what = (f"a turn of {np.degrees(rv[2]):+.1f} deg about up" if abs(rv[2]) > 0.9 * np.linalg.norm(rv)
+                else f"a rotation of {np.degrees(np.linalg.norm(rv)):.1f} deg about "
+                     f"[{', '.join(f'{c:.2f}' for c in rv / np.linalg.norm(rv))}] (ENU)")
+        expect = (f"a turn of {(q if q != 3 else -1) * 90:+d} deg" if q is not None
+                  else f"the tumble from {seq.positions[i - 1]} to {seq.positions[i]}")
+        raise KfcalError(f"position {i + 1} ({a}, {b}): the gyros show {what} since the previous position,"
+                         f" the sequence expects {expect} (mismatch {err:.1f} deg)", path=log.path, time=iv.t0)
 
 
 def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
