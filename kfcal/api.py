@@ -54,6 +54,29 @@ def simulate(out_dir: str | Path | None = None, truth: dict | None = None, schem
     return log, seq, tj
 
 
+def viewer_hooks(viewer):
+    """(on_update, on_note) callbacks of the filter that tell ``viewer`` (None: no hooks)."""
+    if viewer is None:
+        return None, None
+    last = {"t": 0.0, "p": 0}
+
+    def on_update(t, p, eng, kind, parts, ok, gate):
+        last["t"], last["p"] = t, p
+        viewer.update(t, p, params.from_si(eng.theta), eng.sigma, kind, parts, gate, ok)
+
+    def on_note(t, text):
+        viewer.event(last["t"] if t is None else t, last["p"], text)
+
+    return on_update, on_note
+
+
+def show_position(viewer, seq, intervals, i):
+    a, b = seq.positions[i]
+    iv = intervals[i]
+    C = position_attitude(np.zeros(params.N_PARAMS), seq.site.heading_rad, a, b)
+    viewer.position(iv.t0, iv.t1, i, a, b, C, seq.site.heading_rad)
+
+
 def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: str = "hexahedron",
               method: str = "filter", options: Options | None = None, viewer=None,
               auto_positions: bool = False) -> CalibrationResult:
@@ -68,32 +91,26 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     theta0, sigma0, fixed = prior(model)
     prep = prepare(log if isinstance(log, ImuLog) else str(log),
                    sequence if isinstance(sequence, Sequence) else str(sequence), opts)
-    extra = {}
     if method == "batch":
         from .batch import solve_batch
 
         theta, cov, info = solve_batch(prep, theta0, sigma0, fixed)
-        stats, passes = None, [info]
-    else:
-        on_update = on_note = None
-        if viewer is not None:
-            for i, ((a, b), iv) in enumerate(zip(prep.seq.positions, prep.intervals)):
-                C = position_attitude(theta0, prep.seq.site.heading_rad, a, b)
-                viewer.position(iv.t0, iv.t1, i, a, b, C, prep.seq.site.heading_rad)
-            last = {"t": 0.0, "p": 0}
+        return make_result(prep, theta, cov, None, [info], model, method)
+    if viewer is not None:
+        for i in range(len(prep.intervals)):
+            show_position(viewer, prep.seq, prep.intervals, i)
+    on_update, on_note = viewer_hooks(viewer)
+    eng, stats, passes = run_filter(prep, opts, on_update, on_note)
+    if viewer is not None:
+        viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
+                     f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
+    return make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, model, method)
 
-            def on_update(t, p, eng, kind, parts, ok, gate):
-                last["t"], last["p"] = t, p
-                viewer.update(t, p, params.from_si(eng.theta), eng.sigma, kind, parts, gate, ok)
 
-            def on_note(t, text):
-                viewer.event(last["t"] if t is None else t, last["p"], text)
-
-        eng, stats, passes = run_filter(prep, opts, on_update, on_note)
-        theta, cov = eng.theta, eng.P[3:, 3:].copy()
-        if viewer is not None:
-            viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(theta), eng.sigma,
-                         f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
+def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
+                complete: bool = True) -> CalibrationResult:
+    """The result file of a run: estimates, covariance, and what a reader needs to trust them."""
+    theta0, sigma0, fixed = prior(model)
     values = params.from_si(theta)
     sig = np.sqrt(np.maximum(np.diag(cov), 0))
     weak = [n for n, s, s0, f in zip(params.NAMES, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]
@@ -107,7 +124,7 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     rejected["samples_outside_positions"] = prep.plan.unused_samples
     for k, v in prep.log.faults.items():
         rejected[k] = v
-    warnings = []
+    warnings = list(warnings)
     if prep.plan.reanchored:
         warnings.append("attitude chain re-anchored at position(s) "
                         + ", ".join(str(p + 1) for p in prep.plan.reanchored) + " after a gap while moving")
@@ -115,7 +132,6 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
         if v["mean_nis"] is not None and v["mean_nis"] > HEALTH_NIS_RATIO * v["dof"]:
             warnings.append(f"NOT TO BE TRUSTED: the filter disagrees with its data: mean NIS of the {kind} updates "
                             f"is {v['mean_nis']:.3g} where {v['dof']} is expected (wrong model or noise levels)")
-    complete = True
     if passes and passes[-1].get("kind") == "interrupted":
         complete = False
         ip = passes[-1]
@@ -141,4 +157,4 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
                "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
                "placement_arcsec": prep.noise.placement_arcsec},
         rejected=rejected, innovations=innov, weak=weak, linearization=passes, complete=complete,
-        warnings=warnings, kfcal_version=__version__, extra=extra)
+        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}))

@@ -29,18 +29,23 @@ def _simulate(a) -> int:
 
 def _calibrate(a) -> int:
     from sequences.logs import read_log
+    from sequences.seqfile import load_sequence
 
-    from .api import calibrate
-
-    from .runner import STOP
+    from .api import calibrate, make_result
+    from .progress import Progress, Tee, json_emitter
+    from .runner import STOP, Options
 
     def stop(signum, frame):  # end at the next event and keep what the run has
         STOP.set()
 
-    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    if not a.quiet:
-        print(f"reading {a.log}", flush=True)
-    log = read_log(a.log, strict=a.strict)
+    for s_ in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s_, stop)
+    quiet = a.quiet or a.json_events
+    emit = json_emitter() if a.json_events else None
+    say = (lambda *x, **k: None) if quiet else print
+    say(f"reading {a.log}", flush=True)
+    if a.json_events:
+        emit({"event": "start", "log": a.log})
     viewer = None
     if a.rerun or a.rerun_connect or a.rerun_save or a.rerun_serve:
         try:
@@ -48,12 +53,43 @@ def _calibrate(a) -> int:
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         viewer = RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
+    opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions)
     try:
-        res = calibrate(log, a.sequence, model=a.model, method=a.method, viewer=viewer,
-                        auto_positions=a.auto_positions)
+        if a.follow:
+            from .follow import DEFAULT_TARGETS, EarlyStop, FollowSettings, follow
+
+            seq = load_sequence(a.sequence)
+            es = None
+            if a.early_stop:
+                targets = {**DEFAULT_TARGETS, **seq.early_stop, **_targets(a.target)}
+                es = EarlyStop(targets)
+            fs = FollowSettings(idle_s=a.idle_timeout, early_stop=es, checkpoint=a.checkpoint, resume=a.resume,
+                                events=emit or (None if quiet else _print_event))
+            prep, of, info = follow(a.log, seq, opts, fs, viewer)
+            eng, stats, passes = of.finish()
+            if viewer is not None:
+                viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1,
+                             __import__("models.params", fromlist=["x"]).from_si(eng.theta), eng.sigma,
+                             f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
+            done_all = info["positions_done"] == info["positions_total"]
+            warn = []
+            if info["stop_reason"] == "early_stop":
+                warn.append(f"early stop after {info['positions_done']} of {info['positions_total']} positions"
+                            + (f"; settled short of their targets: {', '.join(info['early_stop']['settled_short'])}"
+                               if info["early_stop"]["settled_short"] else ""))
+            elif not done_all:
+                warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
+                            f"({info['stop_reason']})")
+            res = make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, a.model, "filter", warn,
+                              {"follow": info}, complete=done_all or info["stop_reason"] == "early_stop")
+        else:
+            log = read_log(a.log, strict=a.strict)
+            seq = load_sequence(a.sequence)
+            prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \
+                Progress(len(log), len(seq.positions))
+            v = Tee(viewer, prog) if (viewer or prog) else None
+            res = calibrate(log, seq, model=a.model, method=a.method, viewer=v, options=opts)
     finally:
-        for s_, h in old.items():
-            signal.signal(s_, h)
         if viewer is not None:
             viewer.close()
     if a.rerun_save:
@@ -61,16 +97,43 @@ def _calibrate(a) -> int:
     res.save(a.output)
     n = res.log["samples"]
     rej = {k: v for k, v in res.rejected.items() if v}
-    print(f"calibrated {a.log}: {n} samples, {len(res.positions)} positions, model {res.model}, "
-          f"method {res.method} -> {a.output}")
+    say(f"calibrated {a.log}: {n} samples, {len(res.positions)} positions, model {res.model}, "
+        f"method {res.method} -> {a.output}")
     if rej:
-        print("handled: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
+        say("handled: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
     for w in res.warnings:
-        print("note: " + w)
+        say("note: " + w)
+    if emit:
+        emit({"event": "done", "result": str(a.output), "complete": res.complete, "warnings": res.warnings})
     if not res.complete:
         print(f"kfcal: interrupted; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
-        return 130
+        return 130 if STOP.is_set() else 0
     return 0
+
+
+def _targets(items) -> dict:
+    out = {}
+    for it in items or []:
+        k, sep, v = it.partition("=")
+        try:
+            out[k] = float(v)
+        except ValueError:
+            raise KfcalError(f"--target wants GROUP=VALUE, got {it!r}") from None
+        from models.params import GROUPS
+
+        if not sep or k not in {g.key for g in GROUPS}:
+            raise KfcalError(f"--target: unknown group {k!r} (known: {', '.join(g.key for g in GROUPS)})")
+    return out
+
+
+def _print_event(d: dict) -> None:
+    if d["event"] == "position":
+        print(f"position {d['index']} ({d['face_on_slab']}, {d['face_on_block']}) at "
+              f"{d['t_start']:.1f}-{d['t_end']:.1f} s", flush=True)
+    elif d["event"] == "advice":
+        print(f"  next: position {d['index']} {tuple(d['next'])} ({len(d['open'])} states open)", flush=True)
+    elif d["event"] == "early_stop":
+        print(f"early stop after {d['positions']} positions at t={d['t']:.1f} s", flush=True)
 
 
 def _view(a) -> int:
@@ -180,6 +243,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--method", default="filter", choices=["filter", "batch"])
     c.add_argument("--strict", action="store_true", help="a truncated last line is an error")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
+    c.add_argument("--json-events", action="store_true", help="machine-readable events on standard output")
+    c.add_argument("--follow", action="store_true",
+                   help="follow a log being written (LOG may be - for standard input)")
+    c.add_argument("--idle-timeout", type=float, default=10.0,
+                   help="with --follow: end when the log has not grown for this long, s")
+    c.add_argument("--early-stop", action="store_true",
+                   help="with --follow: stop once the targeted groups have settled")
+    c.add_argument("--target", action="append", metavar="GROUP=VALUE",
+                   help="early-stop target (1 sigma, the group's unit), e.g. gyro_bias=0.003")
+    c.add_argument("--checkpoint", metavar="FILE", help="with --follow: write the filter state after each position")
+    c.add_argument("--resume", metavar="FILE", help="with --follow: continue from a checkpoint")
     c.add_argument("--auto-positions", action="store_true",
                    help="identify each position from the data (the sequence file needs only the first)")
     c.add_argument("--rerun", action="store_true", help="spawn a Rerun viewer and stream the convergence to it")

@@ -69,9 +69,18 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
             raise KfcalError("no rest found in the log", path=log.path)
         seq = replace(seq, positions=identify_positions(log, seq, intervals), scheme="auto")
     match_positions(log, seq, intervals)
-    # rest blocks of at least opts.block_s and opts.block_samples: the live view's cadence at
-    # high rates, and a bounded number of updates a second of log at low rates
-    plan = build_plan(log, intervals, max(opts.block_s, opts.block_samples * log.dt))
+    plan = build_plan(log, intervals, block_length(log, opts))
+    return Prepared(log, seq, intervals, plan, noise_for(log, intervals, seq))
+
+
+def block_length(log, opts: Options) -> float:
+    """Rest blocks of at least opts.block_s and opts.block_samples: the live view's cadence at high
+    rates, and a bounded number of updates a second of log at low rates."""
+    return max(opts.block_s, opts.block_samples * log.dt)
+
+
+def noise_for(log, intervals, seq) -> Noise:
+    """The noise levels: the sequence file's where it gives them, else estimated from the rests."""
     gyro_psd, accel_psd = estimate_noise(log, intervals)
     source = "estimated from the rests"
     nz = seq.noise
@@ -81,8 +90,7 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
     if "accel_vrw_ug_rthz" in nz:
         accel_psd = np.full(3, (nz["accel_vrw_ug_rthz"] * params.UG) ** 2)
         source = "given"
-    noise = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source)
-    return Prepared(log, seq, intervals, plan, noise)
+    return Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source)
 
 
 def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin=None):
@@ -175,6 +183,8 @@ class OnlineFilter:
     def finish(self):
         """Relinearise to convergence. Returns (engine, stats, passes)."""
         opts = self.opts
+        if getattr(self, "replay_first", False):  # e.g. the noise levels changed (a followed log's end)
+            self._replay(self.events)
         for _ in range(opts.max_passes):
             d = self.drift()
             if d <= opts.converged_sigma:

@@ -36,6 +36,7 @@ class Sequence:
     positions: list[tuple[int, int]]
     scheme: str = "custom"  # a preset name, or "custom" for an explicit list
     noise: dict = field(default_factory=dict)  # optional user noise levels
+    early_stop: dict = field(default_factory=dict)  # optional early-stop targets per group (display units)
 
     def to_toml(self) -> str:
         s = self.site
@@ -130,7 +131,21 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         if v < 0:
             raise KfcalError(f"[noise] {k} must be >= 0", path=path)
         noise[k] = v
-    return Sequence(site, positions, scheme, noise)
+    from models.params import GROUPS
+
+    groups = {g.key for g in GROUPS}
+    es = doc.get("early_stop", {})
+    if not isinstance(es, dict):
+        raise KfcalError("[early_stop] must be a table", path=path)
+    early = {}
+    for k in es:
+        if k not in groups:
+            raise KfcalError(f"unknown [early_stop] group {k!r} (known: {', '.join(sorted(groups))})", path=path)
+        v = _number(es, k, path)
+        if v <= 0:
+            raise KfcalError(f"[early_stop] {k} must be > 0", path=path)
+        early[k] = v
+    return Sequence(site, positions, scheme, noise, early)
 
 
 def load_sequence(path: str | Path) -> Sequence:

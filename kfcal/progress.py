@@ -1,0 +1,58 @@
+"""Terminal progress and machine-readable events: viewers in the sense of :func:`kfcal.api.calibrate`."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+
+class Tee:
+    """Several viewers as one."""
+
+    def __init__(self, *viewers):
+        self.viewers = [v for v in viewers if v is not None]
+
+    def __getattr__(self, name):
+        def call(*a, **k):
+            for v in self.viewers:
+                getattr(v, name)(*a, **k)
+        return call
+
+
+class Progress:
+    """A bar on standard error: samples, positions, time left (redrawn at most 5 times a second)."""
+
+    def __init__(self, n_samples: int, n_positions: int, stream=sys.stderr):
+        self.n, self.P, self.stream = n_samples, n_positions, stream
+        self.t0 = time.monotonic()
+        self.last = 0.0
+        self.dt = None
+
+    def position(self, t0, t1, index, *a):
+        pass
+
+    def event(self, *a):
+        pass
+
+    def update(self, t, position, *a):
+        now = time.monotonic()
+        if now - self.last < 0.2 or t is None:
+            return
+        self.last = now
+        frac = min(1.0, (position + 1) / self.P)
+        el = now - self.t0
+        left = el * (1 - frac) / frac if frac > 0 else float("nan")
+        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
+        self.stream.write(f"\r[{bar}] position {position + 1}/{self.P}, t={t:.0f} s, ~{left:.0f} s left ")
+        self.stream.flush()
+
+    def final(self, *a):
+        self.stream.write("\r" + " " * 78 + "\r")
+        self.stream.flush()
+
+
+def json_emitter(stream=sys.stdout):
+    def emit(d: dict):
+        stream.write(json.dumps(d) + "\n")
+        stream.flush()
+    return emit
