@@ -41,7 +41,8 @@ CHECKPOINT_VERSION = 1
 class GrowingLog:
     """A CSV log being written: complete lines are parsed as they arrive (a thread reads the bytes)."""
 
-    def __init__(self, path: str, upto: int | None = None):
+    def __init__(self, path: str, resume_bytes: int = 0):
+        """``resume_bytes``: take the file's first bytes at once (a resumed run), then follow from there."""
         self.path = path
         self.q: queue.Queue = queue.Queue()
         self.eof = False  # standard input closed
@@ -65,9 +66,13 @@ class GrowingLog:
             except OSError as e:
                 raise KfcalError(f"cannot read: {e.strerror}", path=path) from None
         self._src = src
-        threading.Thread(target=self._reader, args=(src, upto), daemon=True).start()
+        if resume_bytes:
+            head = src.read(resume_bytes)
+            self.q.put(head)
+            self.poll()
+        threading.Thread(target=self._reader, args=(src,), daemon=True).start()
 
-    def _reader(self, src, upto):
+    def _reader(self, src):
         while True:
             chunk = src.read1(1 << 20) if hasattr(src, "read1") else src.read(1 << 20)
             if chunk:
@@ -177,7 +182,8 @@ DEFAULT_TARGETS = {"accel_scale": 5.0, "accel_bias": 5.0, "accel_misalignment": 
 class EarlyStop:
     """Stop once every targeted state is at its target or has settled short of it.
 
-    Settled: its sigma changed by less than ``settle_fraction`` over the last
+    Settled: every face has been on the slab, the state's sigma is below half
+    its prior, and it changed by less than ``settle_fraction`` over the last
     ``settle_positions`` positions (it is weakly observable from this
     scheme: reported, not waited for).  Weakly observable by design
     (``dgamma0``) is not targeted by default.
@@ -197,12 +203,16 @@ class EarlyStop:
                         out[params.INDEX[n]] = self.targets[g.key]
         return out
 
-    def status(self, sigma_history: list, fixed: np.ndarray) -> dict:
+    def status(self, sigma_history: list, fixed: np.ndarray, faces_down: set | None = None) -> dict:
+        """``faces_down``: the faces that have been on the slab so far.  Until all six have, every
+        axis has not yet seen both signs of gravity and a turn about it, so nothing counts as
+        settled short of its target."""
         tgt = self.state_targets()
         s = sigma_history[-1]
         met = (s <= tgt) | np.isnan(tgt) | fixed
         settled = np.zeros_like(met)
-        if len(sigma_history) > self.settle_positions:
+        covered = faces_down is None or len(faces_down) == 6
+        if covered and len(sigma_history) > self.settle_positions:
             old = sigma_history[-1 - self.settle_positions]
             # settled short of the target: observed (sigma below half its prior), no longer improving;
             # a state the scheme has not excited yet stays open
@@ -307,7 +317,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
     state = load_checkpoint(fs.resume) if fs.resume else None
     if state is not None and path == "-":
         raise KfcalError("--resume needs the log file, not standard input")
-    gl = GrowingLog(path)
+    gl = GrowingLog(path, state["consumed"] if state is not None else 0)
     intervals: list = []
     spikes = 0
     reanchored: list = []
@@ -320,11 +330,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
     latencies: list = []
     on_update, on_note = viewer_hooks(viewer)
     if state is not None:  # the samples up to the checkpoint come again from the file; the filter does not
-        target = state["consumed"]
-        while gl.consumed < target:
-            gl.poll()
-            time.sleep(0.005)
-        if gl.consumed != target or gl.lines != state["lines"]:
+        if gl.consumed != state["consumed"] or gl.lines != state["lines"]:
             raise KfcalError("the log does not match the checkpoint (it changed since)", path=path)
         spikes, reanchored, search, rest_rate, lim = (state["spikes"], state["reanchored"], state["search"],
                                                      state["rest_rate"], state["lim"])
@@ -410,7 +416,8 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
                     stop_reason = "interrupted"
                     break
                 if fs.early_stop is not None:
-                    early = fs.early_stop.status(of.sigma_history, of.fixed)
+                    early = fs.early_stop.status(of.sigma_history, of.fixed,
+                                                 {seq.positions[i][0] for i in range(len(intervals))})
                     adv = advise(of, seq, len(intervals), early["open"]) if not early["stop"] else []
                     if adv:
                         g, j, q = adv[0]

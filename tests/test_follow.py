@@ -1,0 +1,125 @@
+"""Following a growing log: the same result as the whole file, early stop, checkpoints and resume."""
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from kfcal.result import load_result, load_truth
+from models import params
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    d = tmp_path_factory.mktemp("follow")
+    run_cli("simulate", d, "--scheme", "24-position", "--static", "12", "--rate", "100", "--seed", "31")
+    run_cli("calibrate", d / "log.csv", "--sequence", d / "sequence.toml", "-o", d / "batch.json")
+    return d, load_result(d / "batch.json")
+
+
+def _writer(src, dst, seconds: float, chunks: int = 60):
+    """Write src into dst gradually (whole lines and a cut line at chunk ends, as a logger would)."""
+    data = src.read_bytes()
+    step = len(data) // chunks + 1
+    with open(dst, "wb") as f:
+        for k in range(0, len(data), step):
+            f.write(data[k:k + step])
+            f.flush()
+            time.sleep(seconds / chunks)
+
+
+def _follow_cmd(d, log, out, *extra):
+    return [sys.executable, "-m", "kfcal", "calibrate", str(log), "--sequence", str(d / "sequence.toml"),
+            "-o", str(out), "--follow", "--idle-timeout", "2", *map(str, extra)]
+
+
+def _same(a, b, tol=0.01):
+    z = np.abs(a.values - b.values) / b.sigma
+    assert z.max() < tol, dict(zip(params.NAMES, np.round(z, 4)))
+    np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-3)
+
+
+def test_follow_a_growing_file_equals_the_batch_run(tmp_path, sim):
+    d, batch = sim
+    live = tmp_path / "live.csv"
+    live.write_bytes(b"")
+    w = threading.Thread(target=_writer, args=(d / "log.csv", live, 3.0))
+    p = subprocess.Popen(_follow_cmd(d, live, tmp_path / "r.json", "--json-events"), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    w.start()
+    out, err = p.communicate(timeout=120)
+    w.join()
+    assert p.returncode == 0, err
+    events = [json.loads(x) for x in out.splitlines()]
+    assert [e["index"] for e in events if e["event"] == "position"] == list(range(1, 25))
+    assert events[-1]["event"] == "done" and events[-1]["complete"]
+    res = load_result(tmp_path / "r.json")
+    assert res.extra["follow"]["stop_reason"] == "end_of_sequence"
+    assert res.log["sha256"] == batch.log["sha256"]
+    _same(res, batch)
+
+
+def test_follow_standard_input(tmp_path, sim):
+    d, batch = sim
+    p = subprocess.run(_follow_cmd(d, "-", tmp_path / "r.json", "--quiet"), input=(d / "log.csv").read_bytes(),
+                       capture_output=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    _same(load_result(tmp_path / "r.json"), batch)
+
+
+def test_kill_and_resume_equals_uninterrupted(tmp_path, sim):
+    d, batch = sim
+    live, ck = tmp_path / "live.csv", tmp_path / "ck.pkl"
+    live.write_bytes(b"")
+    w = threading.Thread(target=_writer, args=(d / "log.csv", live, 6.0))
+    p = subprocess.Popen(_follow_cmd(d, live, tmp_path / "r1.json", "--checkpoint", ck, "--quiet"))
+    w.start()
+    time.sleep(4.0)  # about half the log written
+    p.send_signal(signal.SIGKILL)  # no chance to write anything more
+    p.wait()
+    assert ck.exists() and not (tmp_path / "r1.json").exists()
+    w.join()
+    r = subprocess.run(_follow_cmd(d, live, tmp_path / "r2.json", "--resume", ck, "--json-events"),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    ev = [json.loads(x) for x in r.stdout.splitlines()]
+    resumed = [e for e in ev if e["event"] == "resumed"][0]
+    assert 3 <= resumed["positions"] < 24  # it had kept the positions before the kill
+    assert [e["index"] for e in ev if e["event"] == "position"][0] == resumed["positions"] + 1
+    _same(load_result(tmp_path / "r2.json"), batch)
+
+
+def test_early_stop_48_rotation(tmp_path):
+    d = tmp_path / "es"
+    run_cli("simulate", d)
+    p = run_cli("calibrate", d / "log.csv", "--sequence", d / "sequence.toml", "-o", d / "r.json", "--follow",
+                "--idle-timeout", "1", "--early-stop")
+    res = load_result(d / "r.json")
+    info = res.extra["follow"]
+    assert info["stop_reason"] == "early_stop" and info["positions_done"] < 54
+    assert "next:" in p.stdout  # the advisor spoke after each position
+    truth = load_truth(d / "truth.json")
+    z = (res.values - truth) / res.sigma
+    assert np.abs(z).max() < 3, dict(zip(params.NAMES, np.round(z, 2)))
+    assert res.complete and any("early stop after" in w for w in res.warnings)
+
+
+def test_sigterm_while_following_writes_an_incomplete_result(tmp_path, sim):
+    d, _ = sim
+    live = tmp_path / "live.csv"
+    data = (d / "log.csv").read_bytes()
+    live.write_bytes(data[: len(data) // 2])  # half a log, and nothing more comes
+    p = subprocess.Popen(_follow_cmd(d, live, tmp_path / "r.json", "--idle-timeout", "60"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert p.stdout.readline().startswith("reading")
+    time.sleep(3.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    res = load_result(tmp_path / "r.json")
+    assert not res.complete and 3 < len(res.positions) < 24
