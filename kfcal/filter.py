@@ -23,6 +23,9 @@ from . import chi2, state
 from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
 from .plan import Noise, Plan
 from .propagate import propagate_block
+from .restupdate import rest_update, rest_update_args
+
+_REST_ARGS = rest_update_args()
 
 ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude sigma before the first anchor (replaced by it)
 PLACEMENT_FLOOR_ARCSEC = 0.01  # smallest placement repeatability used: keeps the covariance conditioned
@@ -111,6 +114,16 @@ class FastEngine:
             self._inject()
         return nis, True, parts
 
+    def update_rest(self, g_n, w_ie, blk, accel_R_block, gyro_R_block, gate):
+        """The rest block update (numba path of :meth:`update` with a RestMeasurement)."""
+        z = np.concatenate([blk.accel_mean / params.UG, blk.gyro_mean / params.DEG_PER_H])
+        Rd = np.concatenate([np.diag(accel_R_block) / params.UG**2, np.diag(gyro_R_block) / params.DEG_PER_H**2])
+        nis, na, ng, ok = rest_update(self.x, self.P, self.C_nom, self.theta_nom, g_n, w_ie, z, Rd,
+                                      np.inf if gate is None else gate, *_REST_ARGS)
+        if ok and not self.linearized:
+            self._inject()
+        return nis, ok, {"accel": na, "gyro": ng}
+
     def _inject(self) -> None:
         self.C_nom = exp_so3(self.x[state.ATT] * params.ARCSEC) @ self.C_nom
         self.theta_nom = self.theta_nom + self.x[state.PAR] * params.SCALE
@@ -135,6 +148,14 @@ class RunStats:
     rejected_blocks: set = field(default_factory=set)  # first sample index of each gated rest block
     stopped_at: int | None = None  # index of the first event not run, when asked to stop
     history: list = field(default_factory=list)  # (t, position, theta display, sigma display)
+
+
+def _account(stats, parts, t, ok, kind, blk):
+    for name, v in parts.items():
+        stats.nis.setdefault(name, []).append((t, v))
+    if not ok:
+        stats.rejected[kind] = stats.rejected.get(kind, 0) + 1
+        stats.rejected_blocks.add(blk.i0)
 
 
 def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None,
@@ -178,16 +199,18 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             blk = ev[1]
             p, t = blk.position, blk.t_end
             T = blk.n * log.dt
+            if type(engine) is FastEngine:
+                nis, ok, parts = engine.update_rest(g_n, w_ie, blk, accel_R / T, gyro_R / T, gate)
+                _account(stats, parts, t, ok, "rest", blk)
+                if on_update is not None:
+                    on_update(t, p, engine, "rest", parts, ok, gate)
+                continue
             m = RestMeasurement(
                 StaticMeasurement("accel", g_n, engine.C_nom, engine.theta_nom, blk.accel_mean, accel_R / T),
                 StaticMeasurement("gyro", w_ie, engine.C_nom, engine.theta_nom, blk.gyro_mean, gyro_R / T))
             g = gate
         nis, ok, parts = engine.update(m, g)
-        for name, v in parts.items():
-            stats.nis.setdefault(name, []).append((t, v))
-        if not ok:
-            stats.rejected[m.kind] = stats.rejected.get(m.kind, 0) + 1
-            stats.rejected_blocks.add(blk.i0)
+        _account(stats, parts, t, ok, m.kind, blk if kind == "static" else None)
         if on_update is not None:
             on_update(t, p, engine, m.kind, parts, ok, gate if m.kind == "rest" else None)
     return stats

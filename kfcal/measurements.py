@@ -51,13 +51,21 @@ class ContactMeasurement:
         C, theta = _true_of(x, self.C_nom, self.theta_nom)
         return log_so3(position_attitude(theta, *self.args) @ C.T) / ARCSEC
 
+    def linearize(self):
+        """(h(0), H(0)) with one evaluation of the contact geometry."""
+        Cc, Gamma = position_attitude_jacobian(self.theta_nom, *self.args)
+        r = log_so3(Cc @ self.C_nom.T)
+        return r / ARCSEC, self._H(r, Gamma, np.eye(3))
+
     def H(self, x):
         C, theta = _true_of(x, self.C_nom, self.theta_nom)
         Cc, Gamma = position_attitude_jacobian(theta, *self.args)
-        r = log_so3(Cc @ C.T)
+        return self._H(log_so3(Cc @ C.T), Gamma, _jl_phi(x))
+
+    def _H(self, r, Gamma, Jl):
         Hm = np.zeros((3, state.N))
         # d/d phi: Exp(r) Exp(-d) ; d/d theta: Exp(Gamma d) Exp(r)
-        Hm[:, state.ATT] = -jac_right_inv(r) @ _jl_phi(x)
+        Hm[:, state.ATT] = -jac_right_inv(r) @ Jl
         Hm[:, state.PAR] = jac_left_inv(r) @ Gamma * (params.SCALE / ARCSEC)
         return Hm
 

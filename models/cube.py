@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .params import FACE_SLICE
+from .rotations import skew
 
 OPPOSITE = {1: 6, 6: 1, 2: 4, 4: 2, 3: 5, 5: 3}
 NOMINAL_NORMALS = np.array(
@@ -71,7 +72,7 @@ def contact_C_b_s(theta: np.ndarray, face_on_slab: int, face_on_block: int, with
     p = b - bz * z
     up, Jp = _unit_and_jacobian(p)
     y = -up
-    x = np.cross(y, z)
+    x = np.array([y[1] * z[2] - y[2] * z[1], y[2] * z[0] - y[0] * z[2], y[0] * z[1] - y[1] * z[0]])
     C = np.vstack([x, y, z])
     if not with_jacobian:
         return C
@@ -80,7 +81,7 @@ def contact_C_b_s(theta: np.ndarray, face_on_slab: int, face_on_block: int, with
     dz = -Ja @ da
     dp = db - np.outer(z, z @ db + b @ dz) - bz * dz
     dy = -Jp @ dp
-    dx = np.cross(dy.T, z).T + np.cross(y, dz.T).T
+    dx = skew(y) @ dz - skew(z) @ dy  # d(y x z)
     dC = np.stack([dx.T, dy.T, dz.T], axis=1)  # (9, 3 rows, 3)
     return C, dC
 

@@ -7,6 +7,8 @@ within 1 ulp); ``nan``, ``inf`` and ``infinity`` (any case, signed) are read.
 """
 from __future__ import annotations
 
+import threading
+
 import numba
 import numpy as np
 
@@ -140,12 +142,46 @@ def _parse(buf, ncols, out, pow10):
     return row, OK, line, 0, i
 
 
+PARALLEL_BYTES = 8 << 20  # above this, two threads parse the two halves (the parser releases the GIL)
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_nl(buf):
+    n = 0
+    for c in buf:
+        if c == 10:
+            n += 1
+    return n
+
+
 def parse_rows(body, ncols: int = 7):
     """Parse CSV rows (no header) from bytes or a memoryview.
 
     Returns (data, status, line, cell, offset); line counts from 1 in body.
     """
     buf = np.frombuffer(body, dtype=np.uint8)
-    out = np.empty((int(np.count_nonzero(buf == 10)) + 1, ncols))
-    rows, status, line, cell, off = _parse(buf, ncols, out, _POW10)
-    return out[:rows], status, line, cell, off
+    n = buf.shape[0]
+    if n < PARALLEL_BYTES:
+        out = np.empty((_count_nl(buf) + 1, ncols))
+        rows, status, line, cell, off = _parse(buf, ncols, out, _POW10)
+        return out[:rows], status, line, cell, off
+    nl = np.flatnonzero(buf[n // 2:n // 2 + (1 << 20)] == 10)
+    cut = n // 2 + int(nl[0]) + 1 if nl.size else n
+    lines_a = _count_nl(buf[:cut])
+    out = np.empty((lines_a + _count_nl(buf[cut:]) + 1, ncols))
+    res = [None, None]
+
+    def run(k, b, o):
+        res[k] = _parse(b, ncols, o, _POW10)
+
+    th = threading.Thread(target=run, args=(1, buf[cut:], out[lines_a:]))
+    th.start()
+    run(0, buf[:cut], out[:lines_a + 1])
+    th.join()
+    rows_a, status, line, cell, off = res[0]
+    if status != OK:
+        return out[:rows_a], status, line, cell, off
+    rows_b, status, line, cell, off = res[1]
+    if rows_a != lines_a:  # blank lines in the first half: close the hole
+        out[rows_a:rows_a + rows_b] = out[lines_a:lines_a + rows_b]
+    return out[:rows_a + rows_b], status, line + lines_a if status != OK else line, cell, off + cut

@@ -81,3 +81,36 @@ def test_chi2_against_scipy():
         for x in (0.3, 3.0, 12.0, 45.0):
             assert abs(chi2.sf(x, k) - ref.sf(x, k)) <= 1e-12 * ref.sf(x, k) + 1e-16
         assert abs(chi2.isf(1e-6, k) - ref.isf(1e-6, k)) < 1e-9 * k
+
+
+@pytest.mark.parametrize("gated", [False, True])
+def test_numba_rest_update_matches_the_generic_update(gated):
+    """The fast engine's rest update (numba, sparse H) against the measurement objects' update."""
+    from kfcal.filter import FastEngine, _REST_ARGS
+    from kfcal.measurements import RestMeasurement
+    from kfcal.plan import StaticBlock
+    from kfcal.runner import prior
+
+    rng = np.random.default_rng(5)
+    t0, s0, fixed = prior("hexahedron")
+    th = _theta(9)
+    engines = []
+    for _ in range(2):
+        e = FastEngine(th, s0, fixed, theta_lin=th + params.to_si(rng.normal(0, 3, params.N_PARAMS)) * 0)
+        e.x = np.random.default_rng(1).normal(size=state.N)
+        e.C_nom = exp_so3([0.2, -0.4, 1.1])
+        engines.append(e)
+    g_n, w_ie = np.array([0, 0, 9.8]), omega_ie_n(0.7)
+    Ra, Rg = np.eye(3) * 1e-9, np.eye(3) * 1e-14
+    a_mean = engines[0].C_nom.T @ g_n + 1e-4
+    blk = StaticBlock(0, 0, 100, 1.0, 100, a_mean, engines[0].C_nom.T @ w_ie + 1e-8)
+    gate = 1e-3 if gated else None
+    nis1, ok1, p1 = engines[0].update_rest(g_n, w_ie, blk, Ra, Rg, gate)
+    e = engines[1]
+    m = RestMeasurement(StaticMeasurement("accel", g_n, e.C_nom, e.theta_nom, blk.accel_mean, Ra),
+                        StaticMeasurement("gyro", w_ie, e.C_nom, e.theta_nom, blk.gyro_mean, Rg))
+    nis2, ok2, p2 = e.update(m, gate)
+    assert ok1 == ok2 == (not gated)
+    assert abs(nis1 - nis2) <= 1e-9 * nis2 and abs(p1["accel"] - p2["accel"]) <= 1e-9 * p2["accel"]
+    np.testing.assert_allclose(engines[0].x, e.x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(engines[0].P, e.P, rtol=1e-8, atol=1e-10 * np.abs(e.P).max())
