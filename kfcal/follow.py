@@ -329,12 +329,13 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
     early = None
     latencies: list = []
     on_update, on_note = viewer_hooks(viewer)
+    nb = None
     if state is not None:  # the samples up to the checkpoint come again from the file; the filter does not
         if gl.consumed != state["consumed"] or gl.lines != state["lines"]:
             raise KfcalError("the log does not match the checkpoint (it changed since)", path=path)
         spikes, reanchored, search, rest_rate, lim = (state["spikes"], state["reanchored"], state["search"],
                                                      state["rest_rate"], state["lim"])
-        repaired = state["repaired"]
+        repaired, nb = state["repaired"], state["nb"]
         if lim is not None:
             repair_spikes(gl.log, 0, repaired, lim)
         intervals = state["intervals"]
@@ -343,33 +344,56 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
         gl.cleaner = state["cleaner"]
         emit({"event": "resumed", "positions": len(intervals), "t": float(gl.t[gl.n - 1]) if gl.n else 0.0})
     last_growth = time.monotonic()
-    nb = None
 
-    def process_rest(iv, final_now: bool):
-        nonlocal of, spikes, nb
+    live = {"p": None, "blocks": set()}  # the rest being processed while it goes on
+
+    def start_rest(iv):
+        """A new rest (it will be one: it already lasts min_static_s): check it, its move, contact."""
+        nonlocal of, nb
         log = gl.log
         intervals.append(iv)
         p = len(intervals) - 1
         check_position(log, seq, intervals, p)
         if of is None:
-            noise = noise_for(log, intervals, seq)
             nb = max(1, int(round(block_length(log, opts) / log.dt)))
-            of = OnlineFilter(log, seq, noise, opts, on_update, on_note)
-        nb = nb or max(1, int(round(block_length(log, opts) / log.dt)))
-        ev, sp, re = position_events(log, intervals, p, nb)
-        spikes += sp
+            of = OnlineFilter(log, seq, noise_for(log, intervals, seq), opts, on_update, on_note)
+        ev, _, re = position_events(log, intervals, p, nb)
         if re:
             reanchored.append(p)
         of.log = log
+        live["p"], live["blocks"] = p, set()
+        return of.add([e for e in ev if e[0] != "static"], position_done=False)
+
+    def rest_blocks(iv, final: bool):
+        """Blocks of the current rest not yet used: complete ones, or all of them at its end."""
+        nonlocal spikes
+        log = gl.log
+        p = live["p"]
+        intervals[p] = iv
+        ev, sp, _ = position_events(log, intervals, p, nb)
+        blocks = [e for e in ev if e[0] == "static" and e[1].i0 not in live["blocks"]]
+        if not final:
+            blocks = [e for e in blocks if e[1].i1 - e[1].i0 == nb]  # complete blocks only
+            blocks = blocks[:-1] if blocks and blocks[-1][1].i1 > iv.i1 - 1 else blocks
+        else:
+            spikes += sp
+        for e in blocks:
+            live["blocks"].add(e[1].i0)
+        tic = time.monotonic()
+        ok = of.add(blocks, position_done=final)
+        if blocks:
+            latencies.append(time.monotonic() - tic)
+        return ok
+
+    def end_rest(iv):
+        ok = rest_blocks(iv, True)
+        p = live["p"]
+        live["p"] = None
         if viewer is not None:
             show_position(viewer, seq, intervals, p)
-        tic = time.monotonic()
-        ok = of.add(ev)
-        latencies.append(time.monotonic() - tic)
-        sig = of.eng.sigma
         emit({"event": "position", "index": p + 1, "face_on_slab": seq.positions[p][0],
               "face_on_block": seq.positions[p][1], "t_start": iv.t0, "t_end": iv.t1,
-              "sigma": dict(zip(params.NAMES, map(float, sig)))})
+              "sigma": dict(zip(params.NAMES, map(float, of.eng.sigma)))})
         return ok
 
     while True:
@@ -406,13 +430,20 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
             trim = int(round(cfg.trim_s * fsz))
             for iv in found:
                 end_raw = iv.i1 + trim
-                if not (ended or end_raw + look < gl.n):  # the rule may still extend or merge it
+                final = ended or end_raw + look < gl.n  # else the rule may still extend or merge it
+                if live["p"] is None:
+                    if len(intervals) >= len(seq.positions):
+                        raise KfcalError(f"more rests in the log than the {len(seq.positions)} positions of the "
+                                         "sequence", path=path, time=iv.t0)
+                    if not start_rest(iv):
+                        stop_reason = "interrupted"
+                        break
+                if not final:
+                    if not rest_blocks(iv, False):
+                        stop_reason = "interrupted"
                     break
                 search = end_raw + 1
-                if len(intervals) >= len(seq.positions):
-                    raise KfcalError(f"more rests in the log than the {len(seq.positions)} positions of the sequence",
-                                     path=path, time=iv.t0)
-                if not process_rest(iv, ended):
+                if not end_rest(iv):
                     stop_reason = "interrupted"
                     break
                 if fs.early_stop is not None:
@@ -440,10 +471,10 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
                             "version": CHECKPOINT_VERSION, "path": path, "consumed": gl.consumed,
                             "lines": gl.lines, "spikes": spikes, "reanchored": reanchored, "search": search,
                             "rest_rate": rest_rate, "lim": lim, "repaired": repaired, "intervals": intervals,
-                            "filter": of, "cleaner": gl.cleaner})
+                            "filter": of, "cleaner": gl.cleaner, "nb": nb})
                     finally:
                         of.log, of.on_update, of.on_note = gl.log, on_update, on_note
-        if stop_reason is None and len(intervals) == len(seq.positions):
+        if stop_reason is None and len(intervals) == len(seq.positions) and live["p"] is None:
             stop_reason = "end_of_sequence"
         if stop_reason is None and ended:
             stop_reason = "interrupted" if STOP.is_set() else ("end_of_input" if gl.eof else "idle")
@@ -453,6 +484,8 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
             time.sleep(fs.poll_s)
     if of is None:
         raise KfcalError("no complete rest in the log: nothing to calibrate", path=path)
+    if live["p"] is not None:  # stopped during a rest: what it had of it stays
+        intervals.pop() if not live["blocks"] else None
     log = gl.log
     # the final passes with the noise of all rests (the batch run's), as a whole file would give
     of.log = log

@@ -156,8 +156,9 @@ class OnlineFilter:
         self.stats = run_plan(self.eng, Plan(events=merge_rests(events, self.stats.rejected_blocks)), self.log,
                               self.seq, self.noise, stats=_replay_stats(self.stats), gating=False)
 
-    def add(self, new_events: list) -> bool:
-        """Run one position's events (its move, anchor or contact, and rest blocks)."""
+    def add(self, new_events: list, position_done: bool = True) -> bool:
+        """Run events of a position (its move, anchor or contact, rest blocks); with ``position_done``
+        (its last events) the relinearisation check follows."""
         st = run_plan(self.eng, Plan(events=new_events), self.log, self.seq, self.noise, self.on_update,
                       stats=self.stats, gating=self.gating, should_stop=STOP.is_set)
         self.stats = st
@@ -166,6 +167,8 @@ class OnlineFilter:
             self.interrupted = True
             return False
         self.events += new_events
+        if not position_done:
+            return True
         d = self.drift()
         if d > self.opts.relinearize_sigma and self.restarts < self.opts.max_restarts:
             self.restarts += 1
