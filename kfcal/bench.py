@@ -14,6 +14,8 @@ and reports the median of ``--repeat`` runs after a warm-up:
 from __future__ import annotations
 
 import argparse
+
+import numpy as np
 import json
 import os
 import resource
@@ -23,6 +25,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from sequences.logs import SPIKE_STAT_SAMPLES
 
 
 def _make_log(rate: float, n: float, out: Path):
@@ -92,6 +96,80 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
     return n, time.perf_counter() - tic
 
 
+def _follow_latency(d: Path, speedup: float = 20.0) -> dict:
+    """Write the log into a file at ``speedup`` times its own rate while following it in this process.
+
+    Latency of an update: the wall time it was applied minus the time the
+    data it needed had been written (its block's last sample plus the
+    detector's look-ahead inside a rest: the trim and half the window).
+    """
+    import threading
+
+    from sequences.seqfile import load_sequence
+
+    from .follow import FollowSettings, follow
+    from .runner import Options
+
+    src = (d / "log.csv").read_bytes()
+    lines = src.split(b"\n")
+    header, rows = lines[0] + b"\n", lines[1:]
+    times = [float(r.split(b",", 1)[0]) for r in rows if r]
+    live = d / "live.csv"
+    live.write_bytes(header)
+    written: list = []  # (wall time, last sample time written)
+
+    def writer():
+        t_start = time.monotonic()
+        k, chunk = 0, 50
+        with open(live, "ab") as f:
+            while k < len(times):
+                due = t_start + times[min(k + chunk, len(times)) - 1] / speedup
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                f.write(b"\n".join(rows[k:k + chunk]) + b"\n")
+                f.flush()
+                k += chunk
+                written.append((time.monotonic(), times[min(k, len(times)) - 1]))
+
+    applied: list = []
+
+    class Recorder:
+        def position(self, *a):
+            pass
+
+        def event(self, *a):
+            pass
+
+        def final(self, *a):
+            pass
+
+        def update(self, t, p, *a):
+            applied.append((time.monotonic(), t))
+
+    th = threading.Thread(target=writer)
+    th.start()
+    opts = Options()
+    follow(str(live), load_sequence(d / "sequence.toml"), opts, FollowSettings(idle_s=1.0), Recorder())
+    th.join()
+    margin = opts.static.trim_s + opts.static.window_s / 2
+    from sequences.logs import SPIKE_STAT_SAMPLES
+
+    t_warm = SPIKE_STAT_SAMPLES * (times[1] - times[0]) + 1.0  # the spike test's statistics come first
+    lat, lat_start = [], []
+    for wall, t in applied:
+        if t is None:
+            continue
+        need = t + margin
+        w = next((w for w, tl in written if tl >= need), None)
+        if w is not None:
+            (lat if t > t_warm else lat_start).append(wall - w)
+    lat = np.array(lat)
+    return {"updates": int(lat.size), "median_ms": float(np.median(lat) * 1e3),
+            "p95_ms": float(np.percentile(lat, 95) * 1e3), "max_ms": float(lat.max() * 1e3),
+            "start_up_max_ms": float(max(lat_start) * 1e3) if lat_start else None}
+
+
 def _case(what: str, d: Path, repeat: int) -> dict:
     from .api import calibrate
     from .runner import Options, prepare, run_filter
@@ -120,6 +198,10 @@ def _case(what: str, d: Path, repeat: int) -> dict:
         for _ in range(repeat):
             samples, dt = _baseline(prep)
             times.append(dt)
+    elif what == "follow_latency":
+        r = _follow_latency(d)
+        return {"what": what, "samples": n_samples or 0, "median_s": r["median_ms"] / 1e3, "samples_per_s": 0.0,
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **r}
     elif what == "batch":
         for _ in range(repeat):
             t = time.perf_counter()
@@ -142,6 +224,7 @@ def main(argv=None) -> int:
     ap.add_argument("--what", nargs="+", default=["filter", "end_to_end", "end_to_end_rerun", "filterpy", "batch"])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", help="also write the rows to this file")
+    ap.add_argument("--no-latency", dest="latency", action="store_false", help="skip the follow-latency case")
     ap.add_argument("--case", nargs=2, metavar=("WHAT", "DIR"), help=argparse.SUPPRESS)
     ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -172,6 +255,20 @@ def main(argv=None) -> int:
                     rows.append(r)
                     print(f"{what:18s} {rate:8.0f} {r['samples']:10d} {r['median_s']:9.3f} "
                           f"{r['samples_per_s']:11.3g} {r['peak_rss_mb']:8.0f}", flush=True)
+    if a.latency:
+        with tempfile.TemporaryDirectory() as td:
+            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", "1000", "3e5", td], check=True,
+                           capture_output=True, env=env)
+            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", "follow_latency", td],
+                               capture_output=True, text=True, env=env)
+            if p.returncode == 0:
+                r = json.loads(p.stdout.strip().splitlines()[-1])
+                rows.append(r)
+                print(f"follow latency (1 kHz log written at 20x its rate): median {r['median_ms']:.0f} ms, "
+                      f"p95 {r['p95_ms']:.0f} ms, max {r['max_ms']:.0f} ms over {r['updates']} updates; "
+                      f"start-up (first {SPIKE_STAT_SAMPLES} samples) max {r['start_up_max_ms']:.0f} ms")
+            else:
+                print("follow latency failed:", p.stderr.strip().splitlines()[-1:])
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0

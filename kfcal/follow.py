@@ -298,6 +298,25 @@ def load_checkpoint(path: str) -> dict:
 
 # -- the follow loop -------------------------------------------------------------------------------
 
+def _warm_up():
+    """Load the compiled kernels before data arrive, so that the first update is not late."""
+    from .propagate import propagate_block
+    from .restupdate import rest_update, rest_update_args
+
+    from sequences.csvfast import _count_nl
+    from sequences.static import _moving_mean
+
+    z = np.zeros(params.N_PARAMS)
+    propagate_block(np.zeros((2, 3)), 0.01, z, np.eye(3), np.zeros(3), np.zeros(3))
+    rest_update(np.zeros(39), np.eye(39), np.eye(3), z, np.ones(3), np.ones(3), np.zeros(6), np.ones(6), 1.0,
+                *rest_update_args())
+    parse_rows(b"1,2,3,4,5,6,7\n")
+    _count_nl(np.zeros(2, np.uint8))
+    _moving_mean(np.zeros((4, 3)), 2)
+    log = ImuLog(np.arange(10.0), 1.0, np.zeros((10, 3)), np.zeros((10, 3)))
+    repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
+
+
 @dataclass
 class FollowSettings:
     idle_s: float = 10.0  # end when the log has not grown for this long
@@ -314,6 +333,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
 
     cfg: StaticConfig = opts.static
     emit = fs.events or (lambda d: None)
+    _warm_up()
     state = load_checkpoint(fs.resume) if fs.resume else None
     if state is not None and path == "-":
         raise KfcalError("--resume needs the log file, not standard input")
