@@ -134,16 +134,9 @@ def _follow_latency(d: Path, speedup: float = 20.0) -> dict:
 
     applied: list = []
 
-    class Recorder:
-        def position(self, *a):
-            pass
+    from .progress import NullViewer
 
-        def event(self, *a):
-            pass
-
-        def final(self, *a):
-            pass
-
+    class Recorder(NullViewer):
         def update(self, t, p, *a):
             applied.append((time.monotonic(), t))
 

@@ -6,6 +6,22 @@ import sys
 import time
 
 
+class NullViewer:
+    """The viewer interface that :func:`kfcal.api.calibrate` and the follower call; does nothing."""
+
+    def position(self, t0, t1, index, face_on_slab, face_on_block, C_b_n, heading_rad=0.0):
+        pass
+
+    def update(self, t, position, values, sigmas, kind, nis, gate, accepted):
+        pass
+
+    def event(self, t, position, text, level="INFO"):
+        pass
+
+    def final(self, t, position, values, sigmas, text):
+        pass
+
+
 class Tee:
     """Several viewers as one."""
 
@@ -19,7 +35,7 @@ class Tee:
         return call
 
 
-class Progress:
+class Progress(NullViewer):
     """A bar on standard error: samples, positions, time left (redrawn at most 5 times a second)."""
 
     def __init__(self, n_samples: int, n_positions: int, stream=sys.stderr):
@@ -27,12 +43,6 @@ class Progress:
         self.t0 = time.monotonic()
         self.last = 0.0
         self.dt = None
-
-    def position(self, t0, t1, index, *a):
-        pass
-
-    def event(self, *a):
-        pass
 
     def update(self, t, position, *a):
         now = time.monotonic()

@@ -237,17 +237,10 @@ def test_interrupt_mid_run_keeps_what_it_had(clean):
 
     d, _, res0 = clean
 
-    class Stopper:
+    from kfcal.progress import NullViewer
+
+    class Stopper(NullViewer):
         n = 0
-
-        def position(self, *a):
-            pass
-
-        def event(self, *a):
-            pass
-
-        def final(self, *a):
-            pass
 
         def update(self, *a):
             Stopper.n += 1
