@@ -68,8 +68,9 @@ def _calibrate(a) -> int:
             prep, of, info = follow(a.log, seq, opts, fs, viewer)
             eng, stats, passes = of.finish()
             if viewer is not None:
-                viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1,
-                             __import__("models.params", fromlist=["x"]).from_si(eng.theta), eng.sigma,
+                from models.params import from_si
+
+                viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, from_si(eng.theta), eng.sigma,
                              f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
             done_all = info["positions_done"] == info["positions_total"]
             warn = []

@@ -20,7 +20,7 @@ from models.contact import position_attitude
 from models.rotations import exp_so3
 
 from . import chi2, state
-from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
+from .measurements import ContactMeasurement
 from .plan import Noise, Plan
 from .propagate import propagate_block
 from .restupdate import rest_update, rest_update_args
@@ -199,16 +199,11 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             blk = ev[1]
             p, t = blk.position, blk.t_end
             T = blk.n * log.dt
-            if type(engine) is FastEngine:
-                nis, ok, parts = engine.update_rest(g_n, w_ie, blk, accel_R / T, gyro_R / T, gate)
-                _account(stats, parts, t, ok, "rest", blk)
-                if on_update is not None:
-                    on_update(t, p, engine, "rest", parts, ok, gate)
-                continue
-            m = RestMeasurement(
-                StaticMeasurement("accel", g_n, engine.C_nom, engine.theta_nom, blk.accel_mean, accel_R / T),
-                StaticMeasurement("gyro", w_ie, engine.C_nom, engine.theta_nom, blk.gyro_mean, gyro_R / T))
-            g = gate
+            nis, ok, parts = engine.update_rest(g_n, w_ie, blk, accel_R / T, gyro_R / T, gate)
+            _account(stats, parts, t, ok, "rest", blk)
+            if on_update is not None:
+                on_update(t, p, engine, "rest", parts, ok, gate)
+            continue
         nis, ok, parts = engine.update(m, g)
         _account(stats, parts, t, ok, m.kind, blk if kind == "static" else None)
         if on_update is not None:

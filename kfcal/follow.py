@@ -504,8 +504,8 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
             time.sleep(fs.poll_s)
     if of is None:
         raise KfcalError("no complete rest in the log: nothing to calibrate", path=path)
-    if live["p"] is not None:  # stopped during a rest: what it had of it stays
-        intervals.pop() if not live["blocks"] else None
+    if live["p"] is not None and not live["blocks"]:  # stopped as a rest began: nothing of it was used
+        intervals.pop()
     log = gl.log
     # the final passes with the noise of all rests (the batch run's), as a whole file would give
     of.log = log

@@ -16,6 +16,7 @@ from models.sensors import MISALIGNMENT_ENTRIES, triad
 
 from . import state
 from .filter import FastEngine, _nis
+from .measurements import RestMeasurement, StaticMeasurement
 
 
 class ReferenceEngine(FastEngine):
@@ -54,6 +55,13 @@ class ReferenceEngine(FastEngine):
             kf.predict()
         self.C_nom = C
         self.x, self.P = kf.x.ravel().copy(), kf.P.copy()
+
+    def update_rest(self, g_n, w_ie, blk, accel_R_block, gyro_R_block, gate):
+        """The rest block through the measurement objects and filterpy (not the numba kernel)."""
+        m = RestMeasurement(
+            StaticMeasurement("accel", g_n, self.C_nom, self.theta_nom, blk.accel_mean, accel_R_block),
+            StaticMeasurement("gyro", w_ie, self.C_nom, self.theta_nom, blk.gyro_mean, gyro_R_block))
+        return self.update(m, gate)
 
     def update(self, meas, gate):
         H0 = meas.H(np.zeros(state.N))
