@@ -40,6 +40,11 @@ def _calibrate(a) -> int:
 
     for s_ in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s_, stop)
+    want_viewer = a.rerun or a.rerun_connect or a.rerun_save or a.rerun_serve
+    if want_viewer:  # import the viewer (0.3 s) while the log is read: the parser releases the GIL
+        import threading
+
+        threading.Thread(target=_import_viewer, daemon=True).start()
     quiet = a.quiet or a.json_events
     emit = json_emitter() if a.json_events else None
     say = (lambda *x, **k: None) if quiet else print
@@ -47,12 +52,16 @@ def _calibrate(a) -> int:
     if a.json_events:
         emit({"event": "start", "log": a.log})
     viewer = None
-    if a.rerun or a.rerun_connect or a.rerun_save or a.rerun_serve:
+
+    def make_viewer():
+        if not want_viewer:
+            return None
         try:
             from viz.rerun_stream import RerunStream
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
-        viewer = RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
+        return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
+
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions)
     try:
         if a.follow:
@@ -65,6 +74,7 @@ def _calibrate(a) -> int:
                 es = EarlyStop(targets)
             fs = FollowSettings(idle_s=a.idle_timeout, early_stop=es, checkpoint=a.checkpoint, resume=a.resume,
                                 events=emit or (None if quiet else _print_event))
+            viewer = make_viewer()
             prep, of, info = follow(a.log, seq, opts, fs, viewer)
             eng, stats, passes = of.finish()
             if viewer is not None:
@@ -86,6 +96,7 @@ def _calibrate(a) -> int:
         else:
             log = read_log(a.log, strict=a.strict)
             seq = load_sequence(a.sequence)
+            viewer = make_viewer()
             prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \
                 Progress(len(log), len(seq.positions))
             v = Tee(viewer, prog) if (viewer or prog) else None
@@ -110,6 +121,13 @@ def _calibrate(a) -> int:
         print(f"kfcal: interrupted; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
         return 130 if STOP.is_set() else 0
     return 0
+
+
+def _import_viewer():
+    try:
+        import viz.rerun_stream  # noqa: F401
+    except ImportError:
+        pass
 
 
 def _targets(items) -> dict:
