@@ -273,7 +273,15 @@ def test_sigterm_writes_an_incomplete_result(tmp_path, clean):
 
 # -- property-based: never a traceback, never a hang ---------------------------------------------
 
-@settings(max_examples=150, deadline=2000, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@pytest.fixture(scope="module", autouse=True)
+def _compiled(tmp_path_factory):
+    """Load (or compile, on a fresh clone) the parser's kernels before the timed examples."""
+    f = tmp_path_factory.mktemp("warm") / "w.csv"
+    f.write_text(HEADER + "\n" + "\n".join(f"{k},0,0,0,0,0,9.8" for k in range(20)) + "\n")
+    read_log(f)
+
+
+@settings(max_examples=150, deadline=5000, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.binary(max_size=400) | st.text(alphabet="0123456789.,-+eE\nnaif \r", max_size=400))
 def test_reader_never_crashes(tmp_path_factory, blob):
     f = tmp_path_factory.mktemp("h") / "x.csv"

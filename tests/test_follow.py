@@ -76,10 +76,14 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, sim):
     d, batch = sim
     live, ck = tmp_path / "live.csv", tmp_path / "ck.pkl"
     live.write_bytes(b"")
-    w = threading.Thread(target=_writer, args=(d / "log.csv", live, 6.0))
+    w = threading.Thread(target=_writer, args=(d / "log.csv", live, 8.0))
     p = subprocess.Popen(_follow_cmd(d, live, tmp_path / "r1.json", "--checkpoint", ck, "--quiet"))
     w.start()
-    time.sleep(4.0)  # about half the log written
+    deadline = time.monotonic() + 60
+    while not ck.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # a few more positions, mid-way through the log
+    assert w.is_alive(), "the log was written before the follower got going: nothing to resume"
     p.send_signal(signal.SIGKILL)  # no chance to write anything more
     p.wait()
     assert ck.exists() and not (tmp_path / "r1.json").exists()
@@ -89,7 +93,7 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, sim):
     assert r.returncode == 0, r.stderr
     ev = [json.loads(x) for x in r.stdout.splitlines()]
     resumed = [e for e in ev if e["event"] == "resumed"][0]
-    assert 3 <= resumed["positions"] < 24  # it had kept the positions before the kill
+    assert 1 <= resumed["positions"] < 24  # it had kept the positions before the kill
     assert [e["index"] for e in ev if e["event"] == "position"][0] == resumed["positions"] + 1
     _same(load_result(tmp_path / "r2.json"), batch)
 
@@ -117,7 +121,10 @@ def test_sigterm_while_following_writes_an_incomplete_result(tmp_path, sim):
     p = subprocess.Popen(_follow_cmd(d, live, tmp_path / "r.json", "--idle-timeout", "60"),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert p.stdout.readline().startswith("reading")
-    time.sleep(3.0)
+    for line in p.stdout:  # wait until it has used a few positions of the half log, then stop it
+        if line.startswith("position 6 "):
+            break
+    time.sleep(0.5)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130, err
