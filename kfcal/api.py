@@ -16,6 +16,8 @@ from sequences.simulate import SimConfig, simulate_log
 from . import __version__
 from .result import CalibrationResult
 HEALTH_NIS_RATIO = 2.0  # mean NIS above twice its degrees of freedom: the filter disagrees with its data
+HEALTH_WINDOW = 20  # updates in the sliding window of the health check
+HEALTH_WINDOW_RATIO = 3.0  # a window's mean NIS above 3 times its dof (about 11 sigma of chi2(60)/20)
 
 from .runner import WEAK_RATIO, Options, prepare, prior, run_filter
 
@@ -128,6 +130,19 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     if prep.plan.reanchored:
         warnings.append("attitude chain re-anchored at position(s) "
                         + ", ".join(str(p + 1) for p in prep.plan.reanchored) + " after a gap while moving")
+    if stats is not None:  # a window of updates that disagrees with the data, even if the whole does not
+        for kind, v in stats.nis.items():
+            nis = np.array([x[1] for x in v])
+            if len(nis) >= HEALTH_WINDOW:
+                w = np.convolve(nis, np.ones(HEALTH_WINDOW) / HEALTH_WINDOW, mode="valid") / 3.0
+                k = int(np.argmax(w))
+                innov[kind]["worst_window_mean_nis"] = float(w[k] * 3.0)
+                t_w = v[k + HEALTH_WINDOW - 1][0]
+                innov[kind]["worst_window_end_s"] = None if t_w is None else float(t_w)
+                if w[k] > HEALTH_WINDOW_RATIO and np.mean(nis) <= HEALTH_NIS_RATIO * 3:
+                    where = f" ending at t={t_w:.1f} s" if t_w is not None else ""
+                    warnings.append(f"NOT TO BE TRUSTED: {HEALTH_WINDOW} consecutive {kind} updates{where} have a "
+                                    f"mean NIS of {w[k] * 3:.3g} where 3 is expected (a disturbance, or the model)")
     for kind, v in innov.items():
         if v["mean_nis"] is not None and v["mean_nis"] > HEALTH_NIS_RATIO * v["dof"]:
             warnings.append(f"NOT TO BE TRUSTED: the filter disagrees with its data: mean NIS of the {kind} updates "

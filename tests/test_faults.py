@@ -303,3 +303,21 @@ def test_sequence_parser_never_crashes(text):
         parse_sequence(text, "s.toml")
     except KfcalError as e:
         assert str(e).startswith("s.toml")
+
+
+def test_health_window_flags_a_disturbed_stretch():
+    """20 consecutive updates that disagree with the data are flagged even when the whole log's mean is fine."""
+    from kfcal.api import make_result, simulate
+    from kfcal.filter import RunStats
+    from kfcal.runner import Options, prepare, run_filter
+    from sequences.simulate import SimConfig
+
+    log, seq, _ = simulate(None, scheme="24-position", config=SimConfig(static_s=6, rate_hz=50, seed=2))
+    prep = prepare(log, seq, Options())
+    eng, stats, passes = run_filter(prep, Options())
+    ok = make_result(prep, eng.theta, eng.P[3:, 3:], stats, passes, "hexahedron", "filter")
+    assert not any("NOT TO BE TRUSTED" in w for w in ok.warnings)
+    fake = RunStats(nis={"accel": [(float(k), 3.0) for k in range(100)] + [(100.0 + k, 12.0) for k in range(20)]})
+    bad = make_result(prep, eng.theta, eng.P[3:, 3:], fake, passes, "hexahedron", "filter")
+    assert bad.innovations["accel"]["mean_nis"] < 6
+    assert any("20 consecutive accel updates ending at t=119.0 s" in w for w in bad.warnings), bad.warnings
