@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import hashlib
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,63 +67,127 @@ def _fail(msg, path, line=None):
     raise KfcalError(msg, path=path, line=line)
 
 
+READ_CHUNK = 16 << 20  # bytes parsed at a time: memory holds the samples, not the whole file
+
+
 def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01) -> ImuLog:
-    """Read a CSV log of either form (told apart by the header).
+    """Read a CSV log of either form (told apart by the header), chunk by chunk.
 
     Non-finite rows and exact duplicate rows are dropped and counted; a
     truncated last line is dropped and counted unless ``strict``; time
     running backwards, unknown columns or non-numeric cells raise KfcalError
-    naming the file and line.
+    naming the file and line.  Peak memory is the samples (seven doubles
+    each) plus one chunk.
     """
     p = Path(path)
     spath = str(p)
     try:
-        raw = p.read_bytes()
+        f = open(p, "rb")
+        size = os.fstat(f.fileno()).st_size
     except FileNotFoundError:
         _fail("no such file", spath)
     except OSError as e:
         _fail(f"cannot read: {e.strerror}", spath)
-    if not raw or re.search(rb"\S", raw) is None:
-        _fail("the file is empty", spath)
-    # the digest runs in a thread beside the parser (both release the GIL)
-    hasher = concurrent.futures.ThreadPoolExecutor(1)
-    digest_f = hasher.submit(lambda: hashlib.sha256(raw).hexdigest())
-    nl = raw.find(b"\n")
-    header = (raw if nl < 0 else raw[:nl]).decode("utf-8", "replace").strip().lstrip("\ufeff")
-    cols = tuple(c.strip() for c in header.split(","))
-    form = next((f for f, h in HEADERS.items() if cols == h), None)
-    if form is None:
-        if all(_is_number(c) for c in cols):
-            _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header)", spath, 1)
-        _fail(f"unknown columns {header!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values()) + ")", spath, 1)
-    body = memoryview(raw)[nl + 1:] if nl >= 0 else memoryview(b"")
-    faults = {}
-    # a last line without its newline may have been cut while being written
-    if len(body) and body[-1] != 10:
-        last_nl = raw.rfind(b"\n") - (nl + 1)
-        last = bytes(body[last_nl + 1:]).decode("utf-8", "replace")
-        n_last = 2 + raw.count(b"\n", nl + 1)
-        fields = last.split(",")
-        if len(fields) != 7 or not all(_is_number(f) for f in fields):
-            if strict:
-                _fail(f"truncated last line {last!r}", spath, n_last)
-            faults["truncated_last_line"] = 1
-            body = body[: last_nl + 1]
-    data, status, line, cell, off = parse_rows(body, 7)
-    if status != OK:
-        bad_line = bytes(body).split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
-        if status == BAD_COUNT:
-            n_cells = len(bad_line.split(","))
-            _fail(f"wrong number of cells: {n_cells} where 7 are expected", spath, line + 1)
-        bad = bad_line.split(",")[cell - 1] if cell - 1 < len(bad_line.split(",")) else ""
-        _fail(f"non-numeric cell {cell} {bad.strip()!r}", spath, line + 1)
-    if data.shape[0] == 0:
+    with f, concurrent.futures.ThreadPoolExecutor(1) as hasher:
+        sha = hashlib.sha256()  # updated in a thread, in order, beside the parser (both release the GIL)
+        head = f.read(READ_CHUNK)
+        if not head or re.search(rb"\S", head) is None and size <= len(head):
+            _fail("the file is empty", spath)
+        nl = head.find(b"\n")
+        header = (head if nl < 0 else head[:nl]).decode("utf-8", "replace").strip().lstrip("\ufeff")
+        cols = tuple(c.strip() for c in header.split(","))
+        form = next((fm for fm, h in HEADERS.items() if cols == h), None)
+        if form is None:
+            if all(_is_number(c) for c in cols):
+                _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header)", spath, 1)
+            _fail(f"unknown columns {header!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values())
+                  + ")", spath, 1)
+        hashing = [hasher.submit(sha.update, head)]
+        cleaner = RowCleaner(spath, form, max_bad_fraction)
+        rows_est = size / max(1.0, (len(head) - nl) / max(1, head.count(b"\n") - 1))
+        out = _Samples(max(1024, int(rows_est * 1.02)))
+        pending: list = []  # rows held until the sample interval is known (the first 1000 steps)
+        lines = 1  # lines taken so far (the header)
+        data_buf = head[nl + 1:] if nl >= 0 else b""
+
+        def take(rows, first_line, final=False):
+            pending.append((rows, first_line))
+            if cleaner.dt is None and sum(len(r) for r, _ in pending) <= DT_STEPS and not final:
+                return
+            if cleaner.dt is None:
+                cleaner.set_dt(np.vstack([r for r, _ in pending]))
+            for r, fl in pending:
+                out.add(*cleaner.to_increments(cleaner.feed(r, fl)))
+            pending.clear()
+
+        while True:
+            chunk = f.read(READ_CHUNK)
+            if chunk:
+                hashing.append(hasher.submit(sha.update, chunk))
+                data_buf = data_buf + chunk
+            last = data_buf.rfind(b"\n")
+            if last >= 0:
+                body = memoryview(data_buf)[:last + 1]
+                data, status, line, cell, _ = parse_rows(body, 7)
+                if status != OK:
+                    bad_line = bytes(body).split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
+                    if status == BAD_COUNT:
+                        _fail(f"wrong number of cells: {len(bad_line.split(','))} where 7 are expected", spath,
+                              lines + line)
+                    cells = bad_line.split(",")
+                    _fail(f"non-numeric cell {cell} {cells[cell - 1].strip() if cell - 1 < len(cells) else ''!r}",
+                          spath, lines + line)
+                if len(data):
+                    take(data, lines + 1)
+                lines += data_buf.count(b"\n", 0, last + 1)
+                data_buf = data_buf[last + 1:]
+            if not chunk:
+                break
+        if data_buf.strip():  # a last line without its newline may have been cut while being written
+            last_line = data_buf.decode("utf-8", "replace")
+            fields = last_line.split(",")
+            if len(fields) == 7 and all(_is_number(x) for x in fields):
+                take(np.array([[float(x) for x in fields]]), lines + 1)
+            elif strict:
+                _fail(f"truncated last line {last_line!r}", spath, lines + 1)
+            else:
+                cleaner.faults["truncated_last_line"] = 1
+        if pending:
+            take(np.empty((0, 7)), lines + 1, final=True)
+        for h in hashing:
+            h.result()
+    if out.n == 0:
         _fail("the file has a header but no samples", spath, 2)
-    if data.shape[1] != 7:
-        _fail(f"expected 7 cells per row, found {data.shape[1]}", spath, 2)
-    digest = digest_f.result()
-    hasher.shutdown()
-    return log_from_array(data, form, spath, digest, faults, max_bad_fraction)
+    if out.n < 2:
+        _fail("fewer than two valid samples", spath)
+    t, g, a = out.arrays()
+    return ImuLog(t, cleaner.dt, g, a, form, spath, sha.hexdigest(), cleaner.faults, cleaner.gaps)
+
+
+class _Samples:
+    """Growing sample arrays (preallocated from the file size; doubled if short)."""
+
+    def __init__(self, cap: int):
+        self.n, self.cap = 0, cap
+        self.t, self.g, self.a = np.empty(cap), np.empty((cap, 3)), np.empty((cap, 3))
+
+    def add(self, t, g, a):
+        k = len(t)
+        if self.n + k > self.cap:
+            cap = 2 * (self.n + k)
+            for name in ("t", "g", "a"):
+                old = getattr(self, name)
+                new = np.empty((cap,) + old.shape[1:])
+                new[:self.n] = old[:self.n]
+                setattr(self, name, new)
+            self.cap = cap
+        self.t[self.n:self.n + k], self.g[self.n:self.n + k], self.a[self.n:self.n + k] = t, g, a
+        self.n += k
+
+    def arrays(self):
+        if self.cap > 1.05 * self.n:  # give back what the estimate over-allocated
+            return self.t[:self.n].copy(), self.g[:self.n].copy(), self.a[:self.n].copy()
+        return self.t[:self.n], self.g[:self.n], self.a[:self.n]
 
 
 def _is_number(s: str) -> bool:
