@@ -54,7 +54,6 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
     import numpy as np
     from filterpy.kalman import ExtendedKalmanFilter
 
-    from models import params
     from models.contact import position_attitude
     from models.earth import omega_ie_n
 

@@ -11,7 +11,6 @@ at most a couple of seconds ahead), and the filter is the same
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import pickle
 import queue

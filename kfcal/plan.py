@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sequences.logs import GAP_FACTOR, ImuLog
+from sequences.logs import ImuLog
 from sequences.static import Interval
 
 SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike

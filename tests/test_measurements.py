@@ -40,7 +40,6 @@ def test_H_matches_finite_differences(k):
 
 
 def test_propagation_G_matches_finite_differences():
-    rng = np.random.default_rng(0)
     th = _theta(3)
     n, dt = 800, 0.005
     d = np.zeros((n, 3))
@@ -86,7 +85,7 @@ def test_chi2_against_scipy():
 @pytest.mark.parametrize("gated", [False, True])
 def test_numba_rest_update_matches_the_generic_update(gated):
     """The fast engine's rest update (numba, sparse H) against the measurement objects' update."""
-    from kfcal.filter import FastEngine, _REST_ARGS
+    from kfcal.filter import FastEngine
     from kfcal.measurements import RestMeasurement
     from kfcal.plan import StaticBlock
     from kfcal.runner import prior
