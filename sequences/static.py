@@ -69,7 +69,9 @@ def resting_rate(log: ImuLog, cfg: StaticConfig | None = None) -> np.ndarray:
     """
     cfg = cfg or StaticConfig()
     n = max(1, int(round(cfg.resting_rate_s * log.rate_hz)))
-    return np.median(log.gyro_rate[:n], axis=0)
+    r = np.median(log.gyro_rate[:n], axis=0)
+    # a log that starts moving gives no resting rate: then assume a small bias (navigation grade)
+    return r if np.linalg.norm(r) < 0.5 * np.radians(cfg.gyro_threshold_deg_s) else np.zeros(3)
 
 
 def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,

@@ -6,9 +6,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-
-
 def _find_shared() -> Path:
     for base in (Path(__file__).resolve().parents[1], Path.cwd()):
         for cand in (base.parent / "shared", base / "shared"):

@@ -134,3 +134,14 @@ def test_simulator_noise_free_statics_are_exact(short_sim):
         np.testing.assert_allclose(log.accel_rate[k], forward(th, "accel", C.T @ [0, 0, 9.79]), atol=1e-12)
         np.testing.assert_allclose(log.gyro_rate[k], forward(th, "gyro", C.T @ omega_ie_n(np.radians(30))),
                                    atol=1e-15)
+
+
+def test_detection_when_the_log_starts_moving(short_sim):
+    """A log whose first seconds are a move (the logger started late): the rests are still found."""
+    seq, log, truth = short_sim
+    from sequences.logs import ImuLog
+
+    i0 = int(round((truth.static_intervals[0][1] + 1.0) / log.dt))  # cut into the first move
+    cut = ImuLog(log.t[i0:], log.dt, log.dtheta[i0:].copy(), log.dvel[i0:].copy())
+    iv = detect_static(cut, seq.site.gravity_mps2)
+    assert len(iv) == len(seq.positions) - 1
