@@ -167,7 +167,8 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
             for i, ((a, b), iv) in enumerate(zip(s.positions, prep.intervals))],
         log={"path": log_.path, "sha256": log_.digest, "samples": len(log_), "rate_hz": log_.rate_hz,
              "form": log_.form},
-        noise={"source": prep.noise.source,
+        noise={"source": prep.noise.source if prep.noise.source != "placement estimated" else
+               "estimated from the rests; placement repeatability from the contact innovations",
                "gyro_arw_deg_rth": (np.sqrt(prep.noise.gyro_psd) * 180 / np.pi * 60).tolist(),
                "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
                "placement_arcsec": prep.noise.placement_arcsec},

@@ -77,6 +77,7 @@ def _calibrate(a) -> int:
             viewer = make_viewer()
             prep, of, info = follow(a.log, seq, opts, fs, viewer)
             eng, stats, passes = of.finish()
+            prep.noise = of.noise
             if viewer is not None:
                 from models.params import from_si
 

@@ -95,7 +95,9 @@ class FastEngine:
             h0, H = meas.h(x0), meas.H(x0)
         y = meas.z - h0 - H @ self.x
         S = H @ self.P @ H.T + meas.R
-        return y, H, 0.5 * (S + S.T)
+        S = 0.5 * (S + S.T)
+        self.last_innovation = (y, S)
+        return y, H, S
 
     def update(self, meas, gate: float | None):
         """Joseph-form update. Returns (NIS, accepted, {part: NIS of that part})."""
@@ -147,6 +149,7 @@ class RunStats:
     rejected: dict = field(default_factory=dict)  # kind -> count of gated updates
     rejected_blocks: set = field(default_factory=set)  # first sample index of each gated rest block
     stopped_at: int | None = None  # index of the first event not run, when asked to stop
+    contacts: list = field(default_factory=list)  # (innovation, its predicted variances) of each contact, arcsec
     history: list = field(default_factory=list)  # (t, position, theta display, sigma display)
 
 
@@ -206,6 +209,9 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             continue
         nis, ok, parts = engine.update(m, g)
         _account(stats, parts, t, ok, m.kind, blk if kind == "static" else None)
+        if kind == "contact":
+            y, S = engine.last_innovation
+            stats.contacts.append((y.copy(), np.diag(S).copy()))
         if on_update is not None:
             on_update(t, p, engine, m.kind, parts, ok, gate if m.kind == "rest" else None)
     return stats

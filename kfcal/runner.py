@@ -195,6 +195,7 @@ class OnlineFilter:
             self.lin = self.eng.theta.copy()
             self.passes.append({"after_event": len(self.events) - 1, "kind": "final", "moved_sigma": d})
             self._replay(self.events)
+        self._placement_from_contacts()
         d = self.drift()
         if d > opts.converged_sigma and not self.interrupted:
             # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
@@ -214,6 +215,48 @@ class OnlineFilter:
         return self.eng, self.stats, self.passes
 
 
+    def _placement_from_contacts(self):
+        """Estimate the placement repeatability when the contact innovations say it was too small.
+
+        The contact innovations' squares against their predicted variances: a
+        ratio above PLACEMENT_RATIO (about 4 sigma for 50 positions) means the
+        placement is worse than assumed.  The excess variance is split between
+        the two contacts each innovation sees, the data are run again, and so on
+        until the ratio is near one (at most 6 times).  Not for the traditional
+        model (its misfit is the faces', not the placement's), nor when the
+        sequence file gives the repeatability.
+        """
+        if self.opts.model == "traditional" or "placement_arcsec" in self.seq.noise or self.interrupted:
+            return
+        from dataclasses import replace as dc_replace
+
+        for _ in range(6):
+            c = self.stats.contacts
+            if len(c) < PLACEMENT_MIN_CONTACTS:
+                return
+            r = np.concatenate([y * y for y, _ in c])
+            v = np.concatenate([vv for _, vv in c])
+            ratio = float(np.mean(r / v))  # 1 when the contact innovations are as predicted
+            if ratio < (PLACEMENT_RATIO if self.noise.source != "placement estimated" else 1.1):
+                return
+            w = 1.0 / v**2  # var(y^2) = 2 v^2: the tight (late) contacts carry the estimate
+            excess = float(np.sum(w * (r - v)) / np.sum(w))
+            old = max(self.noise.placement_arcsec, 0.01)
+            new = float(np.sqrt(old**2 + max(excess, 0.0) / 2.0))
+            self.noise = dc_replace(self.noise, placement_arcsec=new, source="placement estimated")
+            self.passes.append({"kind": "placement", "contact_ratio": float(ratio), "placement_arcsec": new})
+            self._replay(self.events)
+            for _ in range(self.opts.max_passes):  # relinearise about the new noise's estimate
+                if self.drift() <= self.opts.converged_sigma:
+                    break
+                self.lin = self.eng.theta.copy()
+                self._replay(self.events)
+
+
+PLACEMENT_MIN_CONTACTS = 8
+PLACEMENT_RATIO = 1.5
+
+
 def split_by_position(events: list) -> list[list]:
     """The plan's events grouped per position (each group starts with its move or anchor)."""
     groups: list = []
@@ -230,7 +273,9 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
     for group in split_by_position(prep.plan.events):
         if not of.add(group):
             break
-    return of.finish()
+    out = of.finish()
+    prep.noise = of.noise  # the placement repeatability may have been estimated
+    return out
 
 
 def _time_of(log, events) -> float:

@@ -138,3 +138,17 @@ def test_cli_usage_errors(tmp_path):
     assert len(p.stderr.strip().splitlines()) == 1
     p = run_cli("calibrate", check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def test_placement_repeatability_is_estimated(tmp_path):
+    """A cube placed against the block with 3 arcsec repeatability, and a sequence file that does not say so:
+    the contact innovations reveal it, kfcal estimates it and stays consistent with the truth."""
+    d = _simulate(tmp_path, "placement", ["--placement", "3", "--seed", "6"])
+    run_cli("calibrate", d / "log.csv", "--sequence", d / "sequence.toml", "-o", d / "r.json")
+    res = load_result(d / "r.json")
+    assert 2.1 < res.noise["placement_arcsec"] < 3.9, res.noise
+    assert 2.0 < res.innovations["contact"]["mean_nis"] < 4.0
+    truth = load_truth(d / "truth.json")
+    z = (res.values - truth) / res.sigma
+    assert np.abs(z).max() < 3, dict(zip(params.NAMES, np.round(z, 2)))
+    assert any(p["kind"] == "placement" for p in res.linearization)
