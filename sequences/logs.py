@@ -362,9 +362,11 @@ def repair_spikes(log: ImuLog, i0: int = 0, i1: int | None = None, limits=None) 
 
     A sample is a glitch when, on some channel, its deviation from the cubic
     through samples k-2, k-1, k+1, k+2 exceeds SPIKE_K robust sigmas (of that
-    deviation) and four times the local curvature on either side (so it is
-    not motion: even the start of a tumble is smooth at the sample rate, and
-    a real knock rings over several samples).  A glitch corrupts the whole
+    deviation) and four times the local curvature on either side, and its
+    second differences have a spike's +1, -2, +1 pattern (so it is not
+    motion: a tumble is smooth at the sample rate, a rate ramp that stops
+    makes a kink with one second difference, a real knock rings over
+    several samples).  A glitch corrupts the whole
     row, so all six channels of that sample are replaced.  Samples
     [i0, i1) are examined (each needs three neighbours on either side).
     Returns the number of samples repaired (counted in the result).
@@ -393,5 +395,12 @@ def _flag(x, lim, hit, lo, hi):
             if r > lim[j]:
                 c1 = abs(x[k - 3, j] - 2.0 * x[k - 2, j] + x[k - 1, j])
                 c2 = abs(x[k + 1, j] - 2.0 * x[k + 2, j] + x[k + 3, j])
-                if r > 4.0 * max(c1, c2):
+                # a spike's second differences go +1, -2, +1 around it; a kink of the motion (a rate
+                # ramp that ends) has one second difference only
+                d0 = x[k - 1, j] - 2.0 * x[k, j] + x[k + 1, j]
+                dm = x[k - 2, j] - 2.0 * x[k - 1, j] + x[k, j]
+                dp = x[k, j] - 2.0 * x[k + 1, j] + x[k + 2, j]
+                # (a spike s: r = s, second differences s, -2s, s)
+                pattern = dm * d0 < 0.0 and dp * d0 < 0.0 and abs(d0) > r and min(abs(dm), abs(dp)) > 0.5 * r
+                if r > 4.0 * max(c1, c2) and pattern:
                     hit[k] = True

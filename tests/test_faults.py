@@ -321,3 +321,22 @@ def test_health_window_flags_a_disturbed_stretch():
     bad = make_result(prep, eng.theta, eng.P[3:, 3:], fake, passes, "hexahedron", "filter")
     assert bad.innovations["accel"]["mean_nis"] < 6
     assert any("20 consecutive accel updates ending at t=119.0 s" in w for w in bad.warnings), bad.warnings
+
+
+def test_spike_repair_leaves_motion_kinks_alone():
+    """A trapezoidal turn (rate ramps that start and stop: kinks) is motion; a one-sample glitch is not."""
+    from sequences.logs import ImuLog, repair_spikes
+
+    dt, n = 0.005, 4000
+    rng = np.random.default_rng(3)
+    w = np.zeros(n)
+    w[1000:1200] = np.linspace(0, 1.0, 200)  # ramp up to 1 rad/s, hold, ramp down: four kinks
+    w[1200:1600] = 1.0
+    w[1600:1800] = np.linspace(1.0, 0, 200)
+    g = np.column_stack([np.zeros(n), np.zeros(n), w * dt]) + rng.normal(0, 2e-8, (n, 3))
+    a = np.tile([0, 0, 9.8 * dt], (n, 1)) + rng.normal(0, 7e-7, (n, 3))
+    log = ImuLog(np.arange(1, n + 1) * dt, dt, g.copy(), a.copy())
+    assert repair_spikes(log) == 0 and np.array_equal(log.dtheta, g)
+    g[1400, 0] += 1e-4  # a glitch while turning
+    log = ImuLog(np.arange(1, n + 1) * dt, dt, g.copy(), a.copy())
+    assert repair_spikes(log) == 1 and abs(log.dtheta[1400, 0]) < 1e-6
