@@ -102,35 +102,37 @@ def _follow_latency(d: Path, speedup: float = 20.0) -> dict:
     data it needed had been written (its block's last sample plus the
     detector's look-ahead inside a rest: the trim and half the window).
     """
-    import threading
-
     from sequences.seqfile import load_sequence
 
     from .follow import FollowSettings, follow
     from .runner import Options
 
     src = (d / "log.csv").read_bytes()
-    lines = src.split(b"\n")
-    header, rows = lines[0] + b"\n", lines[1:]
+    rows = src.split(b"\n")[1:]
     times = [float(r.split(b",", 1)[0]) for r in rows if r]
     live = d / "live.csv"
-    live.write_bytes(header)
-    written: list = []  # (wall time, last sample time written)
-
-    def writer():
-        t_start = time.monotonic()
-        k, chunk = 0, 50
-        with open(live, "ab") as f:
-            while k < len(times):
-                due = t_start + times[min(k + chunk, len(times)) - 1] / speedup
-                delay = due - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                f.write(b"\n".join(rows[k:k + chunk]) + b"\n")
-                f.flush()
-                k += chunk
-                written.append((time.monotonic(), times[min(k, len(times)) - 1]))
-
+    stamps = d / "written.txt"
+    # the writer is another process (as a logger is), so that it does not share this one's GIL
+    writer_code = f"""
+import time
+src = open({str(d / "log.csv")!r}, "rb").read().split(b"\\n")
+header, rows = src[0] + b"\\n", [r for r in src[1:] if r]
+times = [float(r.split(b",", 1)[0]) for r in rows]
+out = open({str(live)!r}, "wb"); out.write(header); out.flush()
+log = open({str(stamps)!r}, "w")
+t0 = time.monotonic(); k = 0
+while k < len(rows):
+    j = min(k + 50, len(rows))
+    delay = t0 + times[j - 1] / {speedup} - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+    out.write(b"\\n".join(rows[k:j]) + b"\\n"); out.flush()
+    log.write(f"{{time.monotonic()}} {{times[j - 1]}}\\n")
+    k = j
+log.close()
+"""
+    live.write_bytes(b"")
+    wp = subprocess.Popen([sys.executable, "-c", writer_code])
     applied: list = []
 
     from .progress import NullViewer
@@ -139,11 +141,10 @@ def _follow_latency(d: Path, speedup: float = 20.0) -> dict:
         def update(self, t, p, *a):
             applied.append((time.monotonic(), t))
 
-    th = threading.Thread(target=writer)
-    th.start()
     opts = Options()
     follow(str(live), load_sequence(d / "sequence.toml"), opts, FollowSettings(idle_s=1.0), Recorder())
-    th.join()
+    wp.wait()
+    written = [tuple(map(float, ln.split())) for ln in stamps.read_text().splitlines()]
     margin = opts.static.trim_s + opts.static.window_s / 2
     from sequences.logs import SPIKE_STAT_SAMPLES
 

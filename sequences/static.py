@@ -69,7 +69,7 @@ def resting_rate(log: ImuLog, cfg: StaticConfig | None = None) -> np.ndarray:
     """
     cfg = cfg or StaticConfig()
     n = max(1, int(round(cfg.resting_rate_s * log.rate_hz)))
-    r = np.median(log.gyro_rate[:n], axis=0)
+    r = np.median(log.dtheta[:n] / log.dt, axis=0)
     # a log that starts moving gives no resting rate: then assume a small bias (navigation grade)
     return r if np.linalg.norm(r) < 0.5 * np.radians(cfg.gyro_threshold_deg_s) else np.zeros(3)
 
@@ -87,8 +87,8 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
     if rest_rate is None:
         rest_rate = resting_rate(log, cfg)
     w = max(1, int(round(cfg.window_s * fs)))
-    wm = _moving_mean(log.gyro_rate[start:], w)
-    am = _moving_mean(log.accel_rate[start:], w)
+    wm = _moving_mean(log.dtheta[start:] / log.dt, w)  # the rates of the samples looked at only
+    am = _moving_mean(log.dvel[start:] / log.dt, w)
     # the resting rate is removed so that a tactical-grade bias does not look like motion
     wm -= rest_rate
     still = (np.linalg.norm(wm, axis=1) < np.radians(cfg.gyro_threshold_deg_s)) & (
