@@ -364,7 +364,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
         emit({"event": "resumed", "positions": len(intervals), "t": float(gl.t[gl.n - 1]) if gl.n else 0.0})
     last_growth = time.monotonic()
 
-    live = {"p": None, "blocks": set()}  # the rest being processed while it goes on
+    live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample
 
     def start_rest(iv):
         """A new rest (it will be one: it already lasts min_static_s): check it, its move, contact."""
@@ -380,24 +380,23 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
         if re:
             reanchored.append(p)
         of.log = log
-        live["p"], live["blocks"] = p, set()
+        live["p"], live["next"] = p, iv.i0
         return of.add([e for e in ev if e[0] != "static"], position_done=False)
 
     def rest_blocks(iv, final: bool):
-        """Blocks of the current rest not yet used: complete ones, or all of them at its end."""
+        """Blocks of the current rest not yet used: the complete ones while it goes on, all at its end."""
         nonlocal spikes
         log = gl.log
         p = live["p"]
         intervals[p] = iv
-        ev, sp, _ = position_events(log, intervals, p, nb)
-        blocks = [e for e in ev if e[0] == "static" and e[1].i0 not in live["blocks"]]
-        if not final:
-            blocks = [e for e in blocks if e[1].i1 - e[1].i0 == nb]  # complete blocks only
-            blocks = blocks[:-1] if blocks and blocks[-1][1].i1 > iv.i1 - 1 else blocks
+        ev, sp, _ = position_events(log, intervals, p, nb, blocks_from=live["next"], fold=final)
+        blocks = [e for e in ev if e[0] == "static"]
+        if not final:  # complete blocks that end inside the part of the rest that is certain
+            blocks = [e for e in blocks if e[1].i1 - e[1].i0 == nb and e[1].i1 <= iv.i1 - 1]
         else:
             spikes += sp
-        for e in blocks:
-            live["blocks"].add(e[1].i0)
+        if blocks:
+            live["next"] = blocks[-1][1].i1
         tic = time.monotonic()
         ok = of.add(blocks, position_done=final)
         if blocks:
@@ -503,7 +502,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
             time.sleep(fs.poll_s)
     if of is None:
         raise KfcalError("no complete rest in the log: nothing to calibrate", path=path)
-    if live["p"] is not None and not live["blocks"]:  # stopped as a rest began: nothing of it was used
+    if live["p"] is not None and live["next"] == intervals[-1].i0:  # stopped as a rest began: none of it used
         intervals.pop()
     log = gl.log
     # the final passes with the noise of all rests (the batch run's), as a whole file would give

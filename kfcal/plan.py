@@ -44,10 +44,15 @@ def _spike_mask(x: np.ndarray) -> np.ndarray:
     return np.all(np.abs(x - med) <= SPIKE_SIGMAS * mad, axis=1)
 
 
-def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int) -> tuple[list, int, bool]:
+def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blocks_from: int | None = None,
+                    fold: bool = True) -> tuple[list, int, bool]:
     """The events of position p: its move from p-1 (or an anchor), contact, rest blocks of nb samples.
 
-    Returns (events, spike samples dropped, re-anchored).
+    ``blocks_from``: the blocks start there (a rest followed while it goes on:
+    its first blocks were used already); ``fold``: a tail shorter than nb/2
+    joins the last block (off while the rest goes on, so that a complete
+    block is never taken back).  Returns (events, spike samples dropped,
+    re-anchored).
     """
     iv = intervals[p]
     events = []
@@ -68,8 +73,9 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int) -> 
     good = _spike_mask(rates)
     spikes = int(len(good) - np.count_nonzero(good))
     # block edges: blocks of nb samples, a short tail folded into the last block
-    edges = list(range(0, iv.n, nb))
-    if len(edges) > 1 and iv.n - edges[-1] < nb // 2:
+    b0 = 0 if blocks_from is None else blocks_from - iv.i0
+    edges = list(range(b0, iv.n, nb))
+    if fold and len(edges) > 1 and iv.n - edges[-1] < nb // 2:
         edges.pop()
     edges.append(iv.n)
     rates[~good] = 0.0
