@@ -415,10 +415,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
         return ok
 
     while True:
-        try:
-            new = gl.poll()
-        except KfcalError:
-            raise
+        new = gl.poll()
         now = time.monotonic()
         if new:
             last_growth = now
