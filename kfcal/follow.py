@@ -303,7 +303,7 @@ def _warm_up():
     from .restupdate import rest_update, rest_update_args
 
     from sequences.csvfast import _count_nl
-    from sequences.static import _moving_mean
+    from sequences.static import _still
 
     z = np.zeros(params.N_PARAMS)
     propagate_block(np.zeros((2, 3)), 0.01, z, np.eye(3), np.zeros(3), np.zeros(3))
@@ -311,7 +311,7 @@ def _warm_up():
                 *rest_update_args())
     parse_rows(b"1,2,3,4,5,6,7\n")
     _count_nl(np.zeros(2, np.uint8))
-    _moving_mean(np.zeros((4, 3)), 2)
+    _still(np.zeros((4, 3)), np.zeros((4, 3)), 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
     log = ImuLog(np.arange(10.0), 1.0, np.zeros((10, 3)), np.zeros((10, 3)))
     repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
 

@@ -43,15 +43,34 @@ class Interval:
 
 
 @numba.njit(cache=True, nogil=True)
-def _moving_mean(x, w):
-    """Centred moving mean over w samples of each column (edges: the window is clipped)."""
+def _still(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
+    """At rest, sample by sample: |moving mean of the gyro rate - rest_rate| < thr_g and
+    | |moving mean of the specific force| - g | < thr_a (one pass, no N x 3 temporaries)."""
+    wm = _moving_mean_scaled(dtheta, w, 1.0 / dt)
+    am = _moving_mean_scaled(dvel, w, 1.0 / dt)
+    n = dtheta.shape[0]
+    out = np.empty(n, np.bool_)
+    for i in range(n):
+        sg = 0.0
+        sa = 0.0
+        for j in range(3):
+            d = wm[i, j] - rest_rate[j]
+            sg += d * d
+            sa += am[i, j] * am[i, j]
+        out[i] = np.sqrt(sg) < thr_g and abs(np.sqrt(sa) - gravity) < thr_a
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _moving_mean_scaled(x, w, scale):
+    """Centred moving mean of x * scale over w samples (edges: the window is clipped), as float64."""
     n, m = x.shape
-    out = np.empty_like(x)
+    out = np.empty((n, m))
     lo_off = (w - 1) // 2
+    c = np.zeros(n + 1)
     for j in range(m):
-        c = np.zeros(n + 1)
         for i in range(n):
-            c[i + 1] = c[i] + x[i, j]
+            c[i + 1] = c[i] + x[i, j] * scale
         for i in range(n):
             lo = max(0, i - lo_off)
             hi = min(n, lo + w)
@@ -87,13 +106,9 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
     if rest_rate is None:
         rest_rate = resting_rate(log, cfg)
     w = max(1, int(round(cfg.window_s * fs)))
-    wm = _moving_mean(log.dtheta[start:] / log.dt, w)  # the rates of the samples looked at only
-    am = _moving_mean(log.dvel[start:] / log.dt, w)
     # the resting rate is removed so that a tactical-grade bias does not look like motion
-    wm -= rest_rate
-    still = (np.linalg.norm(wm, axis=1) < np.radians(cfg.gyro_threshold_deg_s)) & (
-        np.abs(np.linalg.norm(am, axis=1) - gravity) < cfg.accel_threshold_mps2
-    )
+    still = _still(log.dtheta[start:], log.dvel[start:], log.dt, w, np.asarray(rest_rate, dtype=float),
+                   np.radians(cfg.gyro_threshold_deg_s), gravity, cfg.accel_threshold_mps2)
     # a gap of missing samples ends a static run only if the cube moved across it
     edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
     runs = [[int(s) + start, int(e) + start] for s, e in zip(edges[::2], edges[1::2])]
