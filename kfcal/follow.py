@@ -25,7 +25,8 @@ import numpy as np
 
 from models import params
 from sequences.csvfast import BAD_COUNT, OK, parse_rows
-from sequences.logs import HEADERS, SPIKE_STAT_SAMPLES, ImuLog, RowCleaner, repair_spikes, spike_limits
+from sequences.logs import (HEADERS, SPIKE_STAT_SAMPLES, ImuLog, RowCleaner, SampleBuffer, repair_spikes,
+                            spike_limits)
 from sequences.seqfile import Sequence
 from sequences.static import StaticConfig, check_position, detect_static, resting_rate
 
@@ -51,10 +52,7 @@ class GrowingLog:
         self.sha = hashlib.sha256()
         self.form = None
         self.cleaner: RowCleaner | None = None
-        self.pending: list = []  # parsed rows waiting for the sample interval
-        self.cap = 0
-        self.n = 0
-        self.t = self.dtheta = self.dvel = None
+        self.samples = SampleBuffer(1 << 16)
         if path == "-":
             src = sys.stdin.buffer
         else:
@@ -64,7 +62,6 @@ class GrowingLog:
                 raise KfcalError("no such file", path=path) from None
             except OSError as e:
                 raise KfcalError(f"cannot read: {e.strerror}", path=path) from None
-        self._src = src
         if resume_bytes:
             head = src.read(resume_bytes)
             self.q.put(head)
@@ -122,52 +119,29 @@ class GrowingLog:
         if status != OK:
             what = "wrong number of cells" if status == BAD_COUNT else f"non-numeric cell {cell}"
             raise KfcalError(what, path=self.path, line=first + line - 1)
-        self.lines += len(rows)
-        self.pending.append((rows, first))
-        if self.cleaner.dt is None and sum(len(r) for r, _ in self.pending) <= 1001 and not self.eof:
-            return 0  # the sample interval needs the first 1000 steps
-        if self.cleaner.dt is None:
-            self.cleaner.set_dt(np.vstack([r for r, _ in self.pending]))
-        n0 = self.n
-        for rows, first in self.pending:
-            out = self.cleaner.feed(rows, first)
-            if len(out):
-                self._append(*self.cleaner.to_increments(out))
-        self.pending = []
-        return self.n - n0
+        self.lines += body.count(b"\n")
+        return self._add(self.cleaner.push(rows, first, final=self.eof))
 
     def flush_pending(self):
         """At the end: samples still waiting for the sample interval."""
-        if self.pending and self.cleaner is not None:
-            if self.cleaner.dt is None:
-                self.cleaner.set_dt(np.vstack([r for r, _ in self.pending]))
-            for rows, first in self.pending:
-                out = self.cleaner.feed(rows, first)
-                if len(out):
-                    self._append(*self.cleaner.to_increments(out))
-            self.pending = []
+        if self.cleaner is not None:
+            self._add(self.cleaner.push(np.empty((0, 7)), self.lines + 1, final=True))
 
-    def _append(self, t, g, a):
-        k = len(t)
-        if self.n + k > self.cap:
-            cap = max(1 << 16, 2 * (self.n + k))
-            for name, shape in (("t", (cap,)), ("dtheta", (cap, 3)), ("dvel", (cap, 3))):
-                new = np.empty(shape)
-                old = getattr(self, name)
-                if old is not None:
-                    new[:self.n] = old[:self.n]
-                setattr(self, name, new)
-            self.cap = cap
-        self.t[self.n:self.n + k] = t
-        self.dtheta[self.n:self.n + k] = g
-        self.dvel[self.n:self.n + k] = a
-        self.n += k
+    def _add(self, pieces) -> int:
+        n0 = self.samples.n
+        for tga in pieces:
+            self.samples.add(*tga)
+        return self.samples.n - n0
+
+    @property
+    def n(self) -> int:
+        return self.samples.n
 
     @property
     def log(self) -> ImuLog:
-        c = self.cleaner
-        return ImuLog(self.t[:self.n], c.dt, self.dtheta[:self.n], self.dvel[:self.n], self.form, self.path,
-                      self.sha.hexdigest(), c.faults, c.gaps)
+        c, b = self.cleaner, self.samples
+        return ImuLog(b.t[:b.n], c.dt, b.g[:b.n], b.a[:b.n], self.form, self.path, self.sha.hexdigest(),
+                      c.faults, c.gaps)
 
 
 # -- early stop and advice -------------------------------------------------------------------------
@@ -361,7 +335,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
         of = state["filter"]
         of.log, of.on_update, of.on_note = gl.log, on_update, on_note
         gl.cleaner = state["cleaner"]
-        emit({"event": "resumed", "positions": len(intervals), "t": float(gl.t[gl.n - 1]) if gl.n else 0.0})
+        emit({"event": "resumed", "positions": len(intervals), "t": float(gl.samples.t[gl.n - 1]) if gl.n else 0.0})
     last_growth = time.monotonic()
 
     live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample

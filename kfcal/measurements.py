@@ -111,11 +111,6 @@ class StaticMeasurement:
         return h, Hm
 
 
-def contact_attitude(theta, heading_rad, face_on_slab, face_on_block):
-    """C_b^n a position gives (re-exported for the engines)."""
-    return position_attitude(theta, heading_rad, face_on_slab, face_on_block)
-
-
 class RestMeasurement:
     """Accelerometer and gyro block means of a rest as one 6-dim update (accel rows first).
 

@@ -20,7 +20,3 @@ SCALE = np.concatenate([[params.ARCSEC] * 3, params.SCALE])  # SI per state unit
 INDEX = {n: i for i, n in enumerate(NAMES)}
 # gyro triad (scale, bias, misalignment) columns, in state indices
 GYRO = slice(PAR.start + params.SLICES["gyro_scale"].start, PAR.start + params.SLICES["gyro_misalignment"].stop)
-
-
-def index(name: str) -> int:
-    return INDEX[name]

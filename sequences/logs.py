@@ -105,20 +105,13 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         hashing = [hasher.submit(sha.update, head)]
         cleaner = RowCleaner(spath, form, max_bad_fraction)
         rows_est = size / max(1.0, (len(head) - nl) / max(1, head.count(b"\n") - 1))
-        out = _Samples(max(1024, int(rows_est * 1.02)))
-        pending: list = []  # rows held until the sample interval is known (the first 1000 steps)
+        out = SampleBuffer(max(1024, int(rows_est * 1.02)))
         lines = 1  # lines taken so far (the header)
         data_buf = head[nl + 1:] if nl >= 0 else b""
 
         def take(rows, first_line, final=False):
-            pending.append((rows, first_line))
-            if cleaner.dt is None and sum(len(r) for r, _ in pending) <= DT_STEPS and not final:
-                return
-            if cleaner.dt is None:
-                cleaner.set_dt(np.vstack([r for r, _ in pending]))
-            for r, fl in pending:
-                out.add(*cleaner.to_increments(cleaner.feed(r, fl)))
-            pending.clear()
+            for tga in cleaner.push(rows, first_line, final):
+                out.add(*tga)
 
         while True:
             chunk = f.read(READ_CHUNK)
@@ -152,8 +145,7 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
                 _fail(f"truncated last line {last_line!r}", spath, lines + 1)
             else:
                 cleaner.faults["truncated_last_line"] = 1
-        if pending:
-            take(np.empty((0, 7)), lines + 1, final=True)
+        take(np.empty((0, 7)), lines + 1, final=True)
         for h in hashing:
             h.result()
     if out.n == 0:
@@ -164,7 +156,7 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
     return ImuLog(t, cleaner.dt, g, a, form, spath, sha.hexdigest(), cleaner.faults, cleaner.gaps)
 
 
-class _Samples:
+class SampleBuffer:
     """Growing sample arrays (preallocated from the file size; doubled if short)."""
 
     def __init__(self, cap: int):
@@ -222,6 +214,7 @@ class RowCleaner:
         self.faults: dict = {}
         self.gaps: list = []  # (sample index after the gap, missing seconds)
         self.first_bad_line: int | None = None
+        self.pending: list = []  # (rows, first line) held by push() until the sample interval is known
 
     def set_dt(self, data: np.ndarray) -> None:
         t = data[np.isfinite(data).all(axis=1), 0][:DT_STEPS + 1]
@@ -307,24 +300,26 @@ class RowCleaner:
             self.n_out += len(out)
         return out
 
+    def push(self, rows: np.ndarray, first_line: int, final: bool = False) -> list:
+        """Rows as they come: held until the sample interval is known (the first DT_STEPS steps, or
+        all there is when ``final``), then cleaned.  Returns [(t, dtheta, dvel), ...] ready to append."""
+        self.pending.append((rows, first_line))
+        if self.dt is None:
+            if sum(len(r) for r, _ in self.pending) <= DT_STEPS and not final:
+                return []
+            data = np.vstack([r for r, _ in self.pending])
+            if not len(data):
+                return []
+            self.set_dt(data)
+        out = [self.to_increments(self.feed(r, fl)) for r, fl in self.pending if len(r)]
+        self.pending = []
+        return out
+
     def to_increments(self, rows: np.ndarray):
         """(t, dtheta, dvel) of cleaned rows."""
         if self.form == "rates":
             return rows[:, 0].copy(), rows[:, 1:4] * self.dt, rows[:, 4:7] * self.dt
         return rows[:, 0].copy(), np.ascontiguousarray(rows[:, 1:4]), np.ascontiguousarray(rows[:, 4:7])
-
-
-def log_from_array(data: np.ndarray, form: str, path: str = "<memory>", digest: str = "", faults=None,
-                   max_bad_fraction: float = 0.01) -> ImuLog:
-    """Build an :class:`ImuLog` from rows [time, 3 gyro, 3 accel] of ``form``; handles faults (RowCleaner)."""
-    c = RowCleaner(path, form, max_bad_fraction)
-    c.faults.update(faults or {})
-    c.set_dt(data)
-    rows = c.feed(data, 2)
-    if len(rows) < 2:
-        raise KfcalError("fewer than two valid samples", path=path)
-    t, g, a = c.to_increments(rows)
-    return ImuLog(t, c.dt, g, a, form, path, digest, c.faults, c.gaps)
 
 
 def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:

@@ -6,7 +6,6 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from kfcal.errors import KfcalError
 from models.earth import normal_gravity
@@ -157,7 +156,3 @@ def load_sequence(path: str | Path) -> Sequence:
     except (OSError, UnicodeDecodeError) as e:
         raise KfcalError(f"cannot read: {e}", path=str(p)) from None
     return parse_sequence(text, str(p))
-
-
-def positions_array(seq: Sequence) -> np.ndarray:
-    return np.array(seq.positions, dtype=int)

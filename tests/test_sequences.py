@@ -94,19 +94,17 @@ def test_static_detection_matches_truth(short_sim):
     match_positions(log, seq, iv)  # no error
 
 
-def test_matching_names_the_wrong_face(short_sim):
+@pytest.mark.parametrize("positions, message", [
+    ([(1, 2), (1, 5), (1, 4), (2, 1), (2, 3), (6, 2)], r"position 4 \(2, 1\): gravity says face 3 is on the slab"),
+    ([(1, 2), (1, 3), (1, 4), (3, 4), (3, 6), (6, 2)],
+     r"position 2 \(1, 3\): the gyros show a turn of \+(89|90)\.\d deg.*expects a turn of -90 deg"),
+])
+def test_matching_names_the_wrong_position(short_sim, positions, message):
+    """A face on the slab that gravity contradicts; a turn the gyros contradict."""
     seq, log, _ = short_sim
-    bad = Sequence(seq.site, [(1, 2), (1, 5), (1, 4), (2, 1), (2, 3), (6, 2)])
+    bad = Sequence(seq.site, positions)
     iv = detect_static(log, seq.site.gravity_mps2)
-    with pytest.raises(KfcalError, match=r"position 4 \(2, 1\): gravity says face 3 is on the slab"):
-        match_positions(log, bad, iv)
-
-
-def test_matching_names_the_wrong_turn(short_sim):
-    seq, log, _ = short_sim
-    bad = Sequence(seq.site, [(1, 2), (1, 3), (1, 4), (3, 4), (3, 6), (6, 2)])
-    iv = detect_static(log, seq.site.gravity_mps2)
-    with pytest.raises(KfcalError, match=r"position 2 \(1, 3\): the gyros show a turn of \+(89|90)\.\d deg.*expects a turn of -90 deg"):
+    with pytest.raises(KfcalError, match=message):
         match_positions(log, bad, iv)
 
 
