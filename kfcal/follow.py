@@ -139,9 +139,9 @@ class GrowingLog:
 
     @property
     def log(self) -> ImuLog:
-        c, b = self.cleaner, self.samples
-        return ImuLog(b.t[:b.n], c.dt, b.g[:b.n], b.a[:b.n], self.form, self.path, self.sha.hexdigest(),
-                      c.faults, c.gaps)
+        c = self.cleaner
+        return ImuLog(*self.samples.arrays()[:1], c.dt, *self.samples.arrays()[1:], self.form, self.path,
+                      self.sha.hexdigest(), c.faults, c.gaps)
 
 
 # -- early stop and advice -------------------------------------------------------------------------
@@ -276,17 +276,20 @@ def _warm_up():
     from .propagate import propagate_block
     from .restupdate import rest_update, rest_update_args
 
-    from sequences.csvfast import _count_nl
-    from sequences.static import _still
+    from sequences.static import _still_runs
+
+    from .plan import _block_sums
 
     z = np.zeros(params.N_PARAMS)
-    propagate_block(np.zeros((2, 3)), 0.01, z, np.eye(3), np.zeros(3), np.zeros(3))
+    buf = SampleBuffer(16)  # the layout of a followed log's arrays (views of one sample array)
+    buf.add(np.arange(10.0), np.zeros((10, 3)), np.zeros((10, 3)))
+    log = ImuLog(buf.arrays()[0], 1.0, *buf.arrays()[1:])
+    propagate_block(log.dtheta[:2], 0.01, z, np.eye(3), np.zeros(3), np.zeros(3))
     rest_update(np.zeros(39), np.eye(39), np.eye(3), z, np.ones(3), np.ones(3), np.zeros(6), np.ones(6), 1.0,
                 *rest_update_args())
     parse_rows(b"1,2,3,4,5,6,7\n")
-    _count_nl(np.zeros(2, np.uint8))
-    _still(np.zeros((4, 3)), np.zeros((4, 3)), 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
-    log = ImuLog(np.arange(10.0), 1.0, np.zeros((10, 3)), np.zeros((10, 3)))
+    _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
+    _block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
     repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
 
 
@@ -335,7 +338,7 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
         of = state["filter"]
         of.log, of.on_update, of.on_note = gl.log, on_update, on_note
         gl.cleaner = state["cleaner"]
-        emit({"event": "resumed", "positions": len(intervals), "t": float(gl.samples.t[gl.n - 1]) if gl.n else 0.0})
+        emit({"event": "resumed", "positions": len(intervals), "t": float(gl.samples.rows[gl.n - 1, 0]) if gl.n else 0.0})
     last_growth = time.monotonic()
 
     live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from sequences.logs import ImuLog
@@ -35,13 +36,33 @@ class Plan:
     unused_samples: int = 0
 
 
-def _spike_mask(x: np.ndarray) -> np.ndarray:
-    """Samples within SPIKE_SIGMAS robust sigmas of the rest's median (statistics on <= 4000 samples)."""
+def _spike_limits(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(median, SPIKE_SIGMAS robust sigmas) of a rest's samples, per channel (statistics on <= 4000)."""
     sub = x[:: max(1, len(x) // 4000)]
     med = np.median(sub, axis=0)
     mad = np.median(np.abs(sub - med), axis=0) * 1.4826
-    mad = np.where(mad > 0, mad, np.inf)
-    return np.all(np.abs(x - med) <= SPIKE_SIGMAS * mad, axis=1)
+    return med, SPIKE_SIGMAS * np.where(mad > 0, mad, np.inf)
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_sums(dvel, dtheta, edges, med, lim):
+    """Sums of [dvel, dtheta] over blocks edges[j]..edges[j+1] and their counts, leaving out samples
+    off the median by more than lim on any channel (spikes).  One pass, no temporaries."""
+    nb = edges.shape[0] - 1
+    sums = np.zeros((nb, 6))
+    counts = np.zeros(nb, np.int64)
+    for b in range(nb):
+        for i in range(edges[b], edges[b + 1]):
+            ok = True
+            for j in range(3):
+                if abs(dvel[i, j] - med[j]) > lim[j] or abs(dtheta[i, j] - med[j + 3]) > lim[j + 3]:
+                    ok = False
+            if ok:
+                for j in range(3):
+                    sums[b, j] += dvel[i, j]
+                    sums[b, j + 3] += dtheta[i, j]
+                counts[b] += 1
+    return sums, counts
 
 
 def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blocks_from: int | None = None,
@@ -68,24 +89,27 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
             events.append(("move", prev.i1, iv.i0, p))
     if events[-1][0] != "anchor":  # an anchor is its position's contact update
         events.append(("contact", p, iv.t0))
-    dt = log.dt
-    rates = np.hstack([log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]]) / dt
-    good = _spike_mask(rates)
-    spikes = int(len(good) - np.count_nonzero(good))
+    dvel, dtheta = log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]
+    # the spike statistics come from the whole rest, so a rest followed while it goes on gets the same
+    med_v, lim_v = _spike_limits(dvel)
+    med_g, lim_g = _spike_limits(dtheta)
     # block edges: blocks of nb samples, a short tail folded into the last block
     b0 = 0 if blocks_from is None else blocks_from - iv.i0
     edges = list(range(b0, iv.n, nb))
     if fold and len(edges) > 1 and iv.n - edges[-1] < nb // 2:
         edges.pop()
     edges.append(iv.n)
-    rates[~good] = 0.0
-    cs = np.concatenate([np.zeros((1, 6)), np.cumsum(rates, axis=0)])
-    cn = np.concatenate([[0], np.cumsum(good)])
-    e = np.array(edges)
-    sums, counts = cs[e[1:]] - cs[e[:-1]], cn[e[1:]] - cn[e[:-1]]
+    e = np.array(edges, dtype=np.int64)
+    med, lim = np.concatenate([med_v, med_g]), np.concatenate([lim_v, lim_g])
+    sums, counts = _block_sums(dvel, dtheta, e, med, lim)
+    if b0:  # spikes are counted over the whole rest
+        counts_all = _block_sums(dvel, dtheta, np.array([0, iv.n], dtype=np.int64), med, lim)[1]
+    else:
+        counts_all = counts
+    spikes = int(iv.n - counts_all.sum())
     for j in range(len(e) - 1):
         if counts[j]:
-            r = sums[j] / counts[j]
+            r = sums[j] / (counts[j] * log.dt)
             b1 = iv.i0 + int(e[j + 1])
             events.append(("static", StaticBlock(p, iv.i0 + int(e[j]), b1, float(log.t[b1 - 1]),
                                                  int(counts[j]), r[:3], r[3:])))

@@ -154,34 +154,50 @@ def _count_nl(buf):
     return n
 
 
-def parse_rows(body, ncols: int = 7):
-    """Parse CSV rows (no header) from bytes or a memoryview.
+MIN_ROW_BYTES = 14  # "0,0,0,0,0,0,0\n": no row of 7 cells is shorter
 
-    Returns (data, status, line, cell, offset); line counts from 1 in body.
+
+def max_rows(nbytes: int) -> int:
+    """The most rows (complete or partly written) that nbytes of CSV can hold."""
+    return nbytes // MIN_ROW_BYTES + 2
+
+
+def count_newlines(body) -> int:
+    """Newlines in bytes, a memoryview or a uint8 array."""
+    return int(_count_nl(np.frombuffer(body, dtype=np.uint8)))
+
+
+def parse_rows(body, ncols: int = 7, out: np.ndarray | None = None):
+    """Parse CSV rows (no header) from bytes, a memoryview or a uint8 array.
+
+    ``out``: where to write the rows, at least ``max_rows(len(body))`` of them; by default a new array
+    (its pages beyond the rows parsed are never touched, so they cost no memory).
+    Returns (data, status, line, cell, offset): data is a view of out; line is that of the error
+    (from 1 in body), or the number of lines parsed.
     """
     buf = np.frombuffer(body, dtype=np.uint8)
     n = buf.shape[0]
+    if out is None:
+        out = np.empty((max_rows(n), ncols))
     if n < PARALLEL_BYTES:
-        out = np.empty((_count_nl(buf) + 1, ncols))
         rows, status, line, cell, off = _parse(buf, ncols, out, _POW10)
         return out[:rows], status, line, cell, off
     nl = np.flatnonzero(buf[n // 2:n // 2 + (1 << 20)] == 10)
     cut = n // 2 + int(nl[0]) + 1 if nl.size else n
-    lines_a = _count_nl(buf[:cut])
-    out = np.empty((lines_a + _count_nl(buf[cut:]) + 1, ncols))
+    b_at = max_rows(cut)  # the second half's rows go there, then are moved up to the first half's
     res = [None, None]
 
     def run(k, b, o):
         res[k] = _parse(b, ncols, o, _POW10)
 
-    th = threading.Thread(target=run, args=(1, buf[cut:], out[lines_a:]))
+    th = threading.Thread(target=run, args=(1, buf[cut:], out[b_at:]))
     th.start()
-    run(0, buf[:cut], out[:lines_a + 1])
+    run(0, buf[:cut], out[:b_at])
     th.join()
     rows_a, status, line, cell, off = res[0]
     if status != OK:
         return out[:rows_a], status, line, cell, off
+    lines_a = line
     rows_b, status, line, cell, off = res[1]
-    if rows_a != lines_a:  # blank lines in the first half: close the hole
-        out[rows_a:rows_a + rows_b] = out[lines_a:lines_a + rows_b]
-    return out[:rows_a + rows_b], status, line + lines_a if status != OK else line, cell, off + cut
+    out[rows_a:rows_a + rows_b] = out[b_at:b_at + rows_b]
+    return out[:rows_a + rows_b], status, line + lines_a, cell, off + cut

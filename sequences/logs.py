@@ -7,7 +7,6 @@ interval that ends at ``time``.  In memory a log is always increments.
 """
 from __future__ import annotations
 
-import concurrent.futures
 import hashlib
 import os
 import re
@@ -19,7 +18,7 @@ import numpy as np
 
 from kfcal.errors import KfcalError
 
-from .csvfast import BAD_COUNT, OK, parse_rows
+from .csvfast import BAD_COUNT, OK, max_rows, parse_rows
 
 HEADERS = {
     "rates": ("time", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"),
@@ -70,14 +69,55 @@ def _fail(msg, path, line=None):
 READ_CHUNK = 16 << 20  # bytes parsed at a time: memory holds the samples, not the whole file
 
 
-def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01) -> ImuLog:
+def file_digest(path: str | Path):
+    """SHA-256 of a file, computed in a thread (hashlib releases the GIL): returns a Future of the hex digest.
+
+    Started before the heavy imports, it overlaps numba's start-up instead of the parsing."""
+    import threading
+
+    from concurrent.futures import Future
+
+    fut: Future = Future()
+
+    def run():
+        try:
+            sha = hashlib.sha256()
+            with open(path, "rb") as f:
+                while True:
+                    b = f.read(4 << 20)
+                    if not b:
+                        break
+                    sha.update(b)
+            fut.set_result(sha.hexdigest())
+        except BaseException as e:  # noqa: BLE001 - reported by the reader, which names the file
+            fut.set_exception(e)
+
+    threading.Thread(target=run, daemon=True).start()
+    return fut
+
+
+def _last_newline(buf: np.ndarray, n: int) -> int:
+    """Index of the last newline in buf[:n], or -1."""
+    lo = n
+    while lo > 0:
+        lo2 = max(0, lo - 65536)
+        w = np.flatnonzero(buf[lo2:lo] == 10)
+        if w.size:
+            return lo2 + int(w[-1])
+        lo = lo2
+    return -1
+
+
+def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01, digest=None) -> ImuLog:
     """Read a CSV log of either form (told apart by the header), chunk by chunk.
 
     Non-finite rows and exact duplicate rows are dropped and counted; a
     truncated last line is dropped and counted unless ``strict``; time
     running backwards, unknown columns or non-numeric cells raise KfcalError
-    naming the file and line.  Peak memory is the samples (seven doubles
-    each) plus one chunk.
+    naming the file and line.  Each chunk is parsed straight into the one
+    (N, 7) sample array and cleaned there, so peak memory is the samples
+    (seven doubles each) plus one chunk.  ``digest``: a Future of the file's
+    SHA-256 (:func:`file_digest`) when the caller started it early.
     """
     p = Path(path)
     spath = str(p)
@@ -88,10 +128,14 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         _fail("no such file", spath)
     except OSError as e:
         _fail(f"cannot read: {e.strerror}", spath)
-    with f, concurrent.futures.ThreadPoolExecutor(1) as hasher:
-        sha = hashlib.sha256()  # updated in a thread, in order, beside the parser (both release the GIL)
-        head = f.read(READ_CHUNK)
-        if not head or re.search(rb"\S", head) is None and size <= len(head):
+    with f:
+        if digest is None:
+            digest = file_digest(p)
+        buf = np.empty(READ_CHUNK, np.uint8)
+        mv = memoryview(buf)
+        fill = f.readinto(mv)
+        head = bytes(mv[:min(fill, 1 << 16)])
+        if not fill or re.search(rb"\S", bytes(mv[:fill])) is None and size <= fill:
             _fail("the file is empty", spath)
         nl = head.find(b"\n")
         header = (head if nl < 0 else head[:nl]).decode("utf-8", "replace").strip().lstrip("\ufeff")
@@ -102,84 +146,99 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
                 _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header)", spath, 1)
             _fail(f"unknown columns {header!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values())
                   + ")", spath, 1)
-        hashing = [hasher.submit(sha.update, head)]
         cleaner = RowCleaner(spath, form, max_bad_fraction)
-        rows_est = size / max(1.0, (len(head) - nl) / max(1, head.count(b"\n") - 1))
-        out = SampleBuffer(max(1024, int(rows_est * 1.02)))
+        nl_head = max(1, head.count(b"\n") - 1)
+        rows_est = size / max(1.0, (len(head) - nl) / nl_head)
+        # np.empty pages are only backed when written: a generous estimate costs no memory
+        out = SampleBuffer(int(rows_est * 1.1) + max_rows(READ_CHUNK))
         lines = 1  # lines taken so far (the header)
-        data_buf = head[nl + 1:] if nl >= 0 else b""
-
-        def take(rows, first_line, final=False):
-            for tga in cleaner.push(rows, first_line, final):
-                out.add(*tga)
-
+        keep = fill - (nl + 1)
+        buf[:keep] = buf[nl + 1:fill].copy()
+        fill, eof = keep, False
         while True:
-            chunk = f.read(READ_CHUNK)
-            if chunk:
-                hashing.append(hasher.submit(sha.update, chunk))
-                data_buf = data_buf + chunk
-            last = data_buf.rfind(b"\n")
-            if last >= 0:
-                body = memoryview(data_buf)[:last + 1]
-                data, status, line, cell, _ = parse_rows(body, 7)
-                if status != OK:
-                    bad_line = bytes(body).split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
-                    if status == BAD_COUNT:
-                        _fail(f"wrong number of cells: {len(bad_line.split(','))} where 7 are expected", spath,
-                              lines + line)
-                    cells = bad_line.split(",")
-                    _fail(f"non-numeric cell {cell} {cells[cell - 1].strip() if cell - 1 < len(cells) else ''!r}",
-                          spath, lines + line)
-                if len(data):
-                    take(data, lines + 1)
-                lines += data_buf.count(b"\n", 0, last + 1)
-                data_buf = data_buf[last + 1:]
-            if not chunk:
+            if not eof and fill < len(buf):
+                r = f.readinto(mv[fill:])
+                eof = r == 0
+                fill += r
+            last = _last_newline(buf, fill)
+            if last < 0:
+                if eof:
+                    break
+                if fill == len(buf):
+                    _fail(f"a line longer than {READ_CHUNK >> 20} MB", spath, lines + 1)
+                continue
+            body = buf[:last + 1]
+            dest = out.reserve(max_rows(len(body)))
+            parsed, status, line, cell, _ = parse_rows(body, 7, dest)
+            nrows = len(parsed)
+            if status != OK:
+                bad_line = body.tobytes().split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
+                if status == BAD_COUNT:
+                    _fail(f"wrong number of cells: {len(bad_line.split(','))} where 7 are expected", spath,
+                          lines + line)
+                cells = bad_line.split(",")
+                _fail(f"non-numeric cell {cell} {cells[cell - 1].strip() if cell - 1 < len(cells) else ''!r}",
+                      spath, lines + line)
+            if nrows:
+                out.commit(cleaner.clean_into(dest[:nrows], lines + 1, out))
+            lines += line
+            keep = fill - (last + 1)
+            buf[:keep] = buf[last + 1:fill].copy()
+            fill = keep
+            if eof and fill == 0:
                 break
-        if data_buf.strip():  # a last line without its newline may have been cut while being written
-            last_line = data_buf.decode("utf-8", "replace")
+        if fill and bytes(mv[:fill]).strip():  # a last line without its newline may have been cut while written
+            last_line = bytes(mv[:fill]).decode("utf-8", "replace")
             fields = last_line.split(",")
             if len(fields) == 7 and all(_is_number(x) for x in fields):
-                take(np.array([[float(x) for x in fields]]), lines + 1)
+                dest = out.reserve(1)
+                dest[0] = [float(x) for x in fields]
+                out.commit(cleaner.clean_into(dest[:1], lines + 1, out))
             elif strict:
                 _fail(f"truncated last line {last_line!r}", spath, lines + 1)
             else:
                 cleaner.faults["truncated_last_line"] = 1
-        take(np.empty((0, 7)), lines + 1, final=True)
-        for h in hashing:
-            h.result()
+        out.commit(cleaner.clean_into(out.reserve(0)[:0], lines + 1, out, final=True))
+        try:
+            sha = digest.result()
+        except OSError as e:
+            _fail(f"cannot read: {e.strerror}", spath)
     if out.n == 0:
         _fail("the file has a header but no samples", spath, 2)
     if out.n < 2:
         _fail("fewer than two valid samples", spath)
     t, g, a = out.arrays()
-    return ImuLog(t, cleaner.dt, g, a, form, spath, sha.hexdigest(), cleaner.faults, cleaner.gaps)
+    return ImuLog(t, cleaner.dt, g, a, form, spath, sha, cleaner.faults, cleaner.gaps)
 
 
 class SampleBuffer:
-    """Growing sample arrays (preallocated from the file size; doubled if short)."""
+    """The samples as one growing (cap, 7) array [t, dtheta, dvel] (rows parsed in place; doubled if short).
+
+    ``reserve(k)`` gives the free rows for k more (growing if needed), ``commit(k)`` takes k of them;
+    ``arrays()`` gives (t, dtheta, dvel) as views of the rows (no copy).
+    """
 
     def __init__(self, cap: int):
-        self.n, self.cap = 0, cap
-        self.t, self.g, self.a = np.empty(cap), np.empty((cap, 3)), np.empty((cap, 3))
+        self.n, self.rows = 0, np.empty((max(cap, 16), 7))
 
-    def add(self, t, g, a):
-        k = len(t)
-        if self.n + k > self.cap:
-            cap = 2 * (self.n + k)
-            for name in ("t", "g", "a"):
-                old = getattr(self, name)
-                new = np.empty((cap,) + old.shape[1:])
-                new[:self.n] = old[:self.n]
-                setattr(self, name, new)
-            self.cap = cap
-        self.t[self.n:self.n + k], self.g[self.n:self.n + k], self.a[self.n:self.n + k] = t, g, a
+    def reserve(self, k: int) -> np.ndarray:
+        if self.n + k > len(self.rows):
+            new = np.empty((2 * (self.n + k), 7))
+            new[:self.n] = self.rows[:self.n]
+            self.rows = new
+        return self.rows[self.n:self.n + k]
+
+    def commit(self, k: int) -> None:
         self.n += k
 
+    def add(self, t, g, a):
+        dest = self.reserve(len(t))
+        dest[:, 0], dest[:, 1:4], dest[:, 4:7] = t, g, a
+        self.n += len(t)
+
     def arrays(self):
-        if self.cap > 1.05 * self.n:  # give back what the estimate over-allocated
-            return self.t[:self.n].copy(), self.g[:self.n].copy(), self.a[:self.n].copy()
-        return self.t[:self.n], self.g[:self.n], self.a[:self.n]
+        r = self.rows[:self.n]
+        return r[:, 0], r[:, 1:4], r[:, 4:7]
 
 
 def _is_number(s: str) -> bool:
@@ -228,26 +287,37 @@ class RowCleaner:
         self.faults[key] = self.faults.get(key, 0) + n
 
     def feed(self, data: np.ndarray, first_line: int) -> np.ndarray:
-        """Clean rows whose first is file line ``first_line``; returns the sample rows (time, 6 values)."""
+        """Clean rows whose first is file line ``first_line``; returns the sample rows (time, 6 values):
+        ``data`` itself when it has no fault (the common case: no copy), else a new array."""
         if self.dt is None:
             self.set_dt(data)
         dt, path = self.dt, self.path
         n = len(data)
-        line = first_line + np.arange(n)
+        self.n_in += n
         finite = np.isfinite(data).all(axis=1)
         n_bad = int(n - np.count_nonzero(finite))
-        self.n_in += n
+        line = None  # file line of each row, built only when a fault needs it
         if n_bad:
+            line = first_line + np.flatnonzero(finite)
             if self.first_bad_line is None:
-                self.first_bad_line = int(line[~finite][0])
+                self.first_bad_line = int(first_line + np.flatnonzero(~finite)[0])
             self.n_bad += n_bad
             self._add("non_finite_rows", n_bad)
-            data, line = data[finite], line[finite]
+            data = data[finite]
         if self.n_bad > self.max_bad * max(self.n_in, 1000):
             raise KfcalError(f"{self.n_bad} of {self.n_in} rows hold NaN or infinite values (more than "
                              f"{self.max_bad:.0%}); first at this line", path=path, line=self.first_bad_line)
         if not len(data):
             return data
+        t = data[:, 0]
+        step = np.diff(t) if self.prev is None else np.diff(t, prepend=self.prev[0])
+        if not n_bad and step.size and step.min() > 0 and step.max() <= GAP_FACTOR * dt:
+            self._jitter(step)
+            self.prev = data[-1].copy()
+            self.n_out += len(data)
+            return data
+        if line is None:
+            line = first_line + np.arange(len(data))
         ext = data if self.prev is None else np.vstack([self.prev, data])
         t = ext[:, 0]
         d = np.diff(t)
@@ -290,15 +360,38 @@ class RowCleaner:
         if self.gaps:
             self.faults["gaps"] = len(self.gaps)
             self.faults["missing_samples"] = int(round(sum(g for _, g in self.gaps) / dt))
-        jit = np.abs(d[d <= GAP_FACTOR * dt] - dt)
-        if jit.size and jit.max() > 1e-3 * dt:
-            self.faults["timestamp_jitter_max_s"] = max(self.faults.get("timestamp_jitter_max_s", 0.0),
-                                                        float(jit.max()))
+        self._jitter(d[d <= GAP_FACTOR * dt])
         out = ext[off:]
         if len(out):
             self.prev = out[-1].copy()
             self.n_out += len(out)
         return out
+
+    def _jitter(self, steps: np.ndarray) -> None:
+        """Record the largest deviation of the time steps from the nominal interval (above 0.1 %)."""
+        if steps.size:
+            jit = max(abs(float(steps.max()) - self.dt), abs(float(steps.min()) - self.dt))
+            if jit > 1e-3 * self.dt:
+                self.faults["timestamp_jitter_max_s"] = max(self.faults.get("timestamp_jitter_max_s", 0.0), jit)
+
+    def clean_into(self, rows: np.ndarray, first_line: int, buf: "SampleBuffer", final: bool = False) -> int:
+        """Clean rows parsed in place at the end of ``buf`` and make them increments there.
+
+        Returns how many rows to commit (faults may drop rows or bridge lost ones)."""
+        if len(rows):
+            if self.dt is None:
+                self.set_dt(rows)
+            clean = self.feed(rows, first_line)
+            k = len(clean)
+            if clean is not rows:  # a fault changed the rows: write them back (a bridge may need room)
+                buf.reserve(k)[:] = clean
+        else:
+            k = 0
+        if final and self.dt is None:
+            raise KfcalError("cannot find the sample interval from the time column", path=self.path)
+        if self.form == "rates" and k:
+            buf.rows[buf.n:buf.n + k, 1:] *= self.dt
+        return k
 
     def push(self, rows: np.ndarray, first_line: int, final: bool = False) -> list:
         """Rows as they come: held until the sample interval is known (the first DT_STEPS steps, or
@@ -372,17 +465,17 @@ def repair_spikes(log: ImuLog, i0: int = 0, i1: int | None = None, limits=None) 
     if hi <= lo:
         return 0
     limits = limits or spike_limits(log)
-    hit = np.zeros(n, np.bool_)
-    for x, lim in zip((log.dtheta, log.dvel), limits):
-        _flag(x, lim, hit, lo, hi)
-    k = np.flatnonzero(hit)
+    k = np.union1d(_flag(log.dtheta, limits[0], lo, hi), _flag(log.dvel, limits[1], lo, hi))
     for x in (log.dtheta, log.dvel):
         x[k] = (-x[k - 2] + 4 * x[k - 1] + 4 * x[k + 1] - x[k + 2]) / 6.0
     return int(k.size)
 
 
 @numba.njit(cache=True, nogil=True)
-def _flag(x, lim, hit, lo, hi):
+def _flag(x, lim, lo, hi):
+    """Indices in [lo, hi) of samples that are glitches on some channel of x (see repair_spikes)."""
+    hit = np.empty(16, np.int64)
+    nh = 0
     for k in range(lo, hi):
         for j in range(x.shape[1]):
             p = (-x[k - 2, j] + 4.0 * x[k - 1, j] + 4.0 * x[k + 1, j] - x[k + 2, j]) / 6.0
@@ -398,4 +491,11 @@ def _flag(x, lim, hit, lo, hi):
                 # (a spike s: r = s, second differences s, -2s, s)
                 pattern = dm * d0 < 0.0 and dp * d0 < 0.0 and abs(d0) > r and min(abs(dm), abs(dp)) > 0.5 * r
                 if r > 4.0 * max(c1, c2) and pattern:
-                    hit[k] = True
+                    if nh == hit.shape[0]:
+                        grown = np.empty(2 * nh, np.int64)
+                        grown[:nh] = hit
+                        hit = grown
+                    hit[nh] = k
+                    nh += 1
+                    break
+    return hit[:nh]

@@ -43,40 +43,57 @@ class Interval:
 
 
 @numba.njit(cache=True, nogil=True)
-def _still(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
-    """At rest, sample by sample: |moving mean of the gyro rate - rest_rate| < thr_g and
-    | |moving mean of the specific force| - g | < thr_a (one pass, no N x 3 temporaries)."""
-    wm = _moving_mean_scaled(dtheta, w, 1.0 / dt)
-    am = _moving_mean_scaled(dvel, w, 1.0 / dt)
+def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
+    """Runs of samples at rest, as flat [start, end, start, end, ...] (end exclusive).
+
+    At rest: |moving mean of the gyro rate - rest_rate| < thr_g and | |moving mean of the specific
+    force| - g | < thr_a, over a centred window of w samples (clipped at the ends).  The window sums
+    are kept running: one pass, no N-long temporaries.
+    """
     n = dtheta.shape[0]
-    out = np.empty(n, np.bool_)
-    for i in range(n):
-        sg = 0.0
-        sa = 0.0
-        for j in range(3):
-            d = wm[i, j] - rest_rate[j]
-            sg += d * d
-            sa += am[i, j] * am[i, j]
-        out[i] = np.sqrt(sg) < thr_g and abs(np.sqrt(sa) - gravity) < thr_a
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _moving_mean_scaled(x, w, scale):
-    """Centred moving mean of x * scale over w samples (edges: the window is clipped), as float64."""
-    n, m = x.shape
-    out = np.empty((n, m))
+    runs = np.empty(64, np.int64)
+    k = 0
+    sg = np.zeros(3)
+    sa = np.zeros(3)
     lo_off = (w - 1) // 2
-    c = np.zeros(n + 1)
-    for j in range(m):
-        for i in range(n):
-            c[i + 1] = c[i] + x[i, j] * scale
-        for i in range(n):
-            lo = max(0, i - lo_off)
-            hi = min(n, lo + w)
+    cur_lo = 0
+    cur_hi = 0  # the sums hold samples [cur_lo, cur_hi)
+    start = -1
+    for i in range(n + 1):
+        still = False
+        if i < n:
+            hi = min(n, max(0, i - lo_off) + w)
             lo = max(0, hi - w)
-            out[i, j] = (c[hi] - c[lo]) / (hi - lo)
-    return out
+            while cur_hi < hi:
+                for j in range(3):
+                    sg[j] += dtheta[cur_hi, j]
+                    sa[j] += dvel[cur_hi, j]
+                cur_hi += 1
+            while cur_lo < lo:
+                for j in range(3):
+                    sg[j] -= dtheta[cur_lo, j]
+                    sa[j] -= dvel[cur_lo, j]
+                cur_lo += 1
+            scale = 1.0 / (dt * (hi - lo))
+            eg = 0.0
+            ea = 0.0
+            for j in range(3):
+                d = sg[j] * scale - rest_rate[j]
+                eg += d * d
+                ea += (sa[j] * scale) ** 2
+            still = np.sqrt(eg) < thr_g and abs(np.sqrt(ea) - gravity) < thr_a
+        if still and start < 0:
+            start = i
+        elif not still and start >= 0:
+            if k + 2 > runs.shape[0]:
+                grown = np.empty(2 * runs.shape[0], np.int64)
+                grown[:k] = runs[:k]
+                runs = grown
+            runs[k] = start
+            runs[k + 1] = i
+            k += 2
+            start = -1
+    return runs[:k]
 
 
 def resting_rate(log: ImuLog, cfg: StaticConfig | None = None) -> np.ndarray:
@@ -107,10 +124,9 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
         rest_rate = resting_rate(log, cfg)
     w = max(1, int(round(cfg.window_s * fs)))
     # the resting rate is removed so that a tactical-grade bias does not look like motion
-    still = _still(log.dtheta[start:], log.dvel[start:], log.dt, w, np.asarray(rest_rate, dtype=float),
-                   np.radians(cfg.gyro_threshold_deg_s), gravity, cfg.accel_threshold_mps2)
+    edges = _still_runs(log.dtheta[start:], log.dvel[start:], log.dt, w, np.asarray(rest_rate, dtype=float),
+                        np.radians(cfg.gyro_threshold_deg_s), gravity, cfg.accel_threshold_mps2)
     # a gap of missing samples ends a static run only if the cube moved across it
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
     runs = [[int(s) + start, int(e) + start] for s, e in zip(edges[::2], edges[1::2])]
     # a short blip (a spike, a knock) between two rests of the same attitude does not end the rest
     merged: list = []
