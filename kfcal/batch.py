@@ -21,7 +21,7 @@ from models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log
 from . import state
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
-from .propagate import propagate_block
+from .propagate import compose, prefetch
 
 ARC = params.ARCSEC
 GYRO_COLS = slice(params.SLICES["gyro_scale"].start, params.SLICES["gyro_misalignment"].stop)
@@ -92,9 +92,10 @@ class BatchProblem:
         # moves: integrated gyro against the geometry
         scale_g = params.SCALE[GYRO_COLS] / ARC
         col_of = {int(j): k for k, j in enumerate(self.free)}
+        ahead = prefetch([(i0, i1, prep.log.dtheta[i0:i1]) for i0, i1, _ in self.moves], dt, th,
+                         prep.noise.gyro_psd)
         for i0, i1, p in self.moves:
-            C_end, A, G, Q = propagate_block(prep.log.dtheta[i0:i1], dt, th, C[p - 1], self.w_ie,
-                                             prep.noise.gyro_psd)
+            C_end, A, G, Q = compose(ahead[i0, i1].result(), i1 - i0, dt, C[p - 1], self.w_ie)
             r = log_so3(C[p] @ C_end.T) / ARC
             Jm = jac_left_inv(r * ARC) @ dC[p] - jac_right_inv(r * ARC) @ (A @ dC[p - 1])
             Gs = G * scale_g

@@ -28,6 +28,9 @@ def _simulate(a) -> int:
 
 
 def _calibrate(a) -> int:
+    from sequences.filehash import file_digest
+
+    digest = None if a.follow else file_digest(a.log)  # hashed beside the imports
     from sequences.logs import read_log
     from sequences.seqfile import load_sequence
 
@@ -95,7 +98,7 @@ def _calibrate(a) -> int:
             res = make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, a.model, "filter", warn,
                               {"follow": info}, complete=done_all or info["stop_reason"] == "early_stop")
         else:
-            log = read_log(a.log, strict=a.strict)
+            log = read_log(a.log, strict=a.strict, digest=digest)
             seq = load_sequence(a.sequence)
             viewer = make_viewer()
             prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \

@@ -22,7 +22,7 @@ from models.rotations import exp_so3
 from . import chi2, state
 from .measurements import ContactMeasurement
 from .plan import Noise, Plan
-from .propagate import propagate_block
+from .propagate import compose, move_sums, prefetch
 from .restupdate import rest_update, rest_update_args
 
 _REST_ARGS = rest_update_args()
@@ -43,6 +43,8 @@ def _nis(meas, y, S):
 
 class FastEngine:
     """Error-state EKF with composed propagation (see module doc)."""
+
+    composes_moves = True  # propagate() takes a move's move_sums, which run_plan may compute ahead
 
     def __init__(self, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
                  theta_lin: np.ndarray | None = None):
@@ -74,8 +76,13 @@ class FastEngine:
         self.P[a, a] = Ht @ self.P[p, p] @ Ht.T + contact.R
         self.P = 0.5 * (self.P + self.P.T)
 
-    def propagate(self, dtheta: np.ndarray, dt: float, omega_ie_n: np.ndarray, gyro_psd: np.ndarray) -> None:
-        C_end, A, G, Q = propagate_block(dtheta, dt, self.theta_nom, self.C_nom, omega_ie_n, gyro_psd)
+    def propagate(self, dtheta: np.ndarray, dt: float, omega_ie_n: np.ndarray, gyro_psd: np.ndarray,
+                  sums=None) -> None:
+        """Over a move's gyro increments dtheta (n, 3) rad; ``sums``: its :func:`move_sums` at
+        theta_nom, if computed ahead."""
+        if sums is None:
+            sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd)
+        C_end, A, G, Q = compose(sums, dtheta.shape[0], dt, self.C_nom, omega_ie_n)
         Gs = G * (params.SCALE[params.SLICES["gyro_scale"].start:params.SLICES["gyro_misalignment"].stop]
                   / params.ARCSEC)
         a, g = state.ATT, state.GYRO
@@ -180,13 +187,21 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
     accel_R = np.diag(noise.accel_psd)
     gyro_R = np.diag(noise.gyro_psd)
     stats.stopped_at = None
+    ahead = {}
+    if engine.linearized and engine.composes_moves:
+        # about a fixed point the moves do not depend on the filter: compute them ahead, in threads
+        moves = [(ev[1], ev[2], log.dtheta[ev[1]:ev[2]]) for ev in plan.events if ev[0] == "move"]
+        if len(moves) > 1:
+            ahead = prefetch(moves, log.dt, engine.theta_nom, noise.gyro_psd)
     for k, ev in enumerate(plan.events):
         if should_stop is not None and should_stop():
             stats.stopped_at = k  # between events: the engine is consistent
             break
         kind = ev[0]
         if kind == "move":
-            engine.propagate(log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.gyro_psd)
+            f = ahead.get((ev[1], ev[2]))
+            args = (log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.gyro_psd)
+            engine.propagate(*args) if f is None else engine.propagate(*args, sums=f.result())
             continue
         if kind == "anchor":
             p = ev[1]

@@ -276,9 +276,7 @@ def _warm_up():
     from .propagate import propagate_block
     from .restupdate import rest_update, rest_update_args
 
-    from sequences.static import _still_runs
-
-    from .plan import _block_sums
+    from sequences.static import _still_runs, block_sums
 
     z = np.zeros(params.N_PARAMS)
     buf = SampleBuffer(16)  # the layout of a followed log's arrays (views of one sample array)
@@ -289,7 +287,7 @@ def _warm_up():
                 *rest_update_args())
     parse_rows(b"1,2,3,4,5,6,7\n")
     _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
-    _block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
+    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
     repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
 
 

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 from sequences.logs import ImuLog
-from sequences.static import Interval
+from sequences.static import Interval, block_sums
 
 SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike
 
@@ -42,27 +41,6 @@ def _spike_limits(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     med = np.median(sub, axis=0)
     mad = np.median(np.abs(sub - med), axis=0) * 1.4826
     return med, SPIKE_SIGMAS * np.where(mad > 0, mad, np.inf)
-
-
-@numba.njit(cache=True, nogil=True)
-def _block_sums(dvel, dtheta, edges, med, lim):
-    """Sums of [dvel, dtheta] over blocks edges[j]..edges[j+1] and their counts, leaving out samples
-    off the median by more than lim on any channel (spikes).  One pass, no temporaries."""
-    nb = edges.shape[0] - 1
-    sums = np.zeros((nb, 6))
-    counts = np.zeros(nb, np.int64)
-    for b in range(nb):
-        for i in range(edges[b], edges[b + 1]):
-            ok = True
-            for j in range(3):
-                if abs(dvel[i, j] - med[j]) > lim[j] or abs(dtheta[i, j] - med[j + 3]) > lim[j + 3]:
-                    ok = False
-            if ok:
-                for j in range(3):
-                    sums[b, j] += dvel[i, j]
-                    sums[b, j + 3] += dtheta[i, j]
-                counts[b] += 1
-    return sums, counts
 
 
 def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blocks_from: int | None = None,
@@ -101,9 +79,9 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
     edges.append(iv.n)
     e = np.array(edges, dtype=np.int64)
     med, lim = np.concatenate([med_v, med_g]), np.concatenate([lim_v, lim_g])
-    sums, counts = _block_sums(dvel, dtheta, e, med, lim)
+    sums, counts = block_sums(dvel, dtheta, e, med, lim)
     if b0:  # spikes are counted over the whole rest
-        counts_all = _block_sums(dvel, dtheta, np.array([0, iv.n], dtype=np.int64), med, lim)[1]
+        counts_all = block_sums(dvel, dtheta, np.array([0, iv.n], dtype=np.int64), med, lim)[1]
     else:
         counts_all = counts
     spikes = int(iv.n - counts_all.sum())
@@ -173,9 +151,10 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], tau_s: float = 0.1) -
         n = (iv.n // m) * m
         if n < 3 * m:
             continue
-        for x, out in ((log.dvel, acc), (log.dtheta, gyr)):
-            means = x[iv.i0:iv.i0 + n].reshape(-1, m, 3).sum(axis=1) / (m * log.dt)
-            d = np.diff(means, axis=0)
+        sums = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, n + 1, m),
+                          np.zeros(6), np.full(6, np.inf))[0]
+        for k, out in ((0, acc), (3, gyr)):
+            d = np.diff(sums[:, k:k + 3] / (m * log.dt), axis=0)
             # median of squared differences, scaled to the mean for Gaussian noise: robust to spikes
             out += np.median(d * d, axis=0) / 0.4549364231195728 * 0.5 * (len(d))
         cnt += n // m - 1

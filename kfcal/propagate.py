@@ -11,8 +11,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from models.rotations import _coeffs as _coeffs_py
 from models.rotations import exp_so3
 from models.sensors import MISALIGNMENT_ENTRIES, triad
+
+
+_coeffs = numba.njit(cache=True, inline="always")(_coeffs_py)
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True)
@@ -43,15 +47,7 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
         for i in range(3):
             th[i] = Minv[i, 0] * u[0] + Minv[i, 1] * u[1] + Minv[i, 2] * u[2]
         t2 = th[0] * th[0] + th[1] * th[1] + th[2] * th[2]
-        if t2 < 1e-8:
-            a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
-            b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
-            c = 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
-        else:
-            tn = np.sqrt(t2)
-            a = np.sin(tn) / tn
-            b = (1.0 - np.cos(tn)) / t2
-            c = (tn - np.sin(tn)) / (t2 * tn)
+        a, b, c = _coeffs(t2)
         K[0, 0] = 0.0
         K[0, 1] = -th[2]
         K[0, 2] = th[1]
@@ -88,22 +84,20 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
     return R, S, V, T, Qa
 
 
-def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.ndarray, omega_ie_n: np.ndarray,
-                    gyro_psd: np.ndarray):
-    """Propagate C_b^n over gyro increments ``dtheta`` (n, 3) rad, sample interval dt s.
-
-    theta: SI parameters used for compensation; C0: C_b^n before the block;
-    gyro_psd: white-noise density of the gyro outputs per axis, rad^2/s.
-    Returns (C_end, A, G, Q): C_b^n after the block; A (3, 3); G (3, 12) the
-    derivative of phi_end by the gyro triad's SI parameters (scale, bias,
-    misalignment); Q (3, 3) rad^2.
-    """
+def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.ndarray) -> tuple:
+    """The kernel's sums over gyro increments ``dtheta`` (n, 3) rad at interval dt s, compensated with
+    the SI parameters ``theta`` (gyro psd rad^2/s).  They do not depend on the attitude before the
+    move, so the moves of a pass about a fixed linearisation point can be computed ahead, in threads
+    (:func:`prefetch`)."""
     dK, B, M = triad(theta, "gyro")
     Minv = np.linalg.inv(M)
     Nl = Minv * (np.sqrt(np.asarray(gyro_psd) * dt) / (1.0 + dK))  # Minv diag(sigma/(1+dK))
-    R, S, V, T, Qa = _kernel(np.ascontiguousarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(),
-                             Minv, Nl)
-    n = dtheta.shape[0]
+    return _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl) + (dK, Minv)
+
+
+def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarray):
+    """(C_end, A, G, Q) of a move of n samples from :func:`move_sums`, starting at C_b^n = C0."""
+    R, S, V, T, Qa, dK, Minv = sums
     A = exp_so3(-omega_ie_n * (n * dt))
     L = A @ C0  # maps the accumulated body-frame sums into n at the block's end
     G = np.zeros((3, 12))
@@ -115,3 +109,31 @@ def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.nda
         G[:, 6 + k] = -s * (L @ V[j] @ Minv[:, i])
     Q = L @ Qa @ L.T
     return L @ R, A, G, 0.5 * (Q + Q.T)
+
+
+def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.ndarray, omega_ie_n: np.ndarray,
+                    gyro_psd: np.ndarray):
+    """Propagate C_b^n over gyro increments ``dtheta`` (n, 3) rad, sample interval dt s.
+
+    theta: SI parameters used for compensation; C0: C_b^n before the block;
+    gyro_psd: white-noise density of the gyro outputs per axis, rad^2/s.
+    Returns (C_end, A, G, Q): C_b^n after the block; A (3, 3); G (3, 12) the
+    derivative of phi_end by the gyro triad's SI parameters (scale, bias,
+    misalignment); Q (3, 3) rad^2.
+    """
+    return compose(move_sums(dtheta, dt, theta, gyro_psd), dtheta.shape[0], dt, C0, omega_ie_n)
+
+
+_POOL = None
+
+
+def prefetch(moves: list, dt: float, theta: np.ndarray, gyro_psd: np.ndarray) -> dict:
+    """Start :func:`move_sums` of each (i0, i1, dtheta) in ``moves`` on two threads (the kernel
+    releases the GIL, so they run beside the filter's updates).  Returns {(i0, i1): Future}."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(2, thread_name_prefix="kfcal-moves")
+    theta, gyro_psd = np.array(theta, dtype=float), np.array(gyro_psd, dtype=float)
+    return {(i0, i1): _POOL.submit(move_sums, d, dt, theta, gyro_psd) for i0, i1, d in moves}

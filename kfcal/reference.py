@@ -22,6 +22,8 @@ from .measurements import RestMeasurement, StaticMeasurement
 class ReferenceEngine(FastEngine):
     """Same state, nominal and updates as :class:`FastEngine`; filterpy does the maths."""
 
+    composes_moves = False  # one filterpy predict a sample
+
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
         self.kf = ExtendedKalmanFilter(dim_x=state.N, dim_z=3)

@@ -151,10 +151,21 @@ class OnlineFilter:
         e = self.eng
         return float(np.max(np.abs(params.from_si(e.theta - self.lin)) / np.where(e.sigma > 0, e.sigma, 1.0)))
 
-    def _replay(self, events):
+    def _merged(self) -> list:
+        """merge_rests of the events so far, extended as events come (a replay would redo it all)."""
+        merged, upto = getattr(self, "_merged_cache", ([], 0))
+        if upto < len(self.events):
+            new = self.events[upto:]
+            if merged and merged[-1][0] == "static":  # a rest may go on across the two parts
+                new = [merged.pop()] + new
+            merged += merge_rests(new, self.stats.rejected_blocks)
+        self._merged_cache = (merged, len(self.events))
+        return merged
+
+    def _replay(self):
         self.eng = self._engine()
-        self.stats = run_plan(self.eng, Plan(events=merge_rests(events, self.stats.rejected_blocks)), self.log,
-                              self.seq, self.noise, stats=_replay_stats(self.stats), gating=False)
+        self.stats = run_plan(self.eng, Plan(events=list(self._merged())), self.log, self.seq, self.noise,
+                              stats=_replay_stats(self.stats), gating=False)
 
     def add(self, new_events: list, position_done: bool = True) -> bool:
         """Run events of a position (its move, anchor or contact, rest blocks); with ``position_done``
@@ -179,7 +190,7 @@ class OnlineFilter:
                              f"relinearised: the estimate moved {d:.3g} sigma from the linearisation point; "
                              f"data so far run again about it")
             self.passes.append({"after_event": len(self.events) - 1, "kind": "relinearize", "moved_sigma": d})
-            self._replay(self.events)
+            self._replay()
         self.sigma_history.append(self.eng.sigma.copy())
         return True
 
@@ -187,14 +198,14 @@ class OnlineFilter:
         """Relinearise to convergence. Returns (engine, stats, passes)."""
         opts = self.opts
         if getattr(self, "replay_first", False):  # e.g. the noise levels changed (a followed log's end)
-            self._replay(self.events)
+            self._replay()
         for _ in range(opts.max_passes):
             d = self.drift()
             if d <= opts.converged_sigma:
                 break
             self.lin = self.eng.theta.copy()
             self.passes.append({"after_event": len(self.events) - 1, "kind": "final", "moved_sigma": d})
-            self._replay(self.events)
+            self._replay()
         self._placement_from_contacts()
         d = self.drift()
         if d > opts.converged_sigma and not self.interrupted:
@@ -206,7 +217,7 @@ class OnlineFilter:
             prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
             self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed)
             self.passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
-            self._replay(self.events)
+            self._replay()
             d = self.drift()
         self.passes.append({"kind": "converged" if d <= opts.converged_sigma else "not_converged", "moved_sigma": d})
         if self.interrupted:
@@ -245,12 +256,12 @@ class OnlineFilter:
             new = float(np.sqrt(old**2 + max(excess, 0.0) / 2.0))
             self.noise = dc_replace(self.noise, placement_arcsec=new, source="placement estimated")
             self.passes.append({"kind": "placement", "contact_ratio": float(ratio), "placement_arcsec": new})
-            self._replay(self.events)
+            self._replay()
             for _ in range(self.opts.max_passes):  # relinearise about the new noise's estimate
                 if self.drift() <= self.opts.converged_sigma:
                     break
                 self.lin = self.eng.theta.copy()
-                self._replay(self.events)
+                self._replay()
 
 
 PLACEMENT_MIN_CONTACTS = 8

@@ -20,9 +20,14 @@ def vee(S: np.ndarray) -> np.ndarray:
     return 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
 
 
+SERIES_TH2 = 1e-4  # t^2 below which the series of _coeffs are used: their error, t^6/5040, is < 2e-16,
+# where the closed forms lose eps/t^2 to cancellation
+
+
 def _coeffs(th2: float):
-    """a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3 for t^2 = th2."""
-    if th2 < _SMALL**2:
+    """a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3 for t^2 = th2 (plain arithmetic: the numba
+    kernel of kfcal.propagate compiles this same function)."""
+    if th2 < SERIES_TH2:
         a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
         b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
         c = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0

@@ -34,8 +34,9 @@ def _word(buf, i, n, w):
 
 
 @numba.njit(cache=True, nogil=True)
-def _parse(buf, ncols, out, pow10):
-    """Parse rows of buf into out (rows, ncols). Returns (rows, status, line, cell, byte offset)."""
+def _parse(buf, ncols, out, pow10, scale):
+    """Parse rows of buf into out (rows, ncols), each cell times scale[col].
+    Returns (rows, status, line, cell, byte offset)."""
     n = buf.shape[0]
     i = 0
     row = 0
@@ -128,7 +129,7 @@ def _parse(buf, ncols, out, pow10):
                 i += 1
             if col >= ncols:
                 return row, BAD_COUNT, line, col + 1, start
-            out[row, col] = -val if neg else val
+            out[row, col] = (-val if neg else val) * scale[col]
             col += 1
             if i >= n or buf[i] == 10:
                 i += 1
@@ -167,20 +168,22 @@ def count_newlines(body) -> int:
     return int(_count_nl(np.frombuffer(body, dtype=np.uint8)))
 
 
-def parse_rows(body, ncols: int = 7, out: np.ndarray | None = None):
+def parse_rows(body, ncols: int = 7, out: np.ndarray | None = None, scale: np.ndarray | None = None):
     """Parse CSV rows (no header) from bytes, a memoryview or a uint8 array.
 
     ``out``: where to write the rows, at least ``max_rows(len(body))`` of them; by default a new array
-    (its pages beyond the rows parsed are never touched, so they cost no memory).
+    (its pages beyond the rows parsed are never touched, so they cost no memory).  ``scale``: a factor
+    per column applied as the cells are stored (rates to increments, without another pass).
     Returns (data, status, line, cell, offset): data is a view of out; line is that of the error
     (from 1 in body), or the number of lines parsed.
     """
     buf = np.frombuffer(body, dtype=np.uint8)
     n = buf.shape[0]
+    scale = np.ones(ncols) if scale is None else np.asarray(scale, dtype=np.float64)
     if out is None:
         out = np.empty((max_rows(n), ncols))
     if n < PARALLEL_BYTES:
-        rows, status, line, cell, off = _parse(buf, ncols, out, _POW10)
+        rows, status, line, cell, off = _parse(buf, ncols, out, _POW10, scale)
         return out[:rows], status, line, cell, off
     nl = np.flatnonzero(buf[n // 2:n // 2 + (1 << 20)] == 10)
     cut = n // 2 + int(nl[0]) + 1 if nl.size else n
@@ -188,7 +191,7 @@ def parse_rows(body, ncols: int = 7, out: np.ndarray | None = None):
     res = [None, None]
 
     def run(k, b, o):
-        res[k] = _parse(b, ncols, o, _POW10)
+        res[k] = _parse(b, ncols, o, _POW10, scale)
 
     th = threading.Thread(target=run, args=(1, buf[cut:], out[b_at:]))
     th.start()

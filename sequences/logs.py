@@ -7,7 +7,6 @@ interval that ends at ``time``.  In memory a log is always increments.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ import numpy as np
 from kfcal.errors import KfcalError
 
 from .csvfast import BAD_COUNT, OK, max_rows, parse_rows
+from .filehash import file_digest
 
 HEADERS = {
     "rates": ("time", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"),
@@ -69,33 +69,6 @@ def _fail(msg, path, line=None):
 READ_CHUNK = 16 << 20  # bytes parsed at a time: memory holds the samples, not the whole file
 
 
-def file_digest(path: str | Path):
-    """SHA-256 of a file, computed in a thread (hashlib releases the GIL): returns a Future of the hex digest.
-
-    Started before the heavy imports, it overlaps numba's start-up instead of the parsing."""
-    import threading
-
-    from concurrent.futures import Future
-
-    fut: Future = Future()
-
-    def run():
-        try:
-            sha = hashlib.sha256()
-            with open(path, "rb") as f:
-                while True:
-                    b = f.read(4 << 20)
-                    if not b:
-                        break
-                    sha.update(b)
-            fut.set_result(sha.hexdigest())
-        except BaseException as e:  # noqa: BLE001 - reported by the reader, which names the file
-            fut.set_exception(e)
-
-    threading.Thread(target=run, daemon=True).start()
-    return fut
-
-
 def _last_newline(buf: np.ndarray, n: int) -> int:
     """Index of the last newline in buf[:n], or -1."""
     lo = n
@@ -135,7 +108,7 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         mv = memoryview(buf)
         fill = f.readinto(mv)
         head = bytes(mv[:min(fill, 1 << 16)])
-        if not fill or re.search(rb"\S", bytes(mv[:fill])) is None and size <= fill:
+        if not fill or re.search(rb"\S", head) is None and size <= len(head):
             _fail("the file is empty", spath)
         nl = head.find(b"\n")
         header = (head if nl < 0 else head[:nl]).decode("utf-8", "replace").strip().lstrip("\ufeff")
@@ -169,7 +142,7 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
                 continue
             body = buf[:last + 1]
             dest = out.reserve(max_rows(len(body)))
-            parsed, status, line, cell, _ = parse_rows(body, 7, dest)
+            parsed, status, line, cell, _ = parse_rows(body, 7, dest, cleaner.parse_scale)
             nrows = len(parsed)
             if status != OK:
                 bad_line = body.tobytes().split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
@@ -192,7 +165,8 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
             fields = last_line.split(",")
             if len(fields) == 7 and all(_is_number(x) for x in fields):
                 dest = out.reserve(1)
-                dest[0] = [float(x) for x in fields]
+                dest[0] = np.array([float(x) for x in fields]) * (1.0 if cleaner.parse_scale is None
+                                                                   else cleaner.parse_scale)
                 out.commit(cleaner.clean_into(dest[:1], lines + 1, out))
             elif strict:
                 _fail(f"truncated last line {last_line!r}", spath, lines + 1)
@@ -274,6 +248,7 @@ class RowCleaner:
         self.gaps: list = []  # (sample index after the gap, missing seconds)
         self.first_bad_line: int | None = None
         self.pending: list = []  # (rows, first line) held by push() until the sample interval is known
+        self.parse_scale = None  # once dt is known, rates are scaled to increments as they are parsed
 
     def set_dt(self, data: np.ndarray) -> None:
         t = data[np.isfinite(data).all(axis=1), 0][:DT_STEPS + 1]
@@ -378,19 +353,22 @@ class RowCleaner:
         """Clean rows parsed in place at the end of ``buf`` and make them increments there.
 
         Returns how many rows to commit (faults may drop rows or bridge lost ones)."""
+        k = 0
         if len(rows):
-            if self.dt is None:
+            first = self.dt is None
+            if first:
                 self.set_dt(rows)
             clean = self.feed(rows, first_line)
             k = len(clean)
             if clean is not rows:  # a fault changed the rows: write them back (a bridge may need room)
                 buf.reserve(k)[:] = clean
-        else:
-            k = 0
+            if first and self.form == "rates":  # parsed before dt was known: scale them (and the last row)
+                buf.rows[buf.n:buf.n + k, 1:] *= self.dt
+                if self.prev is not None:
+                    self.prev[1:] *= self.dt
+                self.parse_scale = np.array([1.0] + [self.dt] * 6)
         if final and self.dt is None:
             raise KfcalError("cannot find the sample interval from the time column", path=self.path)
-        if self.form == "rates" and k:
-            buf.rows[buf.n:buf.n + k, 1:] *= self.dt
         return k
 
     def push(self, rows: np.ndarray, first_line: int, final: bool = False) -> list:
@@ -465,37 +443,52 @@ def repair_spikes(log: ImuLog, i0: int = 0, i1: int | None = None, limits=None) 
     if hi <= lo:
         return 0
     limits = limits or spike_limits(log)
-    k = np.union1d(_flag(log.dtheta, limits[0], lo, hi), _flag(log.dvel, limits[1], lo, hi))
+    k = _flag(log.dtheta, log.dvel, limits[0], limits[1], lo, hi)
     for x in (log.dtheta, log.dvel):
         x[k] = (-x[k - 2] + 4 * x[k - 1] + 4 * x[k + 1] - x[k + 2]) / 6.0
     return int(k.size)
 
 
 @numba.njit(cache=True, nogil=True)
-def _flag(x, lim, lo, hi):
-    """Indices in [lo, hi) of samples that are glitches on some channel of x (see repair_spikes)."""
+def _flag(g, a, lim_g, lim_a, lo, hi):
+    """Indices in [lo, hi) of samples that are glitches on some channel of g or a (see repair_spikes).
+    Both triads in one pass: the samples are read once (this is memory-bound)."""
     hit = np.empty(16, np.int64)
     nh = 0
     for k in range(lo, hi):
-        for j in range(x.shape[1]):
-            p = (-x[k - 2, j] + 4.0 * x[k - 1, j] + 4.0 * x[k + 1, j] - x[k + 2, j]) / 6.0
-            r = abs(x[k, j] - p)
-            if r > lim[j]:
-                c1 = abs(x[k - 3, j] - 2.0 * x[k - 2, j] + x[k - 1, j])
-                c2 = abs(x[k + 1, j] - 2.0 * x[k + 2, j] + x[k + 3, j])
-                # a spike's second differences go +1, -2, +1 around it; a kink of the motion (a rate
-                # ramp that ends) has one second difference only
-                d0 = x[k - 1, j] - 2.0 * x[k, j] + x[k + 1, j]
-                dm = x[k - 2, j] - 2.0 * x[k - 1, j] + x[k, j]
-                dp = x[k, j] - 2.0 * x[k + 1, j] + x[k + 2, j]
-                # (a spike s: r = s, second differences s, -2s, s)
-                pattern = dm * d0 < 0.0 and dp * d0 < 0.0 and abs(d0) > r and min(abs(dm), abs(dp)) > 0.5 * r
-                if r > 4.0 * max(c1, c2) and pattern:
-                    if nh == hit.shape[0]:
-                        grown = np.empty(2 * nh, np.int64)
-                        grown[:nh] = hit
-                        hit = grown
-                    hit[nh] = k
-                    nh += 1
-                    break
+        glitch = False
+        for j in range(3):
+            glitch = _glitch(g, k, j, lim_g[j]) or glitch
+            glitch = _glitch(a, k, j, lim_a[j]) or glitch
+        if glitch:
+            if nh == hit.shape[0]:
+                hit = _grown(hit)
+            hit[nh] = k
+            nh += 1
     return hit[:nh]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _glitch(x, k, j, lim):
+    """Is x[k, j] a one-sample glitch: off the cubic through its neighbours by more than lim, four
+    times the curvature either side, with a spike's second differences?"""
+    r = abs(x[k, j] - (-x[k - 2, j] + 4.0 * x[k - 1, j] + 4.0 * x[k + 1, j] - x[k + 2, j]) / 6.0)
+    if r <= lim:
+        return False
+    c1 = abs(x[k - 3, j] - 2.0 * x[k - 2, j] + x[k - 1, j])
+    c2 = abs(x[k + 1, j] - 2.0 * x[k + 2, j] + x[k + 3, j])
+    # a spike's second differences go +1, -2, +1 around it; a kink of the motion (a rate ramp that
+    # ends) has one second difference only.  (A spike s: r = s, second differences s, -2s, s.)
+    d0 = x[k - 1, j] - 2.0 * x[k, j] + x[k + 1, j]
+    dm = x[k - 2, j] - 2.0 * x[k - 1, j] + x[k, j]
+    dp = x[k, j] - 2.0 * x[k + 1, j] + x[k + 2, j]
+    pattern = dm * d0 < 0.0 and dp * d0 < 0.0 and abs(d0) > r and min(abs(dm), abs(dp)) > 0.5 * r
+    return r > 4.0 * max(c1, c2) and pattern
+
+
+@numba.njit(cache=True, nogil=True)
+def _grown(a):
+    """a copied into an array twice as long (numba kernels that collect indices)."""
+    out = np.empty(2 * a.shape[0], a.dtype)
+    out[:a.shape[0]] = a
+    return out

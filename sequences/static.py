@@ -96,6 +96,27 @@ def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
     return runs[:k]
 
 
+@numba.njit(cache=True, nogil=True)
+def block_sums(dvel, dtheta, edges, med, lim):
+    """Sums of [dvel, dtheta] over blocks edges[j]..edges[j+1] and their counts, leaving out samples
+    off the median by more than lim on any channel (spikes).  One pass, no temporaries."""
+    nb = edges.shape[0] - 1
+    sums = np.zeros((nb, 6))
+    counts = np.zeros(nb, np.int64)
+    for b in range(nb):
+        for i in range(edges[b], edges[b + 1]):
+            ok = True
+            for j in range(3):
+                if abs(dvel[i, j] - med[j]) > lim[j] or abs(dtheta[i, j] - med[j + 3]) > lim[j + 3]:
+                    ok = False
+            if ok:
+                for j in range(3):
+                    sums[b, j] += dvel[i, j]
+                    sums[b, j + 3] += dtheta[i, j]
+                counts[b] += 1
+    return sums, counts
+
+
 def resting_rate(log: ImuLog, cfg: StaticConfig | None = None) -> np.ndarray:
     """The gyro output at rest (bias plus Earth rate), rad/s: the median over the log's first seconds.
 
@@ -178,20 +199,32 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
         detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
         raise KfcalError(f"found {len(intervals)} static intervals in the log but the sequence has {P} positions"
                          f" (static at: {detail}); --auto-positions identifies them from the data", path=log.path)
+    from kfcal.propagate import compose, prefetch
+
+    # the moves' gyro integrals, ahead on two threads (the kernel releases the GIL)
+    moves = [(intervals[i - 1].i1, intervals[i].i0) for i in range(1, P)]
+    ahead = prefetch([(a, b, log.dtheta[a:b]) for a, b in moves], log.dt, np.zeros(params.N_PARAMS), np.zeros(3))
     for i in range(P):
-        check_position(log, seq, intervals, i, max_angle_deg)
+        dC = None
+        if i:
+            a, b = moves[i - 1]
+            dC = compose(ahead[a, b].result(), b - a, log.dt, np.eye(3), np.zeros(3))[0]
+        check_position(log, seq, intervals, i, max_angle_deg, dC)
 
 
-def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, max_angle_deg: float = 10.0):
+def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, max_angle_deg: float = 10.0,
+                   dC_b: np.ndarray | None = None):
     """Rest i against position i of the sequence: the face on the slab from the gravity direction, and
-    the rotation since rest i-1, from the integrated gyro, against the nominal (ideal cube) one."""
+    the rotation since rest i-1, from the integrated gyro, against the nominal (ideal cube) one.
+    ``dC_b``: the body rotation of the move (:func:`_integrate_gyro`), if computed already."""
     theta0 = np.zeros(params.N_PARAMS)
     w_ie = omega_ie_n(seq.site.latitude_rad)
     iv = intervals[i]
     if i >= len(seq.positions):
         raise KfcalError(f"rest {i + 1} found but the sequence has only {len(seq.positions)} positions",
                          path=log.path, time=iv.t0)
-    f = log.dvel[iv.i0:iv.i1].sum(axis=0) / (iv.n * log.dt)
+    f = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.array([0, iv.n]), np.zeros(6),
+                   np.full(6, np.inf))[0][0, :3] / (iv.n * log.dt)
     face = face_on_slab_from_gravity(f)
     a, b = seq.positions[i]
     if face != a:
@@ -204,7 +237,8 @@ def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int
         return  # the attitude chain is broken: the filter re-anchors here, nothing to check
     C_prev = position_attitude(theta0, seq.site.heading_rad, *seq.positions[i - 1])
     C_this = position_attitude(theta0, seq.site.heading_rad, a, b)
-    dC_b = _integrate_gyro(log, prev.i1, iv.i0)
+    if dC_b is None:
+        dC_b = _integrate_gyro(log, prev.i1, iv.i0)
     T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
     R_meas = exp_so3(-w_ie * T) @ C_prev @ dC_b @ C_prev.T  # measured rotation in n
     R_nom = C_this @ C_prev.T
@@ -240,7 +274,8 @@ def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
                              "cannot be identified from the data: list the positions", path=log.path, time=iv.t0)
         T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
         C_meas = exp_so3(-w_ie * T) @ C_of[out[-1]] @ _integrate_gyro(log, prev.i1, iv.i0)
-        f = log.dvel[iv.i0:iv.i1].sum(axis=0) / (iv.n * log.dt)
+        f = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.array([0, iv.n]), np.zeros(6),
+                   np.full(6, np.inf))[0][0, :3] / (iv.n * log.dt)
         a = face_on_slab_from_gravity(f)
         best = min((p for p in candidates if p[0] == a), key=lambda p: np.linalg.norm(log_so3(C_of[p].T @ C_meas)))
         err = np.degrees(np.linalg.norm(log_so3(C_of[best].T @ C_meas)))
