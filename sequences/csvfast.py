@@ -187,7 +187,7 @@ def parse_rows(body, ncols: int = 7, out: np.ndarray | None = None, scale: np.nd
         return out[:rows], status, line, cell, off
     nl = np.flatnonzero(buf[n // 2:n // 2 + (1 << 20)] == 10)
     cut = n // 2 + int(nl[0]) + 1 if nl.size else n
-    b_at = max_rows(cut)  # the second half's rows go there, then are moved up to the first half's
+    b_at = _count_nl(buf[:cut])  # the first half has at most this many rows: the second's go after
     res = [None, None]
 
     def run(k, b, o):
@@ -202,5 +202,6 @@ def parse_rows(body, ncols: int = 7, out: np.ndarray | None = None, scale: np.nd
         return out[:rows_a], status, line, cell, off
     lines_a = line
     rows_b, status, line, cell, off = res[1]
-    out[rows_a:rows_a + rows_b] = out[b_at:b_at + rows_b]
+    if rows_a != b_at:  # blank lines in the first half: close the hole
+        out[rows_a:rows_a + rows_b] = out[b_at:b_at + rows_b]
     return out[:rows_a + rows_b], status, line + lines_a, cell, off + cut

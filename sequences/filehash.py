@@ -15,7 +15,8 @@ def file_digest(path: str | Path) -> Future:
 
     def run():
         try:
-            sha, piece = hashlib.sha256(), bytearray(1 << 20)  # one buffer: no heap growth
+            # one buffer, no heap growth; large pieces: each needs the GIL back, which imports hold for long
+            sha, piece = hashlib.sha256(), bytearray(16 << 20)
             view = memoryview(piece)
             with open(path, "rb") as f:
                 while k := f.readinto(piece):
