@@ -32,10 +32,14 @@ from sequences.static import StaticConfig, check_position, detect_static, restin
 
 from .errors import KfcalError
 from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
-from .plan import Plan, position_events
+from .plan import Plan, noise_terms, position_events
 from .runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 
 CHECKPOINT_VERSION = 1
+
+
+READ_PIECE = 1 << 18  # bytes read at a time
+POLL_CHUNKS = 4  # pieces queued and taken at a time (1 MB): what the loop holds beyond its rests and moves
 
 
 class GrowingLog:
@@ -44,7 +48,9 @@ class GrowingLog:
     def __init__(self, path: str, resume_bytes: int = 0):
         """``resume_bytes``: take the file's first bytes at once (a resumed run), then follow from there."""
         self.path = path
-        self.q: queue.Queue = queue.Queue()
+        # bounded: a log that is already long (or written faster than it is calibrated) waits in its
+        # file, not in memory
+        self.q: queue.Queue = queue.Queue(maxsize=POLL_CHUNKS)
         self.eof = False  # standard input closed
         self.buf = b""
         self.consumed = 0  # bytes of complete lines taken
@@ -70,7 +76,7 @@ class GrowingLog:
 
     def _reader(self, src):
         while True:
-            chunk = src.read1(1 << 20) if hasattr(src, "read1") else src.read(1 << 20)
+            chunk = src.read1(READ_PIECE) if hasattr(src, "read1") else src.read(READ_PIECE)
             if chunk:
                 self.q.put(chunk)
             elif self.path == "-":
@@ -82,7 +88,7 @@ class GrowingLog:
     def poll(self) -> int:
         """Take the bytes that arrived; returns the number of new samples."""
         chunks = []
-        while True:
+        while len(chunks) < POLL_CHUNKS:  # at most this much a poll: the caller frees finished rests between
             try:
                 c = self.q.get_nowait()
             except queue.Empty:
@@ -324,6 +330,8 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
     latencies: list = []
     on_update, on_note = viewer_hooks(viewer)
     nb = None
+    noise_done: dict = {}  # position -> noise_terms of its rest, whose samples were given back
+    held = {"max": 0, "before": 0}  # samples held in memory: the most, and before the last release
     if state is not None:  # the samples up to the checkpoint come again from the file; the filter does not
         if gl.consumed != state["consumed"] or gl.lines != state["lines"]:
             raise KfcalError("the log does not match the checkpoint (it changed since)", path=path)
@@ -378,9 +386,21 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
             latencies.append(time.monotonic() - tic)
         return ok
 
+    def forget_rest(p):
+        """A finished rest: keep what the rest of the run needs of it (its blocks are in the filter's
+        events, its noise terms here) and give its samples back, so that memory stays bounded by the
+        moves (kept for relinearising), whatever the length of the rests and of the log."""
+        iv = intervals[p]
+        held["before"] = gl.samples.kept()
+        noise_done[p] = noise_terms(gl.log, iv)
+        keep = int(round(gl.log.rate_hz)) + 8  # the edges: spike repair, the next check's times
+        gl.samples.release(iv.i0 + keep, iv.i1 - keep)
+        held["max"] = max(held["max"], held["before"])
+
     def end_rest(iv):
         ok = rest_blocks(iv, True)
         p = live["p"]
+        forget_rest(p)
         live["p"] = None
         if viewer is not None:
             show_position(viewer, seq, intervals, p)
@@ -389,6 +409,9 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
               "sigma": dict(zip(params.NAMES, map(float, of.eng.sigma)))})
         return ok
 
+    if state is not None:  # the rests before the checkpoint were read again: give them back
+        for p in range(len(intervals)):
+            forget_rest(p)
     while True:
         new = gl.poll()
         now = time.monotonic()
@@ -479,7 +502,8 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
     log = gl.log
     # the final passes with the noise of all rests (the batch run's), as a whole file would give
     of.log = log
-    of.noise = noise_for(log, intervals, seq)
+    of.noise = noise_for(log, [iv for p, iv in enumerate(intervals) if p not in noise_done], seq,
+                         list(noise_done.values()))
     of.replay_first = True
     plan = Plan(events=of.events, spikes=spikes, reanchored=reanchored,
                 unused_samples=intervals[0].i0 + (len(log) - intervals[-1].i1))
@@ -487,7 +511,8 @@ def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=N
                     intervals, plan, of.noise)
     info = {"stop_reason": stop_reason, "positions_done": len(intervals), "positions_total": len(seq.positions),
             "t_end": float(log.t[-1]), "filter_seconds_per_position_median": float(np.median(latencies))
-            if latencies else None}
+            if latencies else None, "samples": len(log),
+            "samples_held_max": max(held["max"], gl.samples.kept())}
     if early is not None:
         info["early_stop"] = {k: v for k, v in early.items() if k != "stop"}
     return prep, of, info

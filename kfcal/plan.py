@@ -143,22 +143,29 @@ class Noise:
     source: str = "estimated"
 
 
-def estimate_noise(log: ImuLog, intervals: list[Interval], tau_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """White-noise densities from the rests (Allan variance at tau_s, robust to quantization)."""
+def noise_terms(log: ImuLog, iv: Interval, tau_s: float = 0.1) -> np.ndarray:
+    """One rest's share of :func:`estimate_noise`: [accel (3), gyro (3), count] (a followed log keeps
+    these, not the rest's samples)."""
     m = max(1, int(round(tau_s / log.dt)))
-    acc, gyr, cnt = np.zeros(3), np.zeros(3), 0
-    for iv in intervals:
-        n = (iv.n // m) * m
-        if n < 3 * m:
-            continue
-        sums = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, n + 1, m),
-                          np.zeros(6), np.full(6, np.inf))[0]
-        for k, out in ((0, acc), (3, gyr)):
-            d = np.diff(sums[:, k:k + 3] / (m * log.dt), axis=0)
-            # median of squared differences, scaled to the mean for Gaussian noise: robust to spikes
-            out += np.median(d * d, axis=0) / 0.4549364231195728 * 0.5 * (len(d))
-        cnt += n // m - 1
-    if cnt == 0:
+    n = (iv.n // m) * m
+    out = np.zeros(7)
+    if n < 3 * m:
+        return out
+    sums = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, n + 1, m),
+                      np.zeros(6), np.full(6, np.inf))[0]
+    d = np.diff(sums / (m * log.dt), axis=0)
+    # median of squared differences, scaled to the mean for Gaussian noise: robust to spikes
+    out[:6] = np.median(d * d, axis=0) / 0.4549364231195728 * 0.5 * len(d)
+    out[6] = n // m - 1
+    return out
+
+
+def estimate_noise(log: ImuLog, intervals: list[Interval], tau_s: float = 0.1,
+                   terms: list | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """White-noise densities (gyro rad^2/s, accel (m/s^2)^2/s) from the rests: the Allan variance at
+    tau_s, robust to quantization.  ``terms``: :func:`noise_terms` of rests no longer in memory."""
+    t = sum((noise_terms(log, iv, tau_s) for iv in intervals), np.zeros(7)) + sum(terms or [], np.zeros(7))
+    if t[6] == 0:
         raise ValueError("no rest long enough to estimate noise")
-    tau = m * log.dt
-    return gyr / cnt * tau, acc / cnt * tau
+    tau = max(1, int(round(tau_s / log.dt))) * log.dt
+    return t[3:6] / t[6] * tau, t[:3] / t[6] * tau

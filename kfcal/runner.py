@@ -79,9 +79,10 @@ def block_length(log, opts: Options) -> float:
     return max(opts.block_s, opts.block_samples * log.dt)
 
 
-def noise_for(log, intervals, seq) -> Noise:
-    """The noise levels: the sequence file's where it gives them, else estimated from the rests."""
-    gyro_psd, accel_psd = estimate_noise(log, intervals)
+def noise_for(log, intervals, seq, terms=None) -> Noise:
+    """The noise levels: the sequence file's where it gives them, else estimated from the rests
+    (``terms``: see :func:`kfcal.plan.estimate_noise`)."""
+    gyro_psd, accel_psd = estimate_noise(log, intervals, terms=terms)
     source = "estimated from the rests"
     nz = seq.noise
     if "gyro_arw_deg_rth" in nz:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
+from kfcal.follow import POLL_CHUNKS, READ_PIECE
 from kfcal.result import load_result, load_truth
 from models import params
 
@@ -130,3 +131,23 @@ def test_sigterm_while_following_writes_an_incomplete_result(tmp_path, sim):
     assert p.returncode == 130, err
     res = load_result(tmp_path / "r.json")
     assert not res.complete and 3 < len(res.positions) < 24
+
+
+def test_follow_memory_is_bounded_by_the_moves_not_the_log(tmp_path):
+    """Finished rests are reduced to their blocks and noise terms and their samples given back: a log
+    with rests four times longer holds about as many samples (moves, edges, one rest in progress)."""
+    held = {}
+    for static in (10, 40):
+        d = tmp_path / f"s{static}"
+        run_cli("simulate", d, "--scheme", "24-position", "--static", static, "--rate", "100", "--seed", "5")
+        p = subprocess.run(_follow_cmd(d, d / "log.csv", d / "r.json", "--quiet"), capture_output=True,
+                           text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+        info = json.loads((d / "r.json").read_text())["extra"]["follow"]
+        assert info["positions_done"] == 24
+        held[static] = (info["samples"], info["samples_held_max"])
+        poll_rows = READ_PIECE * POLL_CHUNKS * info["samples"] / (d / "log.csv").stat().st_size
+    (n10, h10), (n40, h40) = held[10], held[40]
+    assert n40 > n10 + 24 * 25 * 100  # the long log is longer by the 24 rests' extra 30 s
+    assert h40 < h10 + 1.2 * 30 * 100 + poll_rows  # but holds more only by the rest in progress (and a poll)
+    assert h40 < 0.3 * n40  # a quarter of the samples: the moves, the rests' edges, one rest, one poll
