@@ -195,6 +195,14 @@ def _case(what: str, d: Path, repeat: int) -> dict:
         r = _follow_latency(d)
         return {"what": what, "samples": n_samples or 0, "median_s": r["median_ms"] / 1e3, "samples_per_s": 0.0,
                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **r}
+    elif what == "follow_memory":  # the whole file through --follow: its peak memory against its length
+        for _ in range(repeat):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "kfcal", "calibrate", str(log_p), "--sequence", str(seq_p),
+                            "-o", str(d / "r.json"), "--follow", "--idle-timeout", "0.5", "--quiet"], check=True,
+                           capture_output=True, text=True)
+            times.append(time.perf_counter() - t - 0.5)
+        samples = json.loads((d / "r.json").read_text())["log"]["samples"]
     elif what == "batch":
         for _ in range(repeat):
             t = time.perf_counter()
@@ -204,7 +212,8 @@ def _case(what: str, d: Path, repeat: int) -> dict:
     else:
         raise ValueError(what)
     med = statistics.median(times)
-    who = resource.RUSAGE_CHILDREN if what.startswith("end_to_end") else resource.RUSAGE_SELF
+    who = resource.RUSAGE_CHILDREN if what.startswith("end_to_end") or what == "follow_memory" \
+        else resource.RUSAGE_SELF
     return {"what": what, "samples": samples, "median_s": med, "samples_per_s": samples / med,
             "peak_rss_mb": resource.getrusage(who).ru_maxrss / 1024,
             "log_rss_mb": base_rss / 1024}
@@ -218,6 +227,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", help="also write the rows to this file")
     ap.add_argument("--no-latency", dest="latency", action="store_false", help="skip the follow-latency case")
+    ap.add_argument("--no-headline", dest="headline", action="store_false",
+                    help="skip the 1.9 M-sample 1 kHz log and the follow-memory cases")
     ap.add_argument("--case", nargs=2, metavar=("WHAT", "DIR"), help=argparse.SUPPRESS)
     ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -230,24 +241,30 @@ def main(argv=None) -> int:
     rows = []
     print(f"{'what':18s} {'rate Hz':>8s} {'samples':>10s} {'median s':>9s} {'samples/s':>11s} {'peak MB':>8s}")
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    for rate in a.rates:
-        for n in a.sizes:
-            with tempfile.TemporaryDirectory() as td:
-                subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", str(rate), str(n), td], check=True,
-                               capture_output=True, env=env)
-                for what in a.what:
-                    if what == "batch" and n > 1e6 + 1:
-                        continue  # its rate is shown on the smaller logs
-                    p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, td,
-                                        "--repeat", str(a.repeat)], capture_output=True, text=True, env=env)
-                    if p.returncode:
-                        print(f"{what:18s} {rate:8.0f} failed: {p.stderr.strip().splitlines()[-1:]}")
-                        continue
-                    r = json.loads(p.stdout.strip().splitlines()[-1])
-                    r["rate_hz"] = rate
-                    rows.append(r)
-                    print(f"{what:18s} {rate:8.0f} {r['samples']:10d} {r['median_s']:9.3f} "
-                          f"{r['samples_per_s']:11.3g} {r['peak_rss_mb']:8.0f}", flush=True)
+    # the grid, then the speed issue's headline log (1 kHz, 48 rotations with 30 s rests: 1.9 M samples,
+    # end to end against the filterpy loop side by side), then --follow's memory on two log lengths
+    cases = [(rate, n, a.what) for rate in a.rates for n in a.sizes]
+    if a.headline:
+        cases.append((1000.0, 1.9e6, ["end_to_end", "filterpy", "filter"]))
+        cases += [(1000.0, n, ["follow_memory"]) for n in (1e6, 4e6)]
+    for rate, n, whats in cases:
+        with tempfile.TemporaryDirectory() as td:
+            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", str(rate), str(n), td], check=True,
+                           capture_output=True, env=env)
+            for what in whats:
+                if what == "batch" and n > 1e6 + 1:
+                    continue  # its rate is shown on the smaller logs
+                p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, td,
+                                    "--repeat", str(a.repeat)], capture_output=True, text=True, env=env)
+                if p.returncode:
+                    print(f"{what:18s} {rate:8.0f} failed: {p.stderr.strip().splitlines()[-1:]}")
+                    continue
+                r = json.loads(p.stdout.strip().splitlines()[-1])
+                r["rate_hz"] = rate
+                r["size"] = n
+                rows.append(r)
+                print(f"{what:18s} {rate:8.0f} {r['samples']:10d} {r['median_s']:9.3f} "
+                      f"{r['samples_per_s']:11.3g} {r['peak_rss_mb']:8.0f}", flush=True)
     if a.latency:
         with tempfile.TemporaryDirectory() as td:
             subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", "1000", "3e5", td], check=True,
