@@ -163,11 +163,6 @@ def max_rows(nbytes: int) -> int:
     return nbytes // MIN_ROW_BYTES + 2
 
 
-def count_newlines(body) -> int:
-    """Newlines in bytes, a memoryview or a uint8 array."""
-    return int(_count_nl(np.frombuffer(body, dtype=np.uint8)))
-
-
 def parse_rows(body, ncols: int = 7, out: np.ndarray | None = None, scale: np.ndarray | None = None):
     """Parse CSV rows (no header) from bytes, a memoryview or a uint8 array.
 

@@ -143,3 +143,36 @@ def test_detection_when_the_log_starts_moving(short_sim):
     cut = ImuLog(log.t[i0:], log.dt, log.dtheta[i0:].copy(), log.dvel[i0:].copy())
     iv = detect_static(cut, seq.site.gravity_mps2)
     assert len(iv) == len(seq.positions) - 1
+
+
+@pytest.mark.parametrize("form", ["rates", "increments"])
+def test_reader_across_chunks_equals_a_plain_parse(tmp_path, monkeypatch, form):
+    """Small chunks (so that rows, faults and the rates' scaling straddle chunk ends and the two-thread
+    split): the samples equal a plain parse of the file, cleaned by hand."""
+    import sequences.csvfast as csvfast
+    import sequences.logs as logs
+
+    rng = np.random.default_rng(4)
+    n, dt = 20000, 0.01
+    data = np.column_stack([dt * np.arange(1, n + 1), rng.normal(0, 1e-3, (n, 3)), rng.normal(0, 1, (n, 3))])
+    keep = np.ones(n, bool)
+    rows = [",".join(f"{v:.17g}" for v in r) for r in data]
+    rows[5000] = rows[5000].replace(rows[5000].split(",")[2], "nan")  # dropped
+    keep[5000] = False  # (then bridged: one lost sample)
+    rows.insert(12001, rows[12000])  # an exact duplicate: dropped
+    del rows[15001]  # data row 15000 (after the duplicate) lost: bridged
+    path = tmp_path / "log.csv"
+    path.write_text(",".join(logs.HEADERS[form]) + "\n" + "\n".join(rows) + "\n")
+    monkeypatch.setattr(logs, "READ_CHUNK", 1 << 16)
+    monkeypatch.setattr(csvfast, "PARALLEL_BYTES", 1 << 15)
+    log = logs.read_log(path)
+    expect = data.copy()
+    for k in (5000, 15000):  # bridged by the mean of the neighbours
+        expect[k] = 0.5 * (data[k - 1] + data[k + 1])
+    scale = log.dt if form == "rates" else 1.0
+    ulps = 5e-16  # the parser is within one ulp of the correctly rounded double; scaling adds one
+    np.testing.assert_allclose(log.t, expect[:, 0], rtol=ulps, atol=0)
+    np.testing.assert_allclose(log.dtheta, expect[:, 1:4] * scale, rtol=ulps, atol=0)
+    np.testing.assert_allclose(log.dvel, expect[:, 4:7] * scale, rtol=ulps, atol=0)
+    assert log.faults["non_finite_rows"] == 1 and log.faults["duplicate_rows"] == 1
+    assert log.faults["bridged_samples"] == 2
