@@ -23,7 +23,7 @@ from . import chi2, state
 from .measurements import ContactMeasurement
 from .plan import Noise, Plan
 from .propagate import compose, move_sums, prefetch
-from .restupdate import rest_update, rest_update_args
+from .restupdate import rest_update, rest_update_args, sparse_update
 
 _REST_ARGS = rest_update_args()
 
@@ -112,13 +112,17 @@ class FastEngine:
         nis, parts = _nis(meas, y, S)
         if gate is not None and nis > gate:
             return nis, False, parts
-        P = self.P
-        PHt = P @ H.T
-        K = np.linalg.solve(S, PHt.T).T
-        self.x = self.x + K @ y
-        IKH = np.eye(state.N) - K @ H
-        P = IKH @ P @ IKH.T + K @ meas.R @ K.T
-        self.P = 0.5 * (P + P.T)
+        R = np.asarray(meas.R, dtype=float)
+        if np.count_nonzero(R - np.diag(np.diag(R))) == 0:  # the numba path: H's sparsity, diagonal R
+            cols = np.flatnonzero(np.any(H != 0.0, axis=0))
+            sparse_update(self.x, self.P, np.ascontiguousarray(H[:, cols]), cols, y, np.diag(R).copy())
+        else:
+            P = self.P
+            K = np.linalg.solve(S, (P @ H.T).T).T
+            self.x = self.x + K @ y
+            IKH = np.eye(state.N) - K @ H
+            P = IKH @ P @ IKH.T + K @ R @ K.T
+            self.P = 0.5 * (P + P.T)
         if not self.linearized:
             self._inject()
         return nis, True, parts

@@ -31,6 +31,20 @@ def _jl_phi(x):
     return jac_left(np.asarray(x, dtype=float).ravel()[state.ATT] * ARCSEC)
 
 
+_GEOMETRY: dict = {}  # (theta bytes, heading, faces) -> (C_b^n, Gamma); a few passes' worth
+
+
+def _contact_geometry(theta, heading_rad, face_on_slab, face_on_block):
+    """:func:`position_attitude_jacobian`, remembered for the last linearisation points."""
+    key = (np.asarray(theta, dtype=float).tobytes(), float(heading_rad), face_on_slab, face_on_block)
+    hit = _GEOMETRY.get(key)
+    if hit is None:
+        if len(_GEOMETRY) >= 256:
+            _GEOMETRY.pop(next(iter(_GEOMETRY)))
+        hit = _GEOMETRY[key] = position_attitude_jacobian(theta, heading_rad, face_on_slab, face_on_block)
+    return hit
+
+
 class ContactMeasurement:
     """The contact geometry ties the attitude to the face and slab errors.
 
@@ -52,8 +66,9 @@ class ContactMeasurement:
         return log_so3(position_attitude(theta, *self.args) @ C.T) / ARCSEC
 
     def linearize(self):
-        """(h(0), H(0)) with one evaluation of the contact geometry."""
-        Cc, Gamma = position_attitude_jacobian(self.theta_nom, *self.args)
+        """(h(0), H(0)) with one evaluation of the contact geometry (shared by the positions of a pass
+        on the same faces: about a fixed linearisation point it is the same)."""
+        Cc, Gamma = _contact_geometry(self.theta_nom, *self.args)
         r = log_so3(Cc @ self.C_nom.T)
         return r / ARCSEC, self._H(r, Gamma, np.eye(3))
 

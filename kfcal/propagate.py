@@ -96,17 +96,32 @@ def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.nda
 
 
 def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarray):
-    """(C_end, A, G, Q) of a move of n samples from :func:`move_sums`, starting at C_b^n = C0."""
-    R, S, V, T, Qa, dK, Minv = sums
-    A = exp_so3(-omega_ie_n * (n * dt))
-    L = A @ C0  # maps the accumulated body-frame sums into n at the block's end
+    """(C_end, A, G, Q) of a move of n samples from :func:`move_sums`, starting at C_b^n = C0:
+    A = Exp(-omega_ie^n T); L = A C0 maps the accumulated body-frame sums into n at the move's end."""
+    return _compose(*sums, int(n), float(dt), np.ascontiguousarray(C0, dtype=float),
+                    np.asarray(omega_ie_n, dtype=float), _MIS)
+
+
+_MIS = np.array(MISALIGNMENT_ENTRIES, dtype=np.float64)  # (6, 3): row, column, sign
+
+
+@numba.njit(cache=True, nogil=True)
+def _compose(R, S, V, T, Qa, dK, Minv, n, dt, C0, omega_ie_n, mis):
+    """:func:`compose` in numba (the same sums to the same (C_end, A, G, Q))."""
+    w = -omega_ie_n * (n * dt)
+    a, b, _ = _coeffs(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    A = np.eye(3) + a * K + b * (K @ K)
+    L = A @ C0
     G = np.zeros((3, 12))
+    LT = L @ T
     for i in range(3):
-        Me = Minv[:, i]
-        G[:, i] = -(L @ S[i] @ Me) / (1.0 + dK[i])
-        G[:, 3 + i] = -(L @ T @ Me) * dt / (1.0 + dK[i])
-    for k, (i, j, s) in enumerate(MISALIGNMENT_ENTRIES):
-        G[:, 6 + k] = -s * (L @ V[j] @ Minv[:, i])
+        Me = np.ascontiguousarray(Minv[:, i])
+        G[:, i] = -(L @ (S[i] @ Me)) / (1.0 + dK[i])
+        G[:, 3 + i] = -(LT @ Me) * dt / (1.0 + dK[i])
+    for k in range(6):
+        i, j, s = int(mis[k, 0]), int(mis[k, 1]), mis[k, 2]
+        G[:, 6 + k] = -s * (L @ (V[j] @ np.ascontiguousarray(Minv[:, i])))
     Q = L @ Qa @ L.T
     return L @ R, A, G, 0.5 * (Q + Q.T)
 

@@ -68,22 +68,42 @@ def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, a
     nis_g = yg @ np.linalg.solve(S[3:, 3:], yg)
     if nis > gate:
         return nis, nis_a, nis_g, False
-    K = np.linalg.solve(S, PHt.T).T  # (n, 6)
+    _joseph(x, P, Hc, cols, y, S, PHt, Rdiag)
+    return nis, nis_a, nis_g, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _joseph(x, P, Hc, cols, y, S, PHt, Rdiag):
+    """x += K y; P = (I - K H) P (I - K H)^T + K R K^T in place, H nonzero on ``cols`` only (Hc),
+    R = diag(Rdiag), S = H P H^T + R, PHt = P H^T."""
+    n, m = x.shape[0], y.shape[0]
+    K = np.linalg.solve(S, PHt.T).T  # (n, m)
     for i in range(n):
         acc = 0.0
-        for k in range(6):
+        for k in range(m):
             acc += K[i, k] * y[k]
         x[i] += acc
-    # Joseph: A P A^T + K R K^T with A = I - K H, using H's sparsity
-    HP = Hc @ P[cols, :]  # (6, n)
+    HP = Hc @ P[cols, :]  # (m, n)
     M1 = P - K @ HP  # A P
-    M1Ht = M1[:, cols] @ Hc.T  # (n, 6)
+    M1Ht = M1[:, cols] @ Hc.T  # (n, m)
     KR = K * Rdiag  # K diag(R)
     Pn = M1 - M1Ht @ K.T + KR @ K.T
     for i in range(n):
         for j in range(n):
             P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
-    return nis, nis_a, nis_g, True
+
+
+@numba.njit(cache=True, nogil=True)
+def sparse_update(x, P, Hc, cols, y, Rdiag):
+    """The Joseph-form update of a measurement with innovation y whose H is nonzero on ``cols`` only
+    (Hc = H[:, cols]) and R = diag(Rdiag), in place on x and P; returns S = H P H^T + R."""
+    PHt = P[:, cols] @ Hc.T
+    S = Hc @ PHt[cols, :]
+    for i in range(y.shape[0]):
+        S[i, i] += Rdiag[i]
+    S = 0.5 * (S + S.T)
+    _joseph(x, P, Hc, cols, y, S, PHt, Rdiag)
+    return S
 
 
 def rest_update_args():

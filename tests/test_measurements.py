@@ -113,3 +113,28 @@ def test_numba_rest_update_matches_the_generic_update(gated):
     assert abs(nis1 - nis2) <= 1e-9 * nis2 and abs(p1["accel"] - p2["accel"]) <= 1e-9 * p2["accel"]
     np.testing.assert_allclose(engines[0].x, e.x, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(engines[0].P, e.P, rtol=1e-8, atol=1e-10 * np.abs(e.P).max())
+
+
+def test_sparse_update_equals_the_dense_joseph_form():
+    """The numba update that uses H's sparsity against the textbook Joseph form, on a random SPD P."""
+    from kfcal.restupdate import sparse_update
+
+    r = np.random.default_rng(9)
+    n, cols = 39, np.array([0, 1, 2, 7, 20, 30, 31, 38])
+    A = r.normal(size=(n, n))
+    P = A @ A.T + n * np.eye(n)
+    x = r.normal(size=n)
+    H = np.zeros((3, n))
+    H[:, cols] = r.normal(size=(3, cols.size))
+    Rd = np.array([0.5, 1.0, 2.0])
+    y = r.normal(size=3)
+    S = H @ P @ H.T + np.diag(Rd)
+    K = P @ H.T @ np.linalg.inv(S)
+    IKH = np.eye(n) - K @ H
+    P_ref = IKH @ P @ IKH.T + K @ np.diag(Rd) @ K.T
+    x_ref = x + K @ y
+    x1, P1 = x.copy(), P.copy()
+    S1 = sparse_update(x1, P1, np.ascontiguousarray(H[:, cols]), cols, y, Rd)
+    np.testing.assert_allclose(S1, S, rtol=1e-13)
+    np.testing.assert_allclose(x1, x_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(P1, P_ref, rtol=1e-11, atol=1e-11 * np.abs(P).max())
