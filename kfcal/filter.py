@@ -203,9 +203,12 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             break
         kind = ev[0]
         if kind == "move":
-            f = ahead.get((ev[1], ev[2]))
             args = (log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.gyro_psd)
-            engine.propagate(*args) if f is None else engine.propagate(*args, sums=f.result())
+            f = ahead.get((ev[1], ev[2]))
+            if f is None:
+                engine.propagate(*args)
+            else:
+                engine.propagate(*args, sums=f.result())
             continue
         if kind == "anchor":
             p = ev[1]

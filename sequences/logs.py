@@ -123,7 +123,7 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         cleaner = RowCleaner(spath, form, max_bad_fraction)
         nl_head = max(1, head.count(b"\n") - 1)
         rows_est = size / max(1.0, (len(head) - nl) / nl_head)
-        # np.empty pages are only backed when written: a generous estimate costs no memory
+        # rows are only backed by memory when written: a generous estimate costs nothing
         out = SampleBuffer(int(rows_est * 1.1) + max_rows(READ_CHUNK))
         lines = 1  # lines taken so far (the header)
         keep = fill - (nl + 1)
