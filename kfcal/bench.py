@@ -10,6 +10,10 @@ and reports the median of ``--repeat`` runs after a warm-up:
   (one 39-state predict per sample, one 6-dim update per rest sample) over
   the first 20 000 samples of the same log (it is too slow for the whole);
 - batch: the batch least-squares solver.
+Then (unless --no-headline) the speed issue's log: 1 kHz, 48 rotations with
+30 s rests (1.9 M samples), end to end beside the filterpy loop; and the
+peak memory of ``--follow`` over logs of 1 M and 4 M samples (longer rests,
+the same moves).  Then (unless --no-latency) the follow latency.
 """
 from __future__ import annotations
 

@@ -205,7 +205,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
         if kind == "move":
             args = (log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.gyro_psd)
             f = ahead.get((ev[1], ev[2]))
-            if f is None:
+            if f is None or f.cancel():  # not started yet: this thread computes it rather than wait
                 engine.propagate(*args)
             else:
                 engine.propagate(*args, sums=f.result())

@@ -35,11 +35,13 @@ class Plan:
     unused_samples: int = 0
 
 
-def _spike_limits(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(median, SPIKE_SIGMAS robust sigmas) of a rest's samples, per channel (statistics on <= 4000)."""
-    sub = x[:: max(1, len(x) // 4000)]
-    med = np.median(sub, axis=0)
-    mad = np.median(np.abs(sub - med), axis=0) * 1.4826
+def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(median, SPIKE_SIGMAS robust sigmas) of a rest's samples, per channel [dvel, dtheta]
+    (statistics on <= 1000 samples: the 8-sigma limit to within about 5 %)."""
+    k = max(1, len(dvel) // 1000)
+    sub = np.vstack([dvel[::k].T, dtheta[::k].T])  # one (6, m) array: two medians for the six channels
+    med = np.median(sub, axis=1)
+    mad = np.median(np.abs(sub - med[:, None]), axis=1) * 1.4826
     return med, SPIKE_SIGMAS * np.where(mad > 0, mad, np.inf)
 
 
@@ -69,8 +71,7 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
         events.append(("contact", p, iv.t0))
     dvel, dtheta = log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]
     # the spike statistics come from the whole rest, so a rest followed while it goes on gets the same
-    med_v, lim_v = _spike_limits(dvel)
-    med_g, lim_g = _spike_limits(dtheta)
+    med, lim = _spike_limits(dvel, dtheta)
     # block edges: blocks of nb samples, a short tail folded into the last block
     b0 = 0 if blocks_from is None else blocks_from - iv.i0
     edges = list(range(b0, iv.n, nb))
@@ -78,7 +79,6 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
         edges.pop()
     edges.append(iv.n)
     e = np.array(edges, dtype=np.int64)
-    med, lim = np.concatenate([med_v, med_g]), np.concatenate([lim_v, lim_g])
     sums, counts = block_sums(dvel, dtheta, e, med, lim)
     if b0:  # spikes are counted over the whole rest
         counts_all = block_sums(dvel, dtheta, np.array([0, iv.n], dtype=np.int64), med, lim)[1]

@@ -75,22 +75,27 @@ def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, a
 @numba.njit(cache=True, nogil=True)
 def _joseph(x, P, Hc, cols, y, S, PHt, Rdiag):
     """x += K y; P = (I - K H) P (I - K H)^T + K R K^T in place, H nonzero on ``cols`` only (Hc),
-    R = diag(Rdiag), S = H P H^T + R, PHt = P H^T."""
+    R = diag(Rdiag), S = H P H^T + R, PHt = P H^T.
+
+    With P symmetric, H P = PHt^T and the Joseph form is exactly
+    P - K PHt^T - D K^T with D = PHt - K S (zero but for round-off: the term that keeps the form
+    robust), computed in one fused loop."""
     n, m = x.shape[0], y.shape[0]
     K = np.linalg.solve(S, PHt.T).T  # (n, m)
+    D = PHt - K @ S
     for i in range(n):
         acc = 0.0
         for k in range(m):
             acc += K[i, k] * y[k]
         x[i] += acc
-    HP = Hc @ P[cols, :]  # (m, n)
-    M1 = P - K @ HP  # A P
-    M1Ht = M1[:, cols] @ Hc.T  # (n, m)
-    KR = K * Rdiag  # K diag(R)
-    Pn = M1 - M1Ht @ K.T + KR @ K.T
     for i in range(n):
-        for j in range(n):
-            P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(m):
+                acc += K[i, k] * PHt[j, k] + D[i, k] * K[j, k] + K[j, k] * PHt[i, k] + D[j, k] * K[i, k]
+            v = P[i, j] - 0.5 * acc  # the mean of (i, j) and (j, i): the result symmetric
+            P[i, j] = v
+            P[j, i] = v
 
 
 @numba.njit(cache=True, nogil=True)

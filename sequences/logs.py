@@ -302,6 +302,15 @@ class RowCleaner:
             self.set_dt(data)
         dt, path = self.dt, self.path
         n = len(data)
+        if n:  # the common case in one pass: all finite, time steps within (0, GAP_FACTOR dt]
+            finite_all, smin, smax = _scan(data, np.nan if self.prev is None else self.prev[0])
+            if finite_all and smin > 0 and smax <= GAP_FACTOR * dt:
+                self.n_in += n
+                if smin <= smax:  # at least one step
+                    self._jitter(smin, smax)
+                self.prev = data[-1].copy()
+                self.n_out += n
+                return data
         self.n_in += n
         finite = np.isfinite(data).all(axis=1)
         n_bad = int(n - np.count_nonzero(finite))
@@ -317,13 +326,6 @@ class RowCleaner:
             raise KfcalError(f"{self.n_bad} of {self.n_in} rows hold NaN or infinite values (more than "
                              f"{self.max_bad:.0%}); first at this line", path=path, line=self.first_bad_line)
         if not len(data):
-            return data
-        t = data[:, 0]
-        step = np.diff(t) if self.prev is None else np.diff(t, prepend=self.prev[0])
-        if not n_bad and step.size and step.min() > 0 and step.max() <= GAP_FACTOR * dt:
-            self._jitter(step)
-            self.prev = data[-1].copy()
-            self.n_out += len(data)
             return data
         if line is None:
             line = first_line + np.arange(len(data))
@@ -369,19 +371,21 @@ class RowCleaner:
         if self.gaps:
             self.faults["gaps"] = len(self.gaps)
             self.faults["missing_samples"] = int(round(sum(g for _, g in self.gaps) / dt))
-        self._jitter(d[d <= GAP_FACTOR * dt])
+        steps = d[d <= GAP_FACTOR * dt]
+        if steps.size:
+            self._jitter(float(steps.min()), float(steps.max()))
         out = ext[off:]
         if len(out):
             self.prev = out[-1].copy()
             self.n_out += len(out)
         return out
 
-    def _jitter(self, steps: np.ndarray) -> None:
-        """Record the largest deviation of the time steps from the nominal interval (above 0.1 %)."""
-        if steps.size:
-            jit = max(abs(float(steps.max()) - self.dt), abs(float(steps.min()) - self.dt))
-            if jit > 1e-3 * self.dt:
-                self.faults["timestamp_jitter_max_s"] = max(self.faults.get("timestamp_jitter_max_s", 0.0), jit)
+    def _jitter(self, smin: float, smax: float) -> None:
+        """Record the largest deviation of the time steps (smallest smin, largest smax) from the nominal
+        interval, when above 0.1 %."""
+        jit = max(abs(smax - self.dt), abs(smin - self.dt))
+        if jit > 1e-3 * self.dt:
+            self.faults["timestamp_jitter_max_s"] = max(self.faults.get("timestamp_jitter_max_s", 0.0), jit)
 
     def clean_into(self, rows: np.ndarray, first_line: int, buf: "SampleBuffer", final: bool = False) -> int:
         """Clean rows parsed in place at the end of ``buf`` and make them increments there.
@@ -518,6 +522,26 @@ def _glitch(x, k, j, lim):
     dp = x[k, j] - 2.0 * x[k + 1, j] + x[k + 2, j]
     pattern = dm * d0 < 0.0 and dp * d0 < 0.0 and abs(d0) > r and min(abs(dm), abs(dp)) > 0.5 * r
     return r > 4.0 * max(c1, c2) and pattern
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan(rows, prev_t):
+    """(all cells finite, smallest and largest time step) of parsed rows in one pass; prev_t: the time
+    before the first row (NaN if none).  A single row with no previous one has steps (inf, -inf)."""
+    finite = True
+    smin, smax = np.inf, -np.inf
+    last = prev_t
+    for i in range(rows.shape[0]):
+        for j in range(rows.shape[1]):
+            if not np.isfinite(rows[i, j]):
+                finite = False
+        t = rows[i, 0]
+        if not np.isnan(last):
+            d = t - last
+            smin = min(smin, d)
+            smax = max(smax, d)
+        last = t
+    return finite, smin, smax
 
 
 @numba.njit(cache=True, nogil=True)
