@@ -1,0 +1,18 @@
+"""The benchmark script runs as a user runs it (timings are its output, not asserted here)."""
+import json
+
+from conftest import run_cli
+
+
+def test_bench_runs_and_reports_each_case(tmp_path):
+    out = tmp_path / "bench.json"
+    p = run_cli("bench", "--rates", "200", "--sizes", "3e4", "--what", "filter", "end_to_end", "filterpy",
+                "--repeat", "1", "--no-latency", "--no-headline", "--json", out)
+    rows = json.loads(out.read_text())
+    assert [r["what"] for r in rows] == ["filter", "end_to_end", "filterpy"], p.stdout
+    filt, e2e, fp = rows
+    assert filt["samples"] == e2e["samples"] > 20000  # the same log, whole, in both
+    assert fp["samples"] == 20000  # the filterpy loop over the log's first 20 000 samples
+    for r in rows:
+        assert r["samples_per_s"] > 0 and r["peak_rss_mb"] > 0
+    assert "failed" not in p.stdout
