@@ -12,7 +12,6 @@ import numba
 import numpy as np
 
 from models.rotations import _coeffs as _coeffs_py
-from models.rotations import exp_so3
 from models.sensors import MISALIGNMENT_ENTRIES, triad
 
 
