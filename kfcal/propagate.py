@@ -11,11 +11,11 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from models.rotations import _coeffs as _coeffs_py
+from models.rotations import so3_coeffs
 from models.sensors import MISALIGNMENT_ENTRIES, triad
 
 
-_coeffs = numba.njit(cache=True, inline="always")(_coeffs_py)
+_coeffs = numba.njit(cache=True, inline="always")(so3_coeffs)  # the same series as models.rotations
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True)

@@ -20,11 +20,11 @@ def vee(S: np.ndarray) -> np.ndarray:
     return 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
 
 
-SERIES_TH2 = 1e-4  # t^2 below which the series of _coeffs are used: their error, t^6/5040, is < 2e-16,
+SERIES_TH2 = 1e-4  # t^2 below which the series of so3_coeffs are used: their error, t^6/5040, is < 2e-16,
 # where the closed forms lose eps/t^2 to cancellation
 
 
-def _coeffs(th2: float):
+def so3_coeffs(th2: float):
     """a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3 for t^2 = th2 (plain arithmetic: the numba
     kernel of kfcal.propagate compiles this same function)."""
     if th2 < SERIES_TH2:
@@ -42,7 +42,7 @@ def _coeffs(th2: float):
 def exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrix of rotation vector phi (rad), Rodrigues' formula."""
     phi = np.asarray(phi, dtype=float)
-    a, b, _ = _coeffs(float(phi @ phi))
+    a, b, _ = so3_coeffs(float(phi @ phi))
     K = skew(phi)
     return np.eye(3) + a * K + b * (K @ K)
 
@@ -69,7 +69,7 @@ def log_so3(C: np.ndarray) -> np.ndarray:
 def jac_left(phi: np.ndarray) -> np.ndarray:
     """Left Jacobian of SO(3): exp(phi + d) = exp(J_l d) exp(phi) to first order."""
     phi = np.asarray(phi, dtype=float)
-    _, b, c = _coeffs(float(phi @ phi))
+    _, b, c = so3_coeffs(float(phi @ phi))
     K = skew(phi)
     return np.eye(3) + b * K + c * (K @ K)
 

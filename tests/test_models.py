@@ -144,3 +144,18 @@ def test_sensor_inverse_and_jacobian(sensor):
         tm[c0 + j] -= 1e-6
         fd = (forward(tp, sensor, x0) - forward(tm, sensor, x0)) / 2e-6
         np.testing.assert_allclose(J[:, j], fd, atol=1e-9)
+
+
+def test_so3_series_meet_the_closed_forms_at_their_threshold():
+    """At t^2 = SERIES_TH2 the series of so3_coeffs and the closed forms agree to machine precision
+    (the series' error is t^6/5040; the closed forms lose eps/t^2 there, about 1e-12)."""
+    from models.rotations import SERIES_TH2, so3_coeffs
+
+    t2 = SERIES_TH2 * (1 - 1e-9)
+    t = np.sqrt(t2)
+    closed = (np.sin(t) / t, (1 - np.cos(t)) / t2, (t - np.sin(t)) / (t2 * t))
+    for s, c in zip(so3_coeffs(t2), closed):
+        assert abs(s - c) < 1e-11 * abs(c)
+    above = so3_coeffs(SERIES_TH2 * (1 + 1e-9))
+    for s, c in zip(so3_coeffs(t2), above):
+        assert abs(s - c) < 1e-11 * abs(c)
