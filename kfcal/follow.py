@@ -68,9 +68,12 @@ class GrowingLog:
                 raise KfcalError("no such file", path=path) from None
             except OSError as e:
                 raise KfcalError(f"cannot read: {e.strerror}", path=path) from None
-        if resume_bytes:
-            head = src.read(resume_bytes)
-            self.q.put(head)
+        while resume_bytes > 0:  # in pieces, so that the bytes are never all held at once
+            piece = src.read(min(resume_bytes, READ_PIECE * POLL_CHUNKS))
+            if not piece:
+                break
+            resume_bytes -= len(piece)
+            self.q.put(piece)
             self.poll()
         threading.Thread(target=self._reader, args=(src,), daemon=True).start()
 
