@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from models import params
@@ -26,6 +27,42 @@ from .propagate import compose, move_sums, prefetch
 from .restupdate import rest_update, rest_update_args, sparse_update
 
 _REST_ARGS = rest_update_args()
+# d(phi arcsec) / d(gyro states, display units) from G (rad per SI unit)
+_GYRO_DISPLAY = params.SCALE[params.SLICES["gyro_scale"].start:params.SLICES["gyro_misalignment"].stop] / params.ARCSEC
+
+
+@numba.njit(cache=True, nogil=True)
+def _transition(x, P, A, Gs, Qd, g0):
+    """In place: phi <- A phi + Gs x_gyro (states 0..2 and g0..g0+11), P <- F P F^T + Q, F the identity
+    but for the attitude rows [A, Gs]."""
+    n = x.shape[0]
+    xa = np.zeros(3)
+    Pa = np.zeros((3, n))  # the attitude rows of F P
+    for i in range(3):
+        for k in range(3):
+            xa[i] += A[i, k] * x[k]
+            for j in range(n):
+                Pa[i, j] += A[i, k] * P[k, j]
+        for k in range(12):
+            xa[i] += Gs[i, k] * x[g0 + k]
+            for j in range(n):
+                Pa[i, j] += Gs[i, k] * P[g0 + k, j]
+    Paa = Qd.copy()  # (F P F^T)[att, att] + Q
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                Paa[i, j] += Pa[i, k] * A[j, k]
+            for k in range(12):
+                Paa[i, j] += Pa[i, g0 + k] * Gs[j, k]
+    for i in range(3):
+        x[i] = xa[i]
+        for j in range(n):
+            P[i, j] = Pa[i, j]
+            P[j, i] = Pa[i, j]
+    for i in range(3):
+        for j in range(3):
+            P[i, j] = 0.5 * (Paa[i, j] + Paa[j, i])
+
 
 ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude sigma before the first anchor (replaced by it)
 PLACEMENT_FLOOR_ARCSEC = 0.01  # smallest placement repeatability used: keeps the covariance conditioned
@@ -83,14 +120,7 @@ class FastEngine:
         if sums is None:
             sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd)
         C_end, A, G, Q = compose(sums, dtheta.shape[0], dt, self.C_nom, omega_ie_n)
-        Gs = G * (params.SCALE[params.SLICES["gyro_scale"].start:params.SLICES["gyro_misalignment"].stop]
-                  / params.ARCSEC)
-        a, g = state.ATT, state.GYRO
-        x, P = self.x, self.P
-        x[a] = A @ x[a] + Gs @ x[g]
-        P[a, :] = A @ P[a, :] + Gs @ P[g, :]
-        P[:, a] = P[:, a] @ A.T + P[:, g] @ Gs.T
-        P[a, a] += Q / params.ARCSEC**2
+        _transition(self.x, self.P, A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2, state.GYRO.start)
         self.C_nom = C_end
 
     def innovation(self, meas):
