@@ -312,210 +312,237 @@ class FollowSettings:
 
 def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=None):
     """Follow ``path``; returns (Prepared of the data used, OnlineFilter after finish, info dict)."""
-    from .api import show_position, viewer_hooks
+    return _Follower(path, seq, opts, fs, viewer).run()
 
-    cfg: StaticConfig = opts.static
-    emit = fs.events or (lambda d: None)
-    _warm_up()
-    state = load_checkpoint(fs.resume) if fs.resume else None
-    if state is not None and path == "-":
-        raise KfcalError("--resume needs the log file, not standard input")
-    gl = GrowingLog(path, state["consumed"] if state is not None else 0)
-    intervals: list = []
-    spikes = 0
-    reanchored: list = []
-    search = 0
-    rest_rate = lim = None
-    repaired = 0
-    of: OnlineFilter | None = None
-    stop_reason = None
-    early = None
-    latencies: list = []
-    on_update, on_note = viewer_hooks(viewer)
-    nb = None
-    noise_done: dict = {}  # position -> noise_terms of its rest, whose samples were given back
-    held = {"max": 0, "before": 0}  # samples held in memory: the most, and before the last release
-    if state is not None:  # the samples up to the checkpoint come again from the file; the filter does not
+
+class _Follower:
+    """The follow loop's state: the growing log, the rests found, the filter, what was given back."""
+
+    def __init__(self, path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer):
+        from .api import viewer_hooks
+
+        self.path, self.seq, self.opts, self.fs, self.viewer = path, seq, opts, fs, viewer
+        self.cfg: StaticConfig = opts.static
+        self.emit = fs.events or (lambda d: None)
+        _warm_up()
+        state = load_checkpoint(fs.resume) if fs.resume else None
+        if state is not None and path == "-":
+            raise KfcalError("--resume needs the log file, not standard input")
+        self.gl = GrowingLog(path, state["consumed"] if state is not None else 0)
+        self.intervals: list = []
+        self.spikes = 0
+        self.reanchored: list = []
+        self.search = 0  # detection looks from here on (after the last finished rest)
+        self.rest_rate = self.lim = None
+        self.repaired = 0  # spike repair done below this sample
+        self.of: OnlineFilter | None = None
+        self.nb = None  # rest block length, samples
+        self.stop_reason = None
+        self.early = None
+        self.latencies: list = []
+        self.on_update, self.on_note = viewer_hooks(viewer)
+        self.noise_done: dict = {}  # position -> noise_terms of its rest, whose samples were given back
+        self.held = {"max": 0, "before": 0}  # samples held in memory: the most, and before the last release
+        self.live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample
+        if state is not None:
+            self._resume(state)
+
+    def _resume(self, state):
+        """The samples up to the checkpoint came again from the file; the filter's work does not."""
+        gl = self.gl
         if gl.consumed != state["consumed"] or gl.lines != state["lines"]:
-            raise KfcalError("the log does not match the checkpoint (it changed since)", path=path)
-        spikes, reanchored, search, rest_rate, lim = (state["spikes"], state["reanchored"], state["search"],
-                                                     state["rest_rate"], state["lim"])
-        repaired, nb = state["repaired"], state["nb"]
-        if lim is not None:
-            repair_spikes(gl.log, 0, repaired, lim)
-        intervals = state["intervals"]
-        of = state["filter"]
-        of.log, of.on_update, of.on_note = gl.log, on_update, on_note
+            raise KfcalError("the log does not match the checkpoint (it changed since)", path=self.path)
+        for k in ("spikes", "reanchored", "search", "rest_rate", "lim", "repaired", "nb", "intervals"):
+            setattr(self, k, state[k])
+        if self.lim is not None:
+            repair_spikes(gl.log, 0, self.repaired, self.lim)
+        self.of = state["filter"]
+        self.of.log, self.of.on_update, self.of.on_note = gl.log, self.on_update, self.on_note
         gl.cleaner = state["cleaner"]
-        emit({"event": "resumed", "positions": len(intervals), "t": float(gl.samples.rows[gl.n - 1, 0]) if gl.n else 0.0})
-    last_growth = time.monotonic()
+        self.emit({"event": "resumed", "positions": len(self.intervals),
+                   "t": float(gl.samples.rows[gl.n - 1, 0]) if gl.n else 0.0})
+        for p in range(len(self.intervals)):  # read again: give them back
+            self._forget_rest(p)
 
-    live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample
+    def _checkpoint(self):
+        of, gl = self.of, self.gl
+        of.log = of.on_update = of.on_note = None
+        try:
+            save_checkpoint(self.fs.checkpoint, {
+                "version": CHECKPOINT_VERSION, "path": self.path, "consumed": gl.consumed, "lines": gl.lines,
+                "spikes": self.spikes, "reanchored": self.reanchored, "search": self.search,
+                "rest_rate": self.rest_rate, "lim": self.lim, "repaired": self.repaired,
+                "intervals": self.intervals, "filter": of, "cleaner": gl.cleaner, "nb": self.nb})
+        finally:
+            of.log, of.on_update, of.on_note = gl.log, self.on_update, self.on_note
 
-    def start_rest(iv):
+    # -- a rest: its start, its blocks while it goes on, its end ----------------------------------
+    def _start_rest(self, iv) -> bool:
         """A new rest (it will be one: it already lasts min_static_s): check it, its move, contact."""
-        nonlocal of, nb
-        log = gl.log
-        intervals.append(iv)
-        p = len(intervals) - 1
-        check_position(log, seq, intervals, p)
-        if of is None:
-            nb = max(1, int(round(block_length(log, opts) / log.dt)))
-            of = OnlineFilter(log, seq, noise_for(log, intervals, seq), opts, on_update, on_note)
-        ev, _, re = position_events(log, intervals, p, nb)
+        log, seq = self.gl.log, self.seq
+        self.intervals.append(iv)
+        p = len(self.intervals) - 1
+        check_position(log, seq, self.intervals, p)
+        if self.of is None:
+            self.nb = max(1, int(round(block_length(log, self.opts) / log.dt)))
+            self.of = OnlineFilter(log, seq, noise_for(log, self.intervals, seq), self.opts, self.on_update,
+                                   self.on_note)
+        ev, _, re = position_events(log, self.intervals, p, self.nb)
         if re:
-            reanchored.append(p)
-        of.log = log
-        live["p"], live["next"] = p, iv.i0
-        return of.add([e for e in ev if e[0] != "static"], position_done=False)
+            self.reanchored.append(p)
+        self.of.log = log
+        self.live["p"], self.live["next"] = p, iv.i0
+        return self.of.add([e for e in ev if e[0] != "static"], position_done=False)
 
-    def rest_blocks(iv, final: bool):
+    def _rest_blocks(self, iv, final: bool) -> bool:
         """Blocks of the current rest not yet used: the complete ones while it goes on, all at its end."""
-        nonlocal spikes
-        log = gl.log
-        p = live["p"]
-        intervals[p] = iv
-        ev, sp, _ = position_events(log, intervals, p, nb, blocks_from=live["next"], fold=final)
+        p, nb = self.live["p"], self.nb
+        self.intervals[p] = iv
+        ev, sp, _ = position_events(self.gl.log, self.intervals, p, nb, blocks_from=self.live["next"], fold=final)
         blocks = [e for e in ev if e[0] == "static"]
         if not final:  # complete blocks that end inside the part of the rest that is certain
             blocks = [e for e in blocks if e[1].i1 - e[1].i0 == nb and e[1].i1 <= iv.i1 - 1]
         else:
-            spikes += sp
+            self.spikes += sp
         if blocks:
-            live["next"] = blocks[-1][1].i1
+            self.live["next"] = blocks[-1][1].i1
         tic = time.monotonic()
-        ok = of.add(blocks, position_done=final)
+        ok = self.of.add(blocks, position_done=final)
         if blocks:
-            latencies.append(time.monotonic() - tic)
+            self.latencies.append(time.monotonic() - tic)
         return ok
 
-    def forget_rest(p):
+    def _forget_rest(self, p):
         """A finished rest: keep what the rest of the run needs of it (its blocks are in the filter's
         events, its noise terms here) and give its samples back, so that memory stays bounded by the
         moves (kept for relinearising), whatever the length of the rests and of the log."""
-        iv = intervals[p]
-        held["before"] = gl.samples.kept()
-        noise_done[p] = noise_terms(gl.log, iv)
+        iv, gl = self.intervals[p], self.gl
+        self.held["before"] = gl.samples.kept()
+        self.noise_done[p] = noise_terms(gl.log, iv)
         keep = int(round(gl.log.rate_hz)) + 8  # the edges: spike repair, the next check's times
         gl.samples.release(iv.i0 + keep, iv.i1 - keep)
-        held["max"] = max(held["max"], held["before"])
+        self.held["max"] = max(self.held["max"], self.held["before"])
 
-    def end_rest(iv):
-        ok = rest_blocks(iv, True)
-        p = live["p"]
-        forget_rest(p)
-        live["p"] = None
-        if viewer is not None:
-            show_position(viewer, seq, intervals, p)
-        emit({"event": "position", "index": p + 1, "face_on_slab": seq.positions[p][0],
-              "face_on_block": seq.positions[p][1], "t_start": iv.t0, "t_end": iv.t1,
-              "sigma": dict(zip(params.NAMES, map(float, of.eng.sigma)))})
+    def _end_rest(self, iv) -> bool:
+        from .api import show_position
+
+        ok = self._rest_blocks(iv, True)
+        p, seq = self.live["p"], self.seq
+        self._forget_rest(p)
+        self.live["p"] = None
+        if self.viewer is not None:
+            show_position(self.viewer, seq, self.intervals, p)
+        self.emit({"event": "position", "index": p + 1, "face_on_slab": seq.positions[p][0],
+                   "face_on_block": seq.positions[p][1], "t_start": iv.t0, "t_end": iv.t1,
+                   "sigma": dict(zip(params.NAMES, map(float, self.of.eng.sigma)))})
         return ok
 
-    if state is not None:  # the rests before the checkpoint were read again: give them back
-        for p in range(len(intervals)):
-            forget_rest(p)
-    while True:
-        new = gl.poll()
-        now = time.monotonic()
-        if new:
-            last_growth = now
-        ended = gl.eof or (now - last_growth > fs.idle_s) or STOP.is_set()
-        if ended:
-            gl.flush_pending()
-        if gl.cleaner is None or gl.cleaner.dt is None or gl.n < 10:
-            if ended:
-                raise KfcalError("the log holds no samples", path=path)
-            time.sleep(fs.poll_s)
-            continue
+    def _early_stop_and_advice(self, iv) -> bool:
+        """After a position: the early-stop rule and the advised next position. True: stop."""
+        of, seq, viewer = self.of, self.seq, self.viewer
+        n = len(self.intervals)
+        self.early = early = self.fs.early_stop.status(of.sigma_history, of.fixed,
+                                                       {seq.positions[i][0] for i in range(n)})
+        adv = advise(of, seq, n, early["open"]) if not early["stop"] else []
+        if adv:
+            g, j, q = adv[0]
+            self.emit({"event": "advice", "next": list(q), "index": j + 1, "gain": g, "open": early["open"]})
+            if viewer is not None:
+                viewer.event(iv.t1, n - 1, f"advice: position {j + 1} {q} next "
+                             f"(expected gain {g:.2f} for {len(early['open'])} open states)")
+        if early["stop"]:
+            self.emit({"event": "early_stop", "positions": n, "t": iv.t1, "settled_short": early["settled_short"]})
+            if viewer is not None:
+                viewer.event(iv.t1, n - 1, "settled: the early-stop rule is met")
+        return early["stop"]
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def _step(self, ended: bool) -> str | None:
+        """Repair, detect and use what the log holds now. Returns a stop reason, or None to go on."""
+        gl, cfg, opts, seq = self.gl, self.cfg, self.opts, self.seq
         log = gl.log
         fsz = log.rate_hz
         need = max(SPIKE_STAT_SAMPLES, int(cfg.resting_rate_s * fsz))
-        if lim is None and (gl.n >= need or ended):
-            lim = spike_limits(log) if opts.repair_spikes else None
-            rest_rate = resting_rate(log, cfg)
-        if lim is not None or (rest_rate is not None and not opts.repair_spikes):
-            if opts.repair_spikes:
-                upto = gl.n if ended else gl.n - 3
-                n_rep = repair_spikes(log, repaired, upto, lim)
-                if n_rep:
-                    log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n_rep
-                repaired = max(repaired, upto)
-            look = int(round((cfg.merge_gap_s + 2 * cfg.window_s + 1.0) * fsz)) + int(round(cfg.trim_s * fsz))
-            found = detect_static(log, seq.site.gravity_mps2, cfg, rest_rate, start=search)
-            trim = int(round(cfg.trim_s * fsz))
-            for iv in found:
-                end_raw = iv.i1 + trim
-                final = ended or end_raw + look < gl.n  # else the rule may still extend or merge it
-                if live["p"] is None:
-                    if len(intervals) >= len(seq.positions):
-                        raise KfcalError(f"more rests in the log than the {len(seq.positions)} positions of the "
-                                         "sequence", path=path, time=iv.t0)
-                    if not start_rest(iv):
-                        stop_reason = "interrupted"
-                        break
-                if not final:
-                    if not rest_blocks(iv, False):
-                        stop_reason = "interrupted"
-                    break
-                search = end_raw + 1
-                if not end_rest(iv):
-                    stop_reason = "interrupted"
-                    break
-                if fs.early_stop is not None:
-                    early = fs.early_stop.status(of.sigma_history, of.fixed,
-                                                 {seq.positions[i][0] for i in range(len(intervals))})
-                    adv = advise(of, seq, len(intervals), early["open"]) if not early["stop"] else []
-                    if adv:
-                        g, j, q = adv[0]
-                        emit({"event": "advice", "next": list(q), "index": j + 1, "gain": g,
-                              "open": early["open"]})
-                        if viewer is not None:
-                            viewer.event(iv.t1, len(intervals) - 1, f"advice: position {j + 1} {q} next "
-                                         f"(expected gain {g:.2f} for {len(early['open'])} open states)")
-                    if early["stop"]:
-                        stop_reason = "early_stop"
-                        emit({"event": "early_stop", "positions": len(intervals), "t": iv.t1,
-                              "settled_short": early["settled_short"]})
-                        if viewer is not None:
-                            viewer.event(iv.t1, len(intervals) - 1, "settled: the early-stop rule is met")
-                        break
-                if fs.checkpoint:
-                    of.log = of.on_update = of.on_note = None
-                    try:
-                        save_checkpoint(fs.checkpoint, {
-                            "version": CHECKPOINT_VERSION, "path": path, "consumed": gl.consumed,
-                            "lines": gl.lines, "spikes": spikes, "reanchored": reanchored, "search": search,
-                            "rest_rate": rest_rate, "lim": lim, "repaired": repaired, "intervals": intervals,
-                            "filter": of, "cleaner": gl.cleaner, "nb": nb})
-                    finally:
-                        of.log, of.on_update, of.on_note = gl.log, on_update, on_note
-        if stop_reason is None and len(intervals) == len(seq.positions) and live["p"] is None:
-            stop_reason = "end_of_sequence"
-        if stop_reason is None and ended:
-            stop_reason = "interrupted" if STOP.is_set() else ("end_of_input" if gl.eof else "idle")
-        if stop_reason is not None:
-            break
-        if not new:
-            time.sleep(fs.poll_s)
-    if of is None:
-        raise KfcalError("no complete rest in the log: nothing to calibrate", path=path)
-    if live["p"] is not None and live["next"] == intervals[-1].i0:  # stopped as a rest began: none of it used
-        intervals.pop()
-    log = gl.log
-    # the final passes with the noise of all rests (the batch run's), as a whole file would give
-    of.log = log
-    of.noise = noise_for(log, [iv for p, iv in enumerate(intervals) if p not in noise_done], seq,
-                         list(noise_done.values()))
-    of.replay_first = True
-    plan = Plan(events=of.events, spikes=spikes, reanchored=reanchored,
-                unused_samples=intervals[0].i0 + (len(log) - intervals[-1].i1))
-    prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise),
-                    intervals, plan, of.noise)
-    info = {"stop_reason": stop_reason, "positions_done": len(intervals), "positions_total": len(seq.positions),
-            "t_end": float(log.t[-1]), "filter_seconds_per_position_median": float(np.median(latencies))
-            if latencies else None, "samples": len(log),
-            "samples_held_max": max(held["max"], gl.samples.kept())}
-    if early is not None:
-        info["early_stop"] = {k: v for k, v in early.items() if k != "stop"}
-    return prep, of, info
+        if self.lim is None and (gl.n >= need or ended):
+            self.lim = spike_limits(log) if opts.repair_spikes else None
+            self.rest_rate = resting_rate(log, cfg)
+        if self.lim is None and (self.rest_rate is None or opts.repair_spikes):
+            return None
+        if opts.repair_spikes:
+            upto = gl.n if ended else gl.n - 3
+            n_rep = repair_spikes(log, self.repaired, upto, self.lim)
+            if n_rep:
+                log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n_rep
+            self.repaired = max(self.repaired, upto)
+        trim = int(round(cfg.trim_s * fsz))
+        look = int(round((cfg.merge_gap_s + 2 * cfg.window_s + 1.0) * fsz)) + trim
+        for iv in detect_static(log, seq.site.gravity_mps2, cfg, self.rest_rate, start=self.search):
+            end_raw = iv.i1 + trim
+            final = ended or end_raw + look < gl.n  # else the rule may still extend or merge it
+            if self.live["p"] is None:
+                if len(self.intervals) >= len(seq.positions):
+                    raise KfcalError(f"more rests in the log than the {len(seq.positions)} positions of the "
+                                     "sequence", path=self.path, time=iv.t0)
+                if not self._start_rest(iv):
+                    return "interrupted"
+            if not final:
+                return None if self._rest_blocks(iv, False) else "interrupted"
+            self.search = end_raw + 1
+            if not self._end_rest(iv):
+                return "interrupted"
+            if self.fs.early_stop is not None and self._early_stop_and_advice(iv):
+                return "early_stop"
+            if self.fs.checkpoint:
+                self._checkpoint()
+        return None
+
+    def run(self):
+        gl, fs, seq = self.gl, self.fs, self.seq
+        last_growth = time.monotonic()
+        while True:
+            new = gl.poll()
+            now = time.monotonic()
+            if new:
+                last_growth = now
+            ended = gl.eof or (now - last_growth > fs.idle_s) or STOP.is_set()
+            if ended:
+                gl.flush_pending()
+            if gl.cleaner is None or gl.cleaner.dt is None or gl.n < 10:
+                if ended:
+                    raise KfcalError("the log holds no samples", path=self.path)
+                time.sleep(fs.poll_s)
+                continue
+            stop = self._step(ended)
+            if stop is None and len(self.intervals) == len(seq.positions) and self.live["p"] is None:
+                stop = "end_of_sequence"
+            if stop is None and ended:
+                stop = "interrupted" if STOP.is_set() else ("end_of_input" if gl.eof else "idle")
+            if stop is not None:
+                self.stop_reason = stop
+                return self._result()
+            if not new:
+                time.sleep(fs.poll_s)
+
+    def _result(self):
+        of, intervals, seq, gl = self.of, self.intervals, self.seq, self.gl
+        if of is None:
+            raise KfcalError("no complete rest in the log: nothing to calibrate", path=self.path)
+        if self.live["p"] is not None and self.live["next"] == intervals[-1].i0:  # stopped as a rest began
+            intervals.pop()
+        log = gl.log
+        # the final passes with the noise of all rests (the batch run's), as a whole file would give
+        of.log = log
+        of.noise = noise_for(log, [iv for p, iv in enumerate(intervals) if p not in self.noise_done], seq,
+                             list(self.noise_done.values()))
+        of.replay_first = True
+        plan = Plan(events=of.events, spikes=self.spikes, reanchored=self.reanchored,
+                    unused_samples=intervals[0].i0 + (len(log) - intervals[-1].i1))
+        prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise),
+                        intervals, plan, of.noise)
+        info = {"stop_reason": self.stop_reason, "positions_done": len(intervals),
+                "positions_total": len(seq.positions), "t_end": float(log.t[-1]),
+                "filter_seconds_per_position_median": float(np.median(self.latencies)) if self.latencies else None,
+                "samples": len(log), "samples_held_max": max(self.held["max"], gl.samples.kept())}
+        if self.early is not None:
+            info["early_stop"] = {k: v for k, v in self.early.items() if k != "stop"}
+        return prep, of, info
