@@ -24,7 +24,6 @@ from .measurements import StaticMeasurement
 from .propagate import compose, prefetch
 
 ARC = params.ARCSEC
-GYRO_COLS = slice(params.SLICES["gyro_scale"].start, params.SLICES["gyro_misalignment"].stop)
 
 
 class BatchProblem:
@@ -90,7 +89,7 @@ class BatchProblem:
                 rows_r.append((m.h(x0) - m.z) * w)
                 rows_J.append(Jb * w[:, None])
         # moves: integrated gyro against the geometry
-        scale_g = params.SCALE[GYRO_COLS] / ARC
+        scale_g = params.SCALE[params.GYRO_TRIAD] / ARC
         col_of = {int(j): k for k, j in enumerate(self.free)}
         ahead = prefetch([(i0, i1, prep.log.dtheta[i0:i1]) for i0, i1, _ in self.moves], dt, th,
                          prep.noise.gyro_psd)
@@ -99,7 +98,7 @@ class BatchProblem:
             r = log_so3(C[p] @ C_end.T) / ARC
             Jm = jac_left_inv(r * ARC) @ dC[p] - jac_right_inv(r * ARC) @ (A @ dC[p - 1])
             Gs = G * scale_g
-            for k, j in enumerate(range(GYRO_COLS.start, GYRO_COLS.stop)):
+            for k, j in enumerate(range(params.GYRO_TRIAD.start, params.GYRO_TRIAD.stop)):
                 if j in col_of:
                     Jm[:, col_of[j]] -= jac_right_inv(r * ARC) @ Gs[:, k]
             L = np.linalg.cholesky(np.linalg.inv(Q / ARC**2))  # whitening: L^T r

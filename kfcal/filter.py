@@ -24,11 +24,10 @@ from . import chi2, state
 from .measurements import ContactMeasurement
 from .plan import Noise, Plan
 from .propagate import compose, move_sums, prefetch
-from .restupdate import rest_update, rest_update_args, sparse_update
+from .restupdate import rest_update, rest_update_args, update_with_S
 
 _REST_ARGS = rest_update_args()
-# d(phi arcsec) / d(gyro states, display units) from G (rad per SI unit)
-_GYRO_DISPLAY = params.SCALE[params.SLICES["gyro_scale"].start:params.SLICES["gyro_misalignment"].stop] / params.ARCSEC
+_GYRO_DISPLAY = params.SCALE[params.GYRO_TRIAD] / params.ARCSEC  # G (rad per SI unit) to arcsec per state unit
 
 
 @numba.njit(cache=True, nogil=True)
@@ -142,17 +141,8 @@ class FastEngine:
         nis, parts = _nis(meas, y, S)
         if gate is not None and nis > gate:
             return nis, False, parts
-        R = np.asarray(meas.R, dtype=float)
-        if np.count_nonzero(R - np.diag(np.diag(R))) == 0:  # the numba path: H's sparsity, diagonal R
-            cols = np.flatnonzero(np.any(H != 0.0, axis=0))
-            sparse_update(self.x, self.P, np.ascontiguousarray(H[:, cols]), cols, y, np.diag(R).copy())
-        else:
-            P = self.P
-            K = np.linalg.solve(S, (P @ H.T).T).T
-            self.x = self.x + K @ y
-            IKH = np.eye(state.N) - K @ H
-            P = IKH @ P @ IKH.T + K @ R @ K.T
-            self.P = 0.5 * (P + P.T)
+        cols = np.flatnonzero(np.any(H != 0.0, axis=0))  # the numba update uses H's sparsity
+        update_with_S(self.x, self.P, np.ascontiguousarray(H[:, cols]), cols, y, S)
         if not self.linearized:
             self._inject()
         return nis, True, parts

@@ -283,7 +283,8 @@ def load_checkpoint(path: str) -> dict:
 def _warm_up():
     """Load the compiled kernels before data arrive, so that the first update is not late."""
     from .propagate import propagate_block
-    from .restupdate import rest_update, rest_update_args
+    from .filter import _transition
+    from .restupdate import rest_update, rest_update_args, update_with_S
 
     from sequences.static import _still_runs, block_sums
 
@@ -294,6 +295,8 @@ def _warm_up():
     propagate_block(log.dtheta[:2], 0.01, z, np.eye(3), np.zeros(3), np.zeros(3))
     rest_update(np.zeros(39), np.eye(39), np.eye(3), z, np.ones(3), np.ones(3), np.zeros(6), np.ones(6), 1.0,
                 *rest_update_args())
+    update_with_S(np.zeros(39), np.eye(39), np.ones((3, 2)), np.arange(2), np.zeros(3), np.eye(3))
+    _transition(np.zeros(39), np.eye(39), np.eye(3), np.zeros((3, 12)), np.zeros((3, 3)), 15)
     parse_rows(b"1,2,3,4,5,6,7\n")
     _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
     block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))

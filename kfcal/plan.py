@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sequences.logs import ImuLog
-from sequences.static import Interval, block_sums
+from sequences.static import Interval, block_sums, gap_between
 
 SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike
 
@@ -62,7 +62,7 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
         events.append(("anchor", 0))
     else:
         prev = intervals[p - 1]
-        if any(prev.i1 < k <= iv.i0 for k, _ in log.gaps):  # a gap while moving breaks the chain
+        if gap_between(log, prev.i1, iv.i0):  # a gap while moving breaks the chain
             reanchored = True
             events.append(("anchor", p))
         else:
@@ -78,13 +78,10 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
     if fold and len(edges) > 1 and iv.n - edges[-1] < nb // 2:
         edges.pop()
     edges.append(iv.n)
-    e = np.array(edges, dtype=np.int64)
-    sums, counts = block_sums(dvel, dtheta, e, med, lim)
-    if b0:  # spikes are counted over the whole rest
-        counts_all = block_sums(dvel, dtheta, np.array([0, iv.n], dtype=np.int64), med, lim)[1]
-    else:
-        counts_all = counts
-    spikes = int(iv.n - counts_all.sum())
+    # with the part before b0 as a first block, one pass also counts the spikes of the whole rest
+    sums, counts = block_sums(dvel, dtheta, np.array([0] + edges, dtype=np.int64), med, lim)
+    spikes = int(iv.n - counts.sum())
+    sums, counts, e = sums[1:], counts[1:], np.array(edges)
     for j in range(len(e) - 1):
         if counts[j]:
             r = sums[j] / (counts[j] * log.dt)

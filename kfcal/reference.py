@@ -35,7 +35,7 @@ class ReferenceEngine(FastEngine):
         Minv = np.linalg.inv(M)
         E = exp_so3(-omega_ie_n * dt)
         Ng = Minv @ np.diag(np.asarray(gyro_psd) * dt / (1.0 + dK) ** 2) @ Minv.T
-        sc = params.SCALE[params.SLICES["gyro_scale"].start:params.SLICES["gyro_misalignment"].stop] / params.ARCSEC
+        sc = params.SCALE[params.GYRO_TRIAD] / params.ARCSEC
         C = self.C_nom
         F = np.eye(state.N)
         for y in dtheta:

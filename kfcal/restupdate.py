@@ -68,14 +68,14 @@ def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, a
     nis_g = yg @ np.linalg.solve(S[3:, 3:], yg)
     if nis > gate:
         return nis, nis_a, nis_g, False
-    _joseph(x, P, Hc, cols, y, S, PHt, Rdiag)
+    _joseph(x, P, Hc, cols, y, S, PHt)
     return nis, nis_a, nis_g, True
 
 
 @numba.njit(cache=True, nogil=True)
-def _joseph(x, P, Hc, cols, y, S, PHt, Rdiag):
+def _joseph(x, P, Hc, cols, y, S, PHt):
     """x += K y; P = (I - K H) P (I - K H)^T + K R K^T in place, H nonzero on ``cols`` only (Hc),
-    R = diag(Rdiag), S = H P H^T + R, PHt = P H^T.
+    S = H P H^T + R, PHt = P H^T (R enters through S only).
 
     With P symmetric, H P = PHt^T and the Joseph form is exactly
     P - K PHt^T - D K^T with D = PHt - K S (zero but for round-off: the term that keeps the form
@@ -99,15 +99,18 @@ def _joseph(x, P, Hc, cols, y, S, PHt, Rdiag):
 
 
 @numba.njit(cache=True, nogil=True)
+def update_with_S(x, P, Hc, cols, y, S):
+    """The Joseph-form update, in place on x and P, of a measurement with innovation y, innovation
+    covariance S = H P H^T + R (symmetric) and H nonzero on ``cols`` only (Hc = H[:, cols])."""
+    _joseph(x, P, Hc, cols, y, S, P[:, cols] @ Hc.T)
+
+
 def sparse_update(x, P, Hc, cols, y, Rdiag):
-    """The Joseph-form update of a measurement with innovation y whose H is nonzero on ``cols`` only
-    (Hc = H[:, cols]) and R = diag(Rdiag), in place on x and P; returns S = H P H^T + R."""
-    PHt = P[:, cols] @ Hc.T
-    S = Hc @ PHt[cols, :]
-    for i in range(y.shape[0]):
-        S[i, i] += Rdiag[i]
+    """:func:`update_with_S` for R = diag(Rdiag); returns S."""
+    Pc = np.ascontiguousarray(P[np.ix_(cols, cols)])
+    S = Hc @ Pc @ Hc.T + np.diag(Rdiag)
     S = 0.5 * (S + S.T)
-    _joseph(x, P, Hc, cols, y, S, PHt, Rdiag)
+    update_with_S(x, P, Hc, cols, y, S)
     return S
 
 

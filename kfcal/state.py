@@ -19,4 +19,4 @@ PAR = slice(3, N)
 SCALE = np.concatenate([[params.ARCSEC] * 3, params.SCALE])  # SI per state unit
 INDEX = {n: i for i, n in enumerate(NAMES)}
 # gyro triad (scale, bias, misalignment) columns, in state indices
-GYRO = slice(PAR.start + params.SLICES["gyro_scale"].start, PAR.start + params.SLICES["gyro_misalignment"].stop)
+GYRO = slice(PAR.start + params.GYRO_TRIAD.start, PAR.start + params.GYRO_TRIAD.stop)

@@ -78,6 +78,7 @@ for _g in GROUPS:
     SLICES[_g.key] = slice(_i, _i + len(_g.names))
     _i += len(_g.names)
 FACE_SLICE = SLICES["faces"]
+GYRO_TRIAD = slice(SLICES["gyro_scale"].start, SLICES["gyro_misalignment"].stop)  # its 12 parameters
 
 
 def to_si(values_display: np.ndarray) -> np.ndarray:

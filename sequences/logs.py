@@ -500,7 +500,7 @@ def _flag(g, a, lim_g, lim_a, lo, hi):
             glitch = _glitch(a, k, j, lim_a[j]) or glitch
         if glitch:
             if nh == hit.shape[0]:
-                hit = _grown(hit)
+                hit = doubled(hit)
             hit[nh] = k
             nh += 1
     return hit[:nh]
@@ -545,8 +545,8 @@ def _scan(rows, prev_t):
 
 
 @numba.njit(cache=True, nogil=True)
-def _grown(a):
-    """a copied into an array twice as long (numba kernels that collect indices)."""
+def doubled(a):
+    """a copied into an array twice as long (the numba kernels that collect indices or runs)."""
     out = np.empty(2 * a.shape[0], a.dtype)
     out[:a.shape[0]] = a
     return out

@@ -13,7 +13,7 @@ from models.cube import face_on_slab_from_gravity
 from models.earth import omega_ie_n
 from models.rotations import exp_so3, log_so3
 
-from .logs import ImuLog
+from .logs import ImuLog, doubled
 from .schemes import turn_quarters
 from .seqfile import Sequence
 
@@ -86,9 +86,7 @@ def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
             start = i
         elif not still and start >= 0:
             if k + 2 > runs.shape[0]:
-                grown = np.empty(2 * runs.shape[0], np.int64)
-                grown[:k] = runs[:k]
-                runs = grown
+                runs = doubled(runs)
             runs[k] = start
             runs[k + 1] = i
             k += 2
@@ -175,17 +173,22 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
     return out
 
 
-def _gap_between(log: ImuLog, i0: int, i1: int) -> bool:
+def gap_between(log: ImuLog, i0: int, i1: int) -> bool:
     """Is a gap of missing samples among samples i0..i1 (a move)?"""
     return any(i0 < k <= i1 for k, _ in log.gaps)
 
 
-def _integrate_gyro(log: ImuLog, i0: int, i1: int) -> np.ndarray:
-    """Body rotation over samples [i0, i1) from raw gyro increments (uncompensated)."""
-    from kfcal.propagate import propagate_block
+_RAW = (np.zeros(params.N_PARAMS), np.zeros(3))  # no compensation, no noise: (theta, gyro psd)
 
-    zero = np.zeros(params.N_PARAMS)
-    return propagate_block(log.dtheta[i0:i1], log.dt, zero, np.eye(3), np.zeros(3), np.zeros(3))[0]
+
+def _integrate_gyro(log: ImuLog, i0: int, i1: int, sums=None) -> np.ndarray:
+    """Body rotation over samples [i0, i1) from raw gyro increments (uncompensated); ``sums``: their
+    kernel sums (:func:`kfcal.propagate.move_sums` with _RAW), if computed ahead."""
+    from kfcal.propagate import compose, move_sums
+
+    if sums is None:
+        sums = move_sums(log.dtheta[i0:i1], log.dt, *_RAW)
+    return compose(sums, i1 - i0, log.dt, np.eye(3), np.zeros(3))[0]
 
 
 def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
@@ -199,16 +202,16 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
         detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
         raise KfcalError(f"found {len(intervals)} static intervals in the log but the sequence has {P} positions"
                          f" (static at: {detail}); --auto-positions identifies them from the data", path=log.path)
-    from kfcal.propagate import compose, prefetch
+    from kfcal.propagate import prefetch
 
     # the moves' gyro integrals, ahead on two threads (the kernel releases the GIL)
     moves = [(intervals[i - 1].i1, intervals[i].i0) for i in range(1, P)]
-    ahead = prefetch([(a, b, log.dtheta[a:b]) for a, b in moves], log.dt, np.zeros(params.N_PARAMS), np.zeros(3))
+    ahead = prefetch([(a, b, log.dtheta[a:b]) for a, b in moves], log.dt, *_RAW)
     for i in range(P):
         dC = None
         if i:
             a, b = moves[i - 1]
-            dC = compose(ahead[a, b].result(), b - a, log.dt, np.eye(3), np.zeros(3))[0]
+            dC = _integrate_gyro(log, a, b, ahead[a, b].result())
         check_position(log, seq, intervals, i, max_angle_deg, dC)
 
 
@@ -233,7 +236,7 @@ def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int
     if i == 0:
         return
     prev = intervals[i - 1]
-    if _gap_between(log, prev.i1, iv.i0):
+    if gap_between(log, prev.i1, iv.i0):
         return  # the attitude chain is broken: the filter re-anchors here, nothing to check
     C_prev = position_attitude(theta0, seq.site.heading_rad, *seq.positions[i - 1])
     C_this = position_attitude(theta0, seq.site.heading_rad, a, b)
@@ -269,7 +272,7 @@ def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
     out = [tuple(seq.positions[0])]
     for i in range(1, len(intervals)):
         prev, iv = intervals[i - 1], intervals[i]
-        if _gap_between(log, prev.i1, iv.i0):
+        if gap_between(log, prev.i1, iv.i0):
             raise KfcalError(f"rest {i + 1}: samples are missing while the cube moved before it, so its position "
                              "cannot be identified from the data: list the positions", path=log.path, time=iv.t0)
         T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
