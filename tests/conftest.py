@@ -6,17 +6,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-def _find_shared() -> Path:
+VECTORS_COPY = Path(__file__).parent / "data" / "test-vectors.json"  # a copy of ../shared/test-vectors.json
+
+
+def _shared_vectors() -> Path | None:
+    """The conventions' own test vectors beside the repository (the authority), if there."""
     for base in (Path(__file__).resolve().parents[1], Path.cwd()):
         for cand in (base.parent / "shared", base / "shared"):
             if (cand / "test-vectors.json").exists():
-                return cand
-    pytest.skip("shared/test-vectors.json not found beside the repository")
+                return cand / "test-vectors.json"
+    return None
 
 
 @pytest.fixture(scope="session")
 def vectors():
-    return json.loads((_find_shared() / "test-vectors.json").read_text())
+    """The test vectors: the shared file where the repository sits beside it, else the copy kept in
+    tests/data so that a clone anywhere runs them (never skipped); where both exist they must agree."""
+    shared = _shared_vectors()
+    copy = json.loads(VECTORS_COPY.read_text())
+    if shared is not None:
+        assert json.loads(shared.read_text()) == copy, f"tests/data/test-vectors.json differs from {shared}"
+    return copy
 
 
 def run_cli(*args, check=True):
