@@ -6,12 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from models import params
-from models.contact import position_attitude
-from sequences.logs import ImuLog, write_log
-from sequences.schemes import preset_positions
-from sequences.seqfile import Sequence, Site
-from sequences.simulate import SimConfig, simulate_log
+from kfcal.models import params
+from kfcal.models.contact import position_attitude
+from kfcal.sequences.imulog import ImuLog
+from kfcal.sequences.writer import write_log
+from kfcal.sequences.schemes import preset_positions
+from kfcal.sequences.seqfile import Sequence, Site
+from kfcal.sequences.simulate import SimConfig, simulate_log
 
 from . import __version__
 from .result import CalibrationResult
@@ -84,7 +85,7 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
               auto_positions: bool = False) -> CalibrationResult:
     """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`.
 
-    ``viewer``: an optional stream (e.g. :class:`viz.rerun_stream.RerunStream`) told of positions,
+    ``viewer``: an optional stream (e.g. :class:`kfcal.viz.rerun_stream.RerunStream`) told of positions,
     updates and events as the filter runs.
     """
     opts = options or Options()

@@ -13,15 +13,15 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from models import params
-from models.contact import position_attitude_jacobian
-from models.earth import omega_ie_n
-from models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3
+from kfcal.models import params
+from kfcal.models.contact import position_attitude_jacobian
+from kfcal.models.earth import omega_ie_n
+from kfcal.models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3
 
 from . import state
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
-from .propagate import compose, prefetch
+from kfcal.models.attitude import compose, prefetch
 
 ARC = params.ARCSEC
 

@@ -30,12 +30,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from sequences.logs import SPIKE_STAT_SAMPLES
+from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
 
 
 def _make_log(rate: float, n: float, out: Path):
-    from sequences.schemes import preset_positions
-    from sequences.simulate import SimConfig
+    from kfcal.sequences.schemes import preset_positions
+    from kfcal.sequences.simulate import SimConfig
 
     from .api import simulate
 
@@ -58,8 +58,8 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
     import numpy as np
     from filterpy.kalman import ExtendedKalmanFilter
 
-    from models.contact import position_attitude
-    from models.earth import omega_ie_n
+    from kfcal.models.contact import position_attitude
+    from kfcal.models.earth import omega_ie_n
 
     from . import state
     from .filter import FastEngine
@@ -106,7 +106,7 @@ def _follow_latency(d: Path, speedup: float = 20.0) -> dict:
     data it needed had been written (its block's last sample plus the
     detector's look-ahead inside a rest: the trim and half the window).
     """
-    from sequences.seqfile import load_sequence
+    from kfcal.sequences.seqfile import load_sequence
 
     from .follow import FollowSettings, follow
     from .runner import Options
@@ -150,7 +150,7 @@ log.close()
     wp.wait()
     written = [tuple(map(float, ln.split())) for ln in stamps.read_text().splitlines()]
     margin = opts.static.trim_s + opts.static.window_s / 2
-    from sequences.logs import SPIKE_STAT_SAMPLES
+    from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
 
     t_warm = SPIKE_STAT_SAMPLES * (times[1] - times[0]) + 1.0  # the spike test's statistics come first
     lat, lat_start = [], []

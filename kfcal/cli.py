@@ -9,11 +9,11 @@ import signal
 import sys
 from pathlib import Path
 
-from .errors import KfcalError
+from kfcal.models.errors import KfcalError
 
 
 def _simulate(a) -> int:
-    from sequences.simulate import SimConfig
+    from kfcal.sequences.simulate import SimConfig
 
     from .api import simulate
 
@@ -28,11 +28,11 @@ def _simulate(a) -> int:
 
 
 def _calibrate(a) -> int:
-    from sequences.filehash import file_digest
+    from kfcal.sequences.filehash import file_digest
 
     digest = None if a.follow else file_digest(a.log)  # hashed beside the imports
-    from sequences.logs import read_log
-    from sequences.seqfile import load_sequence
+    from kfcal.sequences.reader import read_log
+    from kfcal.sequences.seqfile import load_sequence
 
     from .api import calibrate, make_result
     from .progress import Progress, Tee, json_emitter
@@ -60,7 +60,7 @@ def _calibrate(a) -> int:
         if not want_viewer:
             return None
         try:
-            from viz.rerun_stream import RerunStream
+            from kfcal.viz.rerun_stream import RerunStream
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
@@ -82,7 +82,7 @@ def _calibrate(a) -> int:
             eng, stats, passes = of.finish()
             prep.noise = of.noise
             if viewer is not None:
-                from models.params import from_si
+                from kfcal.models.params import from_si
 
                 viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, from_si(eng.theta), eng.sigma,
                              f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
@@ -129,7 +129,7 @@ def _calibrate(a) -> int:
 
 def _import_viewer():
     try:
-        import viz.rerun_stream  # noqa: F401
+        import kfcal.viz.rerun_stream  # noqa: F401
     except ImportError:
         pass
 
@@ -142,7 +142,7 @@ def _targets(items) -> dict:
             out[k] = float(v)
         except ValueError:
             raise KfcalError(f"--target wants GROUP=VALUE, got {it!r}") from None
-        from models.params import GROUPS
+        from kfcal.models.params import GROUPS
 
         if not sep or k not in {g.key for g in GROUPS}:
             raise KfcalError(f"--target: unknown group {k!r} (known: {', '.join(g.key for g in GROUPS)})")
@@ -183,7 +183,7 @@ def _view(a) -> int:
 def _show(a) -> int:
     import numpy as np
 
-    from models import params
+    from kfcal.models import params
 
     from .result import load_result, load_truth
 
@@ -210,8 +210,10 @@ def _show(a) -> int:
 
 
 def _apply(a) -> int:
-    from models.sensors import inverse
-    from sequences.logs import ImuLog, read_log, write_log
+    from kfcal.models.sensors import inverse
+    from kfcal.sequences.imulog import ImuLog
+    from kfcal.sequences.reader import read_log
+    from kfcal.sequences.writer import write_log
 
     from .result import load_result
 

@@ -16,14 +16,14 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from models import params
-from models.contact import position_attitude
-from models.rotations import exp_so3
+from kfcal.models import params
+from kfcal.models.contact import position_attitude
+from kfcal.models.rotations import exp_so3
 
 from . import chi2, state
 from .measurements import ContactMeasurement
 from .plan import Noise, Plan
-from .propagate import compose, move_sums, prefetch
+from kfcal.models.attitude import compose, move_sums, prefetch
 from .restupdate import rest_update, rest_update_args, update_with_S
 
 _REST_ARGS = rest_update_args()
@@ -201,7 +201,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
     and their first sample index recorded in ``stats.rejected_blocks``.
     """
     site = seq.site
-    from models.earth import omega_ie_n
+    from kfcal.models.earth import omega_ie_n
 
     w_ie = omega_ie_n(site.latitude_rad)
     g_n = np.array([0.0, 0.0, site.gravity_mps2])

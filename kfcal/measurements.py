@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from models import params
-from models.contact import position_attitude, position_attitude_jacobian
-from models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3, skew
-from models.sensors import forward, forward_jacobian, triad
+from kfcal.models import params
+from kfcal.models.contact import position_attitude, position_attitude_jacobian
+from kfcal.models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3, skew
+from kfcal.models.sensors import forward, forward_jacobian, triad
 
 from . import state
 

@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sequences.logs import ImuLog
-from sequences.static import Interval, block_sums, gap_between
+from kfcal.sequences.imulog import ImuLog
+from kfcal.sequences.static import Interval, block_sums, gap_between
 
 SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike
 

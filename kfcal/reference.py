@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from models import params
-from models.rotations import exp_so3, jac_right
-from models.sensors import MISALIGNMENT_ENTRIES, triad
+from kfcal.models import params
+from kfcal.models.rotations import exp_so3, jac_right
+from kfcal.models.sensors import MISALIGNMENT_ENTRIES, triad
 
 from . import state
 from .filter import FastEngine, _nis

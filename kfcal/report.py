@@ -7,12 +7,12 @@ from __future__ import annotations
 import sys
 
 
-from models import params
+from kfcal.models import params
 
 
 def compare_models(seed: int = 1) -> str:
     from .api import DEMO_TRUTH, calibrate, simulate
-    from sequences.simulate import SimConfig
+    from kfcal.sequences.simulate import SimConfig
 
     log, seq, _ = simulate(None, config=SimConfig(seed=seed))
     truth = params.from_si(params.from_dict(DEMO_TRUTH))

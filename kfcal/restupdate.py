@@ -10,10 +10,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from models import params
-from models.sensors import MISALIGNMENT_ENTRIES
+from kfcal.models import params
+from kfcal.models.sensors import MISALIGNMENT_TABLE
 
-_MIS = np.array(MISALIGNMENT_ENTRIES, dtype=np.float64)  # (6, 3): row, column, sign
 
 
 @numba.njit(cache=True, nogil=True)
@@ -116,4 +115,4 @@ def sparse_update(x, P, Hc, cols, y, Rdiag):
 
 def rest_update_args():
     """The constant arguments (misalignment table and unit factors)."""
-    return _MIS, params.UG, params.DEG_PER_H, params.PPM, params.ARCSEC, np.ones(2)
+    return MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.PPM, params.ARCSEC, np.ones(2)

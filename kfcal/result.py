@@ -6,16 +6,15 @@ At least ``{"parameters": {NAME: {"value": V, "sigma": S, "unit": U}}}``
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from models import params
+from kfcal.models import params
+from kfcal.sequences.writer import atomic_open
 
-from .errors import KfcalError
+from kfcal.models.errors import KfcalError
 
 FORMAT = "kfcal-result"
 VERSION = 1
@@ -87,14 +86,8 @@ class CalibrationResult:
         """Write atomically: a temporary file in the same folder, then rename."""
         path = Path(path)
         text = json.dumps(self.to_json(), indent=1, allow_nan=False)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent or ".")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text + "\n")
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_open(path) as f:
+            f.write(text + "\n")
 
     @classmethod
     def from_json(cls, d: dict, path: str = "<result>") -> "CalibrationResult":

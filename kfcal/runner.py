@@ -6,12 +6,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from models import params
-from sequences.logs import ImuLog, read_log, repair_spikes
-from sequences.seqfile import Sequence, load_sequence
-from sequences.static import StaticConfig, detect_static, identify_positions, match_positions
+from kfcal.models import params
+from kfcal.sequences.imulog import ImuLog
+from kfcal.sequences.reader import read_log
+from kfcal.sequences.spikes import repair_spikes
+from kfcal.sequences.seqfile import Sequence, load_sequence
+from kfcal.sequences.matching import identify_positions, match_positions
+from kfcal.sequences.static import StaticConfig, detect_static
 
-from .errors import KfcalError
+from kfcal.models.errors import KfcalError
 from .filter import FastEngine, RunStats, run_plan
 from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models import params
+from kfcal.models import params
 
 ATTITUDE_NAMES = ("phi_e", "phi_n", "phi_u")
 NAMES = ATTITUDE_NAMES + params.NAMES

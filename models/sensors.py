@@ -13,6 +13,7 @@ from .params import SLICES
 # (row, column, sign) of each misalignment parameter in M, in the order of
 # the parameter table: alpha_z, alpha_y, beta_z, beta_x, gamma_y, gamma_x.
 MISALIGNMENT_ENTRIES = ((0, 1, 1.0), (0, 2, -1.0), (1, 0, -1.0), (1, 2, 1.0), (2, 0, 1.0), (2, 1, -1.0))
+MISALIGNMENT_TABLE = np.array(MISALIGNMENT_ENTRIES, dtype=np.float64)  # the same as a (6, 3) array, for numba
 
 
 def misalignment_matrix(m: np.ndarray) -> np.ndarray:

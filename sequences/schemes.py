@@ -4,7 +4,7 @@ A position is a pair (face on slab, face against block), faces 1..6.
 """
 from __future__ import annotations
 
-from models.cube import OPPOSITE
+from kfcal.models.cube import OPPOSITE
 
 # For each face on the slab, the lateral faces that meet the block under
 # successive +90 deg turns about up (conventions, "Scheme presets").

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
-from kfcal.errors import KfcalError
-from models.earth import normal_gravity
+from kfcal.models.errors import KfcalError
+from kfcal.models.earth import normal_gravity
 
 from .schemes import PRESETS, position_problem, preset_positions
 
@@ -130,7 +130,7 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         if v < 0:
             raise KfcalError(f"[noise] {k} must be >= 0", path=path)
         noise[k] = v
-    from models.params import GROUPS
+    from kfcal.models.params import GROUPS
 
     groups = {g.key for g in GROUPS}
     es = doc.get("early_stop", {})

@@ -15,13 +15,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from models import params
-from models.contact import position_attitude
-from models.earth import omega_ie_n
-from models.rotations import exp_so3, exp_so3_batch, log_so3, log_so3_batch
-from models.sensors import forward
+from kfcal.models import params
+from kfcal.models.contact import position_attitude
+from kfcal.models.earth import omega_ie_n
+from kfcal.models.rotations import exp_so3, exp_so3_batch, log_so3, log_so3_batch
+from kfcal.models.sensors import forward
 
-from .logs import ImuLog
+from .imulog import ImuLog
 from .seqfile import Sequence
 
 

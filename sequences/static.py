@@ -1,4 +1,4 @@
-"""Static detection from the data, and matching of static intervals to positions."""
+"""Rest detection from the data: the intervals in which the cube lies still."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -6,16 +6,9 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from kfcal.errors import KfcalError
-from models import params
-from models.contact import position_attitude
-from models.cube import face_on_slab_from_gravity
-from models.earth import omega_ie_n
-from models.rotations import exp_so3, log_so3
 
-from .logs import ImuLog, doubled
-from .schemes import turn_quarters
-from .seqfile import Sequence
+from .imulog import ImuLog
+from .imulog import doubled
 
 
 @dataclass
@@ -176,114 +169,3 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
 def gap_between(log: ImuLog, i0: int, i1: int) -> bool:
     """Is a gap of missing samples among samples i0..i1 (a move)?"""
     return any(i0 < k <= i1 for k, _ in log.gaps)
-
-
-_RAW = (np.zeros(params.N_PARAMS), np.zeros(3))  # no compensation, no noise: (theta, gyro psd)
-
-
-def _integrate_gyro(log: ImuLog, i0: int, i1: int, sums=None) -> np.ndarray:
-    """Body rotation over samples [i0, i1) from raw gyro increments (uncompensated); ``sums``: their
-    kernel sums (:func:`kfcal.propagate.move_sums` with _RAW), if computed ahead."""
-    from kfcal.propagate import compose, move_sums
-
-    if sums is None:
-        sums = move_sums(log.dtheta[i0:i1], log.dt, *_RAW)
-    return compose(sums, i1 - i0, log.dt, np.eye(3), np.zeros(3))[0]
-
-
-def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
-                    max_angle_deg: float = 10.0) -> None:
-    """Check detected rests against the sequence; raise KfcalError naming the position on mismatch.
-
-    Checks: the count; then each rest (:func:`check_position`).
-    """
-    P = len(seq.positions)
-    if len(intervals) != P:
-        detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
-        raise KfcalError(f"found {len(intervals)} static intervals in the log but the sequence has {P} positions"
-                         f" (static at: {detail}); --auto-positions identifies them from the data", path=log.path)
-    from kfcal.propagate import prefetch
-
-    # the moves' gyro integrals, ahead on two threads (the kernel releases the GIL)
-    moves = [(intervals[i - 1].i1, intervals[i].i0) for i in range(1, P)]
-    ahead = prefetch([(a, b, log.dtheta[a:b]) for a, b in moves], log.dt, *_RAW)
-    for i in range(P):
-        dC = None
-        if i:
-            a, b = moves[i - 1]
-            dC = _integrate_gyro(log, a, b, ahead[a, b].result())
-        check_position(log, seq, intervals, i, max_angle_deg, dC)
-
-
-def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, max_angle_deg: float = 10.0,
-                   dC_b: np.ndarray | None = None):
-    """Rest i against position i of the sequence: the face on the slab from the gravity direction, and
-    the rotation since rest i-1, from the integrated gyro, against the nominal (ideal cube) one.
-    ``dC_b``: the body rotation of the move (:func:`_integrate_gyro`), if computed already."""
-    theta0 = np.zeros(params.N_PARAMS)
-    w_ie = omega_ie_n(seq.site.latitude_rad)
-    iv = intervals[i]
-    if i >= len(seq.positions):
-        raise KfcalError(f"rest {i + 1} found but the sequence has only {len(seq.positions)} positions",
-                         path=log.path, time=iv.t0)
-    f = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.array([0, iv.n]), np.zeros(6),
-                   np.full(6, np.inf))[0][0, :3] / (iv.n * log.dt)
-    face = face_on_slab_from_gravity(f)
-    a, b = seq.positions[i]
-    if face != a:
-        raise KfcalError(f"position {i + 1} ({a}, {b}): gravity says face {face} is on the slab, "
-                         f"the sequence says face {a}", path=log.path, time=iv.t0)
-    if i == 0:
-        return
-    prev = intervals[i - 1]
-    if gap_between(log, prev.i1, iv.i0):
-        return  # the attitude chain is broken: the filter re-anchors here, nothing to check
-    C_prev = position_attitude(theta0, seq.site.heading_rad, *seq.positions[i - 1])
-    C_this = position_attitude(theta0, seq.site.heading_rad, a, b)
-    if dC_b is None:
-        dC_b = _integrate_gyro(log, prev.i1, iv.i0)
-    T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-    R_meas = exp_so3(-w_ie * T) @ C_prev @ dC_b @ C_prev.T  # measured rotation in n
-    R_nom = C_this @ C_prev.T
-    err = np.degrees(np.linalg.norm(log_so3(R_nom.T @ R_meas)))
-    if err > max_angle_deg:
-        rv = log_so3(R_meas)
-        q = turn_quarters(seq.positions[i - 1], seq.positions[i])
-        what = (f"a turn of {np.degrees(rv[2]):+.1f} deg about up" if abs(rv[2]) > 0.9 * np.linalg.norm(rv)
-                else f"a rotation of {np.degrees(np.linalg.norm(rv)):.1f} deg about "
-                     f"[{', '.join(f'{c:.2f}' for c in rv / np.linalg.norm(rv))}] (ENU)")
-        expect = (f"a turn of {(q if q != 3 else -1) * 90:+d} deg" if q is not None
-                  else f"the tumble from {seq.positions[i - 1]} to {seq.positions[i]}")
-        raise KfcalError(f"position {i + 1} ({a}, {b}): the gyros show {what} since the previous position,"
-                         f" the sequence expects {expect} (mismatch {err:.1f} deg)", path=log.path, time=iv.t0)
-
-
-def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
-                       max_angle_deg: float = 10.0) -> list[tuple[int, int]]:
-    """Each rest's position from the data, given the first: the face on the slab from gravity,
-    the face on the block from the rotation the gyros show since the previous rest."""
-    from .schemes import position_problem
-
-    theta0 = np.zeros(params.N_PARAMS)
-    h = seq.site.heading_rad
-    w_ie = omega_ie_n(seq.site.latitude_rad)
-    candidates = [(a, b) for a in range(1, 7) for b in range(1, 7) if position_problem(a, b) is None]
-    C_of = {p: position_attitude(theta0, h, *p) for p in candidates}
-    out = [tuple(seq.positions[0])]
-    for i in range(1, len(intervals)):
-        prev, iv = intervals[i - 1], intervals[i]
-        if gap_between(log, prev.i1, iv.i0):
-            raise KfcalError(f"rest {i + 1}: samples are missing while the cube moved before it, so its position "
-                             "cannot be identified from the data: list the positions", path=log.path, time=iv.t0)
-        T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-        C_meas = exp_so3(-w_ie * T) @ C_of[out[-1]] @ _integrate_gyro(log, prev.i1, iv.i0)
-        f = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.array([0, iv.n]), np.zeros(6),
-                   np.full(6, np.inf))[0][0, :3] / (iv.n * log.dt)
-        a = face_on_slab_from_gravity(f)
-        best = min((p for p in candidates if p[0] == a), key=lambda p: np.linalg.norm(log_so3(C_of[p].T @ C_meas)))
-        err = np.degrees(np.linalg.norm(log_so3(C_of[best].T @ C_meas)))
-        if err > max_angle_deg:
-            raise KfcalError(f"rest {i + 1}: no position of the cube fits the data (gravity says face {a} is on the "
-                             f"slab; the nearest position, {best}, is {err:.1f} deg off)", path=log.path, time=iv.t0)
-        out.append(best)
-    return out

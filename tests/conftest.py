@@ -40,7 +40,7 @@ def run_cli(*args, check=True):
 @pytest.fixture(scope="session")
 def demo_truth():
     from kfcal.api import DEMO_TRUTH
-    from models import params
+    from kfcal.models import params
 
     return params.from_dict(DEMO_TRUTH)
 

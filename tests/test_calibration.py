@@ -11,8 +11,8 @@ import pytest
 
 from conftest import run_cli
 from kfcal.result import load_result, load_truth
-from models import params
-from sequences.schemes import preset_positions
+from kfcal.models import params
+from kfcal.sequences.schemes import preset_positions
 
 SENSOR_GROUPS = ("accel_scale", "accel_bias", "accel_misalignment", "gyro_scale", "gyro_bias", "gyro_misalignment")
 
@@ -78,7 +78,7 @@ def test_explicit_position_order(tmp_path):
     d = _simulate(tmp_path, "explicit", ["--seed", "5"])
     # re-simulate with an explicit order that differs from the presets, through the library
     from kfcal.api import simulate
-    from sequences.simulate import SimConfig
+    from kfcal.sequences.simulate import SimConfig
 
     pp = preset_positions("48-rotation")
     order = pp[27:] + pp[:27]
@@ -117,8 +117,8 @@ def test_apply_compensates(tmp_path):
     truth = load_truth(d / "truth.json")
     CalibrationResult(truth, np.eye(36), "hexahedron", "truth", "24-position", {}, []).save(d / "t.json")
     run_cli("apply", d / "t.json", d / "log.csv", "-o", d / "corrected.csv")
-    from models.contact import position_attitude
-    from sequences.logs import read_log
+    from kfcal.models.contact import position_attitude
+    from kfcal.sequences.reader import read_log
 
     raw, cor = read_log(d / "log.csv"), read_log(d / "corrected.csv")
     tj = json.loads((d / "truth.json").read_text())

@@ -10,11 +10,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import run_cli
-from kfcal.errors import KfcalError
+from kfcal.models.errors import KfcalError
 from kfcal.result import load_result
-from models import params
-from sequences.logs import HEADERS, read_log
-from sequences.seqfile import parse_sequence
+from kfcal.models import params
+from kfcal.sequences.imulog import HEADERS
+from kfcal.sequences.reader import read_log
+from kfcal.sequences.seqfile import parse_sequence
 
 HEADER = ",".join(HEADERS["rates"])
 
@@ -178,7 +179,7 @@ def test_gap_at_rest_and_while_moving(tmp_path, clean):
 
 def test_wrong_face_and_turn_and_count(tmp_path, clean):
     d, _, _ = clean
-    from sequences.schemes import preset_positions
+    from kfcal.sequences.schemes import preset_positions
 
     pos = preset_positions("24-position")
     wrong = [list(p) for p in pos]
@@ -207,7 +208,7 @@ def test_auto_positions_needs_only_the_first(tmp_path, clean):
     p = _calibrate(d / "log.csv", s, tmp_path / "r.json", "--auto-positions")
     assert p.returncode == 0, p.stderr
     res = load_result(tmp_path / "r.json")
-    from sequences.schemes import preset_positions
+    from kfcal.sequences.schemes import preset_positions
 
     assert [(q["face_on_slab"], q["face_on_block"]) for q in res.positions] == preset_positions("24-position")
     np.testing.assert_allclose(res.values, res0.values, rtol=0, atol=1e-9)
@@ -310,7 +311,7 @@ def test_health_window_flags_a_disturbed_stretch():
     from kfcal.api import make_result, simulate
     from kfcal.filter import RunStats
     from kfcal.runner import Options, prepare, run_filter
-    from sequences.simulate import SimConfig
+    from kfcal.sequences.simulate import SimConfig
 
     log, seq, _ = simulate(None, scheme="24-position", config=SimConfig(static_s=6, rate_hz=50, seed=2))
     prep = prepare(log, seq, Options())
@@ -325,7 +326,8 @@ def test_health_window_flags_a_disturbed_stretch():
 
 def test_spike_repair_leaves_motion_kinks_alone():
     """A trapezoidal turn (rate ramps that start and stop: kinks) is motion; a one-sample glitch is not."""
-    from sequences.logs import ImuLog, repair_spikes
+    from kfcal.sequences.imulog import ImuLog
+    from kfcal.sequences.spikes import repair_spikes
 
     dt, n = 0.005, 4000
     rng = np.random.default_rng(3)

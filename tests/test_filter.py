@@ -6,9 +6,9 @@ from kfcal.api import calibrate, simulate
 from kfcal.filter import run_plan
 from kfcal.result import CalibrationResult, load_result
 from kfcal.runner import Options, make_engine, prepare, prior
-from models import params
-from sequences.seqfile import Sequence, Site
-from sequences.simulate import SimConfig, simulate_log
+from kfcal.models import params
+from kfcal.sequences.seqfile import Sequence, Site
+from kfcal.sequences.simulate import SimConfig, simulate_log
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +99,7 @@ def test_result_roundtrip(tmp_path):
     assert d["positions"][0]["face_on_slab"] == 1 and d["positions"][0]["t_end"] > d["positions"][0]["t_start"]
     assert all(set(v) >= {"value", "sigma", "unit"} for v in d["parameters"].values())
     d["version"] = 99
-    from kfcal.errors import KfcalError
+    from kfcal.models.errors import KfcalError
 
     with pytest.raises(KfcalError, match="version 99"):
         CalibrationResult.from_json(d)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from kfcal.follow import POLL_CHUNKS, READ_PIECE
+from kfcal.sequences.growing import POLL_CHUNKS, READ_PIECE
 from kfcal.result import load_result, load_truth
-from models import params
+from kfcal.models import params
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,10 @@ import pytest
 
 from kfcal import state
 from kfcal.measurements import ContactMeasurement, StaticMeasurement
-from kfcal.propagate import propagate_block
-from models import params
-from models.earth import omega_ie_n
-from models.rotations import exp_so3, log_so3
+from kfcal.models.attitude import propagate_block
+from kfcal.models import params
+from kfcal.models.earth import omega_ie_n
+from kfcal.models.rotations import exp_so3, log_so3
 
 
 def _theta(seed):
@@ -58,7 +58,7 @@ def test_propagation_G_matches_finite_differences():
         Cm = propagate_block(d, dt, tm, C0, w, np.ones(3))[0]
         np.testing.assert_allclose(G[:, j], log_so3(Cp @ Cm.T) / (2 * h), rtol=1e-6, atol=1e-8)
     # the attitude itself: the plain product of per-sample rotations
-    from models.sensors import inverse
+    from kfcal.models.sensors import inverse
 
     Cref = C0.copy()
     E = exp_so3(-w * dt)

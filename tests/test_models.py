@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from models import params
-from models.contact import position_attitude, position_attitude_jacobian
-from models.cube import OPPOSITE, face_normals
-from models.earth import normal_gravity, omega_ie_n
-from models.rotations import (exp_so3, jac_left, jac_left_inv, jac_right, log_so3, orthonormalize, rot_z)
-from models.sensors import forward, forward_jacobian, inverse
+from kfcal.models import params
+from kfcal.models.contact import position_attitude, position_attitude_jacobian
+from kfcal.models.cube import OPPOSITE, face_normals
+from kfcal.models.earth import normal_gravity, omega_ie_n
+from kfcal.models.rotations import (exp_so3, jac_left, jac_left_inv, jac_right, log_so3, orthonormalize, rot_z)
+from kfcal.models.sensors import forward, forward_jacobian, inverse
 
 ARC = params.ARCSEC
 
@@ -149,7 +149,7 @@ def test_sensor_inverse_and_jacobian(sensor):
 def test_so3_series_meet_the_closed_forms_at_their_threshold():
     """At t^2 = SERIES_TH2 the series of so3_coeffs and the closed forms agree to machine precision
     (the series' error is t^6/5040; the closed forms lose eps/t^2 there, about 1e-12)."""
-    from models.rotations import SERIES_TH2, so3_coeffs
+    from kfcal.models.rotations import SERIES_TH2, so3_coeffs
 
     t2 = SERIES_TH2 * (1 - 1e-9)
     t = np.sqrt(t2)

@@ -2,15 +2,17 @@
 import numpy as np
 import pytest
 
-from kfcal.errors import KfcalError
-from models import params
-from models.contact import position_attitude
-from models.rotations import log_so3
-from sequences.logs import read_log, write_log
-from sequences.schemes import CYCLES, preset_positions, turn_quarters
-from sequences.seqfile import Sequence, Site, parse_sequence
-from sequences.simulate import SimConfig, simulate_log
-from sequences.static import detect_static, match_positions
+from kfcal.models.errors import KfcalError
+from kfcal.models import params
+from kfcal.models.contact import position_attitude
+from kfcal.models.rotations import log_so3
+from kfcal.sequences.reader import read_log
+from kfcal.sequences.writer import write_log
+from kfcal.sequences.schemes import CYCLES, preset_positions, turn_quarters
+from kfcal.sequences.seqfile import Sequence, Site, parse_sequence
+from kfcal.sequences.simulate import SimConfig, simulate_log
+from kfcal.sequences.matching import match_positions
+from kfcal.sequences.static import detect_static
 
 
 def test_presets_shape():
@@ -123,8 +125,8 @@ def test_simulator_noise_free_statics_are_exact(short_sim):
     cfg = SimConfig(rate_hz=100, static_s=8, seed=5, gyro_arw_deg_rth=0, accel_vrw_ug_rthz=0,
                     gyro_quantum_rad=0, accel_quantum_mps=0)
     log, truth = simulate_log(th, seq, cfg)
-    from models.earth import omega_ie_n
-    from models.sensors import forward
+    from kfcal.models.earth import omega_ie_n
+    from kfcal.models.sensors import forward
 
     for (a, b), (t0, t1) in zip(seq.positions, truth.static_intervals):
         k = np.searchsorted(log.t, t0 + 1.0)
@@ -137,7 +139,7 @@ def test_simulator_noise_free_statics_are_exact(short_sim):
 def test_detection_when_the_log_starts_moving(short_sim):
     """A log whose first seconds are a move (the logger started late): the rests are still found."""
     seq, log, truth = short_sim
-    from sequences.logs import ImuLog
+    from kfcal.sequences.imulog import ImuLog
 
     i0 = int(round((truth.static_intervals[0][1] + 1.0) / log.dt))  # cut into the first move
     cut = ImuLog(log.t[i0:], log.dt, log.dtheta[i0:].copy(), log.dvel[i0:].copy())
@@ -149,8 +151,8 @@ def test_detection_when_the_log_starts_moving(short_sim):
 def test_reader_across_chunks_equals_a_plain_parse(tmp_path, monkeypatch, form):
     """Small chunks (so that rows, faults and the rates' scaling straddle chunk ends and the two-thread
     split): the samples equal a plain parse of the file, cleaned by hand."""
-    import sequences.csvfast as csvfast
-    import sequences.logs as logs
+    import kfcal.sequences.csvfast as csvfast
+    import kfcal.sequences.reader as logs
 
     rng = np.random.default_rng(4)
     n, dt = 20000, 0.01

@@ -4,13 +4,13 @@ import pytest
 
 from conftest import run_cli
 from kfcal.result import load_result
-from models import params
+from kfcal.models import params
 
 rerun = pytest.importorskip("rerun", reason="rerun-sdk is the optional viewer extra ([viz])")
 
 
 def test_rerun_save_recording_matches_result(tmp_path):
-    from viz.rerun_stream import read_states, state_entity
+    from kfcal.viz.rerun_stream import read_states, state_entity
 
     d = tmp_path / "sim"
     run_cli("simulate", d, "--scheme", "24-position", "--static", "10", "--rate", "100", "--seed", "7")

@@ -18,8 +18,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from models import params
-from models.cube import NOMINAL_NORMALS
+from kfcal.models import params
+from kfcal.models.cube import NOMINAL_NORMALS
 
 TIME = "imu_time"
 SEQ = "position"
@@ -110,7 +110,7 @@ class RerunStream:
         label = f"position {index + 1}: face {face_on_slab} on slab, face {face_on_block} on block"
         self.rec.log("motion", rr.Scalars(1.0))
         self.rec.log("positions", rr.TextLog(label))
-        from models.rotations import rot_z
+        from kfcal.models.rotations import rot_z
 
         C_b_s = rot_z(heading_rad).T @ np.asarray(C_b_n)  # show the cube in slab axes
         self.rec.log("world/cube", rr.Transform3D(mat3x3=C_b_s))

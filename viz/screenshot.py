@@ -1,6 +1,6 @@
 """Remake the README's screenshot: serve a recording to the web viewer, photograph it headless.
 
-    python -m viz.screenshot demo/rec.rrd viz/viewer.png
+    python -m kfcal.viz.screenshot demo/rec.rrd viz/viewer.png
 
 Needs Debian's chromium (apt-get install chromium) and npm's playwright-core
 (npm install playwright-core, in this folder or on NODE_PATH).

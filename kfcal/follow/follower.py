@@ -10,283 +10,35 @@ at most a couple of seconds ahead), and the filter is the same
 """
 from __future__ import annotations
 
-import hashlib
-import os
-import pickle
-import queue
-import sys
-import tempfile
-import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 
-from models import params
-from sequences.csvfast import BAD_COUNT, OK, parse_rows
-from sequences.logs import (HEADERS, SPIKE_STAT_SAMPLES, ImuLog, RowCleaner, SampleBuffer, repair_spikes,
-                            spike_limits)
-from sequences.seqfile import Sequence
-from sequences.static import StaticConfig, check_position, detect_static, resting_rate
+from kfcal.models import params
+from kfcal.models.errors import KfcalError
+from kfcal.sequences.csvfast import parse_rows
+from kfcal.sequences.growing import GrowingLog
+from kfcal.sequences.imulog import ImuLog, SampleBuffer
+from kfcal.sequences.matching import check_position
+from kfcal.sequences.seqfile import Sequence
+from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
+from kfcal.sequences.static import StaticConfig, detect_static, resting_rate
 
-from .errors import KfcalError
-from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
-from .plan import Plan, noise_terms, position_events
-from .runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
+from ..plan import Plan, noise_terms, position_events
+from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
+from .advisor import advise
+from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
+from .earlystop import EarlyStop
 
-CHECKPOINT_VERSION = 1
-
-
-READ_PIECE = 1 << 18  # bytes read at a time
-POLL_CHUNKS = 4  # pieces queued and taken at a time (1 MB): what the loop holds beyond its rests and moves
-
-
-class GrowingLog:
-    """A CSV log being written: complete lines are parsed as they arrive (a thread reads the bytes)."""
-
-    def __init__(self, path: str, resume_bytes: int = 0):
-        """``resume_bytes``: take the file's first bytes at once (a resumed run), then follow from there."""
-        self.path = path
-        # bounded: a log that is already long (or written faster than it is calibrated) waits in its
-        # file, not in memory
-        self.q: queue.Queue = queue.Queue(maxsize=POLL_CHUNKS)
-        self.eof = False  # standard input closed
-        self.buf = b""
-        self.consumed = 0  # bytes of complete lines taken
-        self.lines = 0  # lines taken, header included
-        self.sha = hashlib.sha256()
-        self.form = None
-        self.cleaner: RowCleaner | None = None
-        self.samples = SampleBuffer(1 << 16)
-        if path == "-":
-            src = sys.stdin.buffer
-        else:
-            try:
-                src = open(path, "rb")
-            except FileNotFoundError:
-                raise KfcalError("no such file", path=path) from None
-            except OSError as e:
-                raise KfcalError(f"cannot read: {e.strerror}", path=path) from None
-        while resume_bytes > 0:  # in pieces, so that the bytes are never all held at once
-            piece = src.read(min(resume_bytes, READ_PIECE * POLL_CHUNKS))
-            if not piece:
-                break
-            resume_bytes -= len(piece)
-            self.q.put(piece)
-            self.poll()
-        threading.Thread(target=self._reader, args=(src,), daemon=True).start()
-
-    def _reader(self, src):
-        while True:
-            chunk = src.read1(READ_PIECE) if hasattr(src, "read1") else src.read(READ_PIECE)
-            if chunk:
-                self.q.put(chunk)
-            elif self.path == "-":
-                self.q.put(None)
-                return
-            else:
-                time.sleep(0.01)
-
-    def poll(self) -> int:
-        """Take the bytes that arrived; returns the number of new samples."""
-        chunks = []
-        while len(chunks) < POLL_CHUNKS:  # at most this much a poll: the caller frees finished rests between
-            try:
-                c = self.q.get_nowait()
-            except queue.Empty:
-                break
-            if c is None:
-                self.eof = True
-                break
-            chunks.append(c)
-        if not chunks:
-            return 0
-        data = self.buf + b"".join(chunks)
-        last = data.rfind(b"\n")
-        if last < 0:
-            self.buf = data
-            return 0
-        body, self.buf = data[:last + 1], data[last + 1:]
-        self.sha.update(body)
-        self.consumed += len(body)
-        if self.form is None:
-            nl = body.find(b"\n")
-            header = body[:nl].decode("utf-8", "replace").strip().lstrip("\ufeff")
-            cols = tuple(c.strip() for c in header.split(","))
-            self.form = next((f for f, h in HEADERS.items() if cols == h), None)
-            if self.form is None:
-                raise KfcalError(f"unknown columns {header!r}", path=self.path, line=1)
-            self.cleaner = RowCleaner(self.path, self.form)
-            self.lines = 1
-            body = body[nl + 1:]
-        return self._take(body)
-
-    def _take(self, body: bytes) -> int:
-        rows, status, line, cell, _ = parse_rows(body, 7)
-        first = self.lines + 1
-        if status != OK:
-            what = "wrong number of cells" if status == BAD_COUNT else f"non-numeric cell {cell}"
-            raise KfcalError(what, path=self.path, line=first + line - 1)
-        self.lines += body.count(b"\n")
-        return self._add(self.cleaner.push(rows, first, final=self.eof))
-
-    def flush_pending(self):
-        """At the end: samples still waiting for the sample interval."""
-        if self.cleaner is not None:
-            self._add(self.cleaner.push(np.empty((0, 7)), self.lines + 1, final=True))
-
-    def _add(self, pieces) -> int:
-        n0 = self.samples.n
-        for tga in pieces:
-            self.samples.add(*tga)
-        return self.samples.n - n0
-
-    @property
-    def n(self) -> int:
-        return self.samples.n
-
-    @property
-    def log(self) -> ImuLog:
-        c = self.cleaner
-        return ImuLog(*self.samples.arrays()[:1], c.dt, *self.samples.arrays()[1:], self.form, self.path,
-                      self.sha.hexdigest(), c.faults, c.gaps)
-
-
-# -- early stop and advice -------------------------------------------------------------------------
-
-# Targets (1 sigma, display units) for navigation-grade sensors: what a 1 nmi/h-class SINS needs
-DEFAULT_TARGETS = {"accel_scale": 5.0, "accel_bias": 5.0, "accel_misalignment": 1.0, "gyro_scale": 1.0,
-                   "gyro_bias": 0.005, "gyro_misalignment": 0.5, "faces": 1.0, "slab": 2.0}
-
-
-@dataclass
-class EarlyStop:
-    """Stop once every targeted state is at its target or has settled short of it.
-
-    Settled: every face has been on the slab, the state's sigma is below half
-    its prior, and it changed by less than ``settle_fraction`` over the last
-    ``settle_positions`` positions (it is weakly observable from this
-    scheme: reported, not waited for).  Weakly observable by design
-    (``dgamma0``) is not targeted by default.
-    """
-
-    targets: dict = field(default_factory=lambda: dict(DEFAULT_TARGETS))
-    settle_fraction: float = 0.02
-    settle_positions: int = 6
-    exclude: tuple = ("dgamma0",)
-
-    def state_targets(self) -> np.ndarray:
-        out = np.full(params.N_PARAMS, np.nan)
-        for g in params.GROUPS:
-            if g.key in self.targets:
-                for n in g.names:
-                    if n not in self.exclude:
-                        out[params.INDEX[n]] = self.targets[g.key]
-        return out
-
-    def status(self, sigma_history: list, fixed: np.ndarray, faces_down: set | None = None) -> dict:
-        """``faces_down``: the faces that have been on the slab so far.  Until all six have, every
-        axis has not yet seen both signs of gravity and a turn about it, so nothing counts as
-        settled short of its target."""
-        tgt = self.state_targets()
-        s = sigma_history[-1]
-        met = (s <= tgt) | np.isnan(tgt) | fixed
-        settled = np.zeros_like(met)
-        covered = faces_down is None or len(faces_down) == 6
-        if covered and len(sigma_history) > self.settle_positions:
-            old = sigma_history[-1 - self.settle_positions]
-            # settled short of the target: observed (sigma below half its prior), no longer improving;
-            # a state the scheme has not excited yet stays open
-            settled = (np.abs(old - s) <= self.settle_fraction * np.maximum(old, 1e-300)) & (s < 0.5 * sigma_history[0])
-        open_ = ~met & ~settled
-        return {"stop": bool(not open_.any()),
-                "met": [n for n, m, t in zip(params.NAMES, met, tgt) if m and not np.isnan(t)],
-                "settled_short": [n for n, m, st in zip(params.NAMES, met, settled) if not m and st],
-                "open": [n for n, o in zip(params.NAMES, open_) if o]}
-
-
-def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s: float = 30.0) -> list:
-    """Rank the positions still to do by the information a rest there would add to the open states.
-
-    The expected gain of a rest at q: the sum over the open states of
-    log(sigma before / sigma after) from the current covariance (the rest's
-    accelerometer and gyro means for ``rest_s`` and its contact geometry; the
-    turn that leads there is not counted).  Returns [(gain, index, position)].
-    """
-    eng, noise = of.eng, of.noise
-    site = seq.site
-    from models.contact import position_attitude
-    from models.earth import omega_ie_n
-
-    idx = [3 + params.INDEX[n] for n in open_states]
-    if not idx:
-        return []
-    g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    w_ie = omega_ie_n(site.latitude_rad)
-    out = []
-    seen = set()
-    for j in range(done, len(seq.positions)):
-        q = tuple(seq.positions[j])
-        if q in seen:
-            continue
-        seen.add(q)
-        C = position_attitude(eng.theta, site.heading_rad, *q)
-        P = eng.P.copy()
-        P[:3, :] = 0.0
-        P[:, :3] = 0.0
-        P[:3, :3] = np.eye(3) * 1e12  # a fresh attitude: the contact fixes it
-        for m in (ContactMeasurement(C, eng.theta, site.heading_rad, *q, max(noise.placement_arcsec, 0.01)),
-                  RestMeasurement(StaticMeasurement("accel", g_n, C, eng.theta, np.zeros(3),
-                                                    np.diag(noise.accel_psd) / rest_s),
-                                  StaticMeasurement("gyro", w_ie, C, eng.theta, np.zeros(3),
-                                                    np.diag(noise.gyro_psd) / rest_s))):
-            H = m.H(np.zeros(39))
-            S = H @ P @ H.T + m.R
-            K = np.linalg.solve(S, H @ P).T
-            P = P - K @ H @ P
-        before, after = np.diag(eng.P)[idx], np.maximum(np.diag(P)[idx], 1e-300)
-        out.append((float(0.5 * np.sum(np.log(before / after))), j, q))
-    return sorted(out, reverse=True)
-
-
-# -- checkpoints -----------------------------------------------------------------------------------
-
-def save_checkpoint(path: str, state: dict) -> None:
-    """Atomically: a temporary file in the same folder, then rename."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".part", dir=p.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def load_checkpoint(path: str) -> dict:
-    try:
-        with open(path, "rb") as f:
-            st = pickle.load(f)
-    except FileNotFoundError:
-        raise KfcalError("no such checkpoint", path=path) from None
-    except Exception as e:  # a checkpoint of another version or a damaged file
-        raise KfcalError(f"not a kfcal checkpoint ({type(e).__name__})", path=path) from None
-    if not isinstance(st, dict) or st.get("version") != CHECKPOINT_VERSION:
-        raise KfcalError("not a kfcal checkpoint of this version", path=path)
-    return st
-
-
-# -- the follow loop -------------------------------------------------------------------------------
 
 def _warm_up():
     """Load the compiled kernels before data arrive, so that the first update is not late."""
-    from .propagate import propagate_block
-    from .filter import _transition
-    from .restupdate import rest_update, rest_update_args, update_with_S
+    from kfcal.models.attitude import propagate_block
+    from ..filter import _transition
+    from ..restupdate import rest_update, rest_update_args, update_with_S
 
-    from sequences.static import _still_runs, block_sums
+    from kfcal.sequences.static import _still_runs, block_sums
 
     z = np.zeros(params.N_PARAMS)
     buf = SampleBuffer(16)  # the layout of a followed log's arrays (views of one sample array)
@@ -322,7 +74,7 @@ class _Follower:
     """The follow loop's state: the growing log, the rests found, the filter, what was given back."""
 
     def __init__(self, path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer):
-        from .api import viewer_hooks
+        from ..api import viewer_hooks
 
         self.path, self.seq, self.opts, self.fs, self.viewer = path, seq, opts, fs, viewer
         self.cfg: StaticConfig = opts.static
@@ -427,7 +179,7 @@ class _Follower:
         self.held["max"] = max(self.held["max"], self.held["before"])
 
     def _end_rest(self, iv) -> bool:
-        from .api import show_position
+        from ..api import show_position
 
         ok = self._rest_blocks(iv, True)
         p, seq = self.live["p"], self.seq

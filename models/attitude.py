@@ -1,4 +1,6 @@
-"""The hot loop: attitude propagation over a block of gyro samples, composed exactly.
+"""Attitude integration of gyro increments over a block of samples, composed exactly (the hot loop).
+
+Used by the filter (kfcal.filter) and by the matching of positions (kfcal.sequences.matching).
 
 Over a moving block the parameters have no process noise, so the
 transition is the identity but for the attitude rows:
@@ -11,8 +13,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from models.rotations import so3_coeffs
-from models.sensors import MISALIGNMENT_ENTRIES, triad
+from .rotations import so3_coeffs
+from .sensors import MISALIGNMENT_TABLE, triad
 
 
 _coeffs = numba.njit(cache=True, inline="always")(so3_coeffs)  # the same series as models.rotations
@@ -98,10 +100,7 @@ def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarr
     """(C_end, A, G, Q) of a move of n samples from :func:`move_sums`, starting at C_b^n = C0:
     A = Exp(-omega_ie^n T); L = A C0 maps the accumulated body-frame sums into n at the move's end."""
     return _compose(*sums, int(n), float(dt), np.ascontiguousarray(C0, dtype=float),
-                    np.asarray(omega_ie_n, dtype=float), _MIS)
-
-
-_MIS = np.array(MISALIGNMENT_ENTRIES, dtype=np.float64)  # (6, 3): row, column, sign
+                    np.asarray(omega_ie_n, dtype=float), MISALIGNMENT_TABLE)
 
 
 @numba.njit(cache=True, nogil=True)
