@@ -1,18 +1,21 @@
 """kfcal: sequential calibration of a SINS tumbled in an imperfect cube on a slab.
 
-``calibrate`` and ``simulate`` are the library API (see :mod:`kfcal.api`);
-they are imported lazily so that ``import kfcal`` stays light.
+The library API (imported lazily, so that ``import kfcal`` stays light):
+``calibrate`` and ``simulate`` (:mod:`kfcal.api`), ``load_result`` (:mod:`kfcal.result`),
+``KfcalError`` (the one user-facing error type); a log being written: :mod:`kfcal.follow`
+(``Follower``, ``follow``).
 """
 __version__ = "0.1.0"
 
+_LAZY = {"calibrate": "kfcal.api", "simulate": "kfcal.api",
+         "load_result": "kfcal.result", "CalibrationResult": "kfcal.result", "KfcalError": "kfcal.models.errors"}
 
-def calibrate(*args, **kwargs):
-    from .api import calibrate as _c
-
-    return _c(*args, **kwargs)
+__all__ = ["__version__", *_LAZY]
 
 
-def simulate(*args, **kwargs):
-    from .api import simulate as _s
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
 
-    return _s(*args, **kwargs)
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'kfcal' has no attribute {name!r}")

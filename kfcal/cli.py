@@ -34,7 +34,7 @@ def _calibrate(a) -> int:
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.seqfile import load_sequence
 
-    from .api import calibrate, make_result
+    from .api import calibrate
     from .progress import Progress, Tee, json_emitter
     from .runner import STOP, Options
 
@@ -68,35 +68,13 @@ def _calibrate(a) -> int:
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions)
     try:
         if a.follow:
-            from .follow import DEFAULT_TARGETS, EarlyStop, FollowSettings, follow
+            from .follow import EarlyStop, FollowSettings, Follower
 
             seq = load_sequence(a.sequence)
-            es = None
-            if a.early_stop:
-                targets = {**DEFAULT_TARGETS, **seq.early_stop, **_targets(a.target)}
-                es = EarlyStop(targets)
-            fs = FollowSettings(idle_s=a.idle_timeout, early_stop=es, checkpoint=a.checkpoint, resume=a.resume,
-                                events=emit or (None if quiet else _print_event))
+            es = EarlyStop.for_sequence(seq, _targets(a.target)) if a.early_stop else None
+            fs = FollowSettings(idle_s=a.idle_timeout, early_stop=es, checkpoint=a.checkpoint, resume=a.resume)
             viewer = make_viewer()
-            prep, of, info = follow(a.log, seq, opts, fs, viewer)
-            eng, stats, passes = of.finish()
-            prep.noise = of.noise
-            if viewer is not None:
-                from kfcal.models.params import from_si
-
-                viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, from_si(eng.theta), eng.sigma,
-                             f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
-            done_all = info["positions_done"] == info["positions_total"]
-            warn = []
-            if info["stop_reason"] == "early_stop":
-                warn.append(f"early stop after {info['positions_done']} of {info['positions_total']} positions"
-                            + (f"; settled short of their targets: {', '.join(info['early_stop']['settled_short'])}"
-                               if info["early_stop"]["settled_short"] else ""))
-            elif not done_all:
-                warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
-                            f"({info['stop_reason']})")
-            res = make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, a.model, "filter", warn,
-                              {"follow": info}, complete=done_all or info["stop_reason"] == "early_stop")
+            res = Follower(a.log, seq, opts, fs, viewer, on_event=emit or (None if quiet else _print_event)).run()
         else:
             log = read_log(a.log, strict=a.strict, digest=digest)
             seq = load_sequence(a.sequence)

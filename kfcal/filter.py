@@ -1,13 +1,11 @@
-"""The fast engine: an error-state extended Kalman filter over a plan.
+"""The fast engine: an error-state Kalman filter over a plan, linearised about a fixed point.
 
-Two linearisation modes share one engine:
-- ``linearized=False`` (pass 1, the live EKF): after every update the error
-  state is injected into the nominal (attitude and parameters) and reset;
-- ``linearized=True`` (later passes): the parameters' nominal stays at a
-  fixed linearisation point (the previous pass's estimate), the filter is
-  then the exact linear Kalman filter of the model linearised there, i.e.
-  one Gauss-Newton step of the whole log.  Iterating removes the bias that
-  early, poor linearisation leaves in a single EKF pass.
+The parameters' nominal stays at a linearisation point theta_lin (the
+runner's current best estimate); the filter is then the exact linear Kalman
+filter of the model linearised there, i.e. one Gauss-Newton step of the
+whole log.  The runner (:mod:`kfcal.runner`) moves theta_lin and runs the
+data again until the estimate stops moving, which removes the bias that
+early, poor linearisation would leave in a single EKF pass.
 """
 from __future__ import annotations
 
@@ -18,7 +16,6 @@ import numpy as np
 
 from kfcal.models import params
 from kfcal.models.contact import position_attitude
-from kfcal.models.rotations import exp_so3
 
 from . import chi2, state
 from .measurements import ContactMeasurement
@@ -83,9 +80,10 @@ class FastEngine:
     composes_moves = True  # propagate() takes a move's move_sums, which run_plan may compute ahead
 
     def __init__(self, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
-                 theta_lin: np.ndarray | None = None):
-        self.linearized = theta_lin is not None
-        self.theta_nom = (theta_lin if self.linearized else theta_prior).astype(float).copy()
+                 theta_lin: np.ndarray):
+        """theta_prior, theta_lin: SI parameter vectors; prior_sigma: display units; fixed: held at the
+        prior (e.g. the faces of the traditional model)."""
+        self.theta_nom = np.array(theta_lin, dtype=float)
         self.x = np.zeros(state.N)
         self.x[state.PAR] = (theta_prior - self.theta_nom) / params.SCALE
         s = np.where(fixed, 0.0, prior_sigma)
@@ -143,8 +141,6 @@ class FastEngine:
             return nis, False, parts
         cols = np.flatnonzero(np.any(H != 0.0, axis=0))  # the numba update uses H's sparsity
         update_with_S(self.x, self.P, np.ascontiguousarray(H[:, cols]), cols, y, S)
-        if not self.linearized:
-            self._inject()
         return nis, True, parts
 
     def update_rest(self, g_n, w_ie, blk, accel_R_block, gyro_R_block, gate):
@@ -153,14 +149,7 @@ class FastEngine:
         Rd = np.concatenate([np.diag(accel_R_block) / params.UG**2, np.diag(gyro_R_block) / params.DEG_PER_H**2])
         nis, na, ng, ok = rest_update(self.x, self.P, self.C_nom, self.theta_nom, g_n, w_ie, z, Rd,
                                       np.inf if gate is None else gate, *_REST_ARGS)
-        if ok and not self.linearized:
-            self._inject()
         return nis, ok, {"accel": na, "gyro": ng}
-
-    def _inject(self) -> None:
-        self.C_nom = exp_so3(self.x[state.ATT] * params.ARCSEC) @ self.C_nom
-        self.theta_nom = self.theta_nom + self.x[state.PAR] * params.SCALE
-        self.x[:] = 0.0
 
     # -- read-outs ------------------------------------------------------------
     @property
@@ -212,7 +201,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
     gyro_R = np.diag(noise.gyro_psd)
     stats.stopped_at = None
     ahead = {}
-    if engine.linearized and engine.composes_moves:
+    if engine.composes_moves:
         # about a fixed point the moves do not depend on the filter: compute them ahead, in threads
         moves = [(ev[1], ev[2], log.dtheta[ev[1]:ev[2]]) for ev in plan.events if ev[0] == "move"]
         if len(moves) > 1:
@@ -239,21 +228,18 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
         if kind == "contact":
             p, t = ev[1], ev[2]
             m = ContactMeasurement(engine.C_nom, engine.theta_nom, site.heading_rad, *seq.positions[p], placement)
-            g = None
-        else:
-            blk = ev[1]
-            p, t = blk.position, blk.t_end
-            T = blk.n * log.dt
-            nis, ok, parts = engine.update_rest(g_n, w_ie, blk, accel_R / T, gyro_R / T, gate)
-            _account(stats, parts, t, ok, "rest", blk)
-            if on_update is not None:
-                on_update(t, p, engine, "rest", parts, ok, gate)
-            continue
-        nis, ok, parts = engine.update(m, g)
-        _account(stats, parts, t, ok, m.kind, blk if kind == "static" else None)
-        if kind == "contact":
+            nis, ok, parts = engine.update(m, None)
+            _account(stats, parts, t, ok, m.kind, None)
             y, S = engine.last_innovation
             stats.contacts.append((y.copy(), np.diag(S).copy()))
+            if on_update is not None:
+                on_update(t, p, engine, m.kind, parts, ok, None)
+            continue
+        # a rest block ("static")
+        blk = ev[1]
+        T = blk.n * log.dt
+        nis, ok, parts = engine.update_rest(g_n, w_ie, blk, accel_R / T, gyro_R / T, gate)
+        _account(stats, parts, blk.t_end, ok, "rest", blk)
         if on_update is not None:
-            on_update(t, p, engine, m.kind, parts, ok, gate if m.kind == "rest" else None)
+            on_update(blk.t_end, blk.position, engine, "rest", parts, ok, gate)
     return stats

@@ -100,8 +100,13 @@ def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> 
         plan.spikes += spikes
         if re:
             plan.reanchored.append(p)
-    plan.unused_samples = intervals[0].i0 + (len(log) - intervals[-1].i1)
+    plan.unused_samples = unused_samples(log, intervals)
     return plan
+
+
+def unused_samples(log: ImuLog, intervals: list[Interval]) -> int:
+    """Samples before the first rest and after the last: they do not enter the calibration."""
+    return intervals[0].i0 + (len(log) - intervals[-1].i1)
 
 
 def merge_rests(events: list, rejected_blocks=frozenset()) -> list:

@@ -5,6 +5,11 @@ import json
 import sys
 import time
 
+import numpy as np
+
+from kfcal.models import params
+from kfcal.models.contact import position_attitude
+
 
 class NullViewer:
     """The viewer interface that :func:`kfcal.api.calibrate` and the follower call; does nothing."""
@@ -66,3 +71,26 @@ def json_emitter(stream=sys.stdout):
         stream.write(json.dumps(d) + "\n")
         stream.flush()
     return emit
+
+
+def viewer_hooks(viewer):
+    """(on_update, on_note) callbacks of the filter that tell ``viewer`` (None: no hooks)."""
+    if viewer is None:
+        return None, None
+    last = {"t": 0.0, "p": 0}
+
+    def on_update(t, p, eng, kind, parts, ok, gate):
+        last["t"], last["p"] = t, p
+        viewer.update(t, p, params.from_si(eng.theta), eng.sigma, kind, parts, gate, ok)
+
+    def on_note(t, text):
+        viewer.event(last["t"] if t is None else t, last["p"], text)
+
+    return on_update, on_note
+
+
+def show_position(viewer, seq, intervals, i):
+    a, b = seq.positions[i]
+    iv = intervals[i]
+    C = position_attitude(np.zeros(params.N_PARAMS), seq.site.heading_rad, a, b)
+    viewer.position(iv.t0, iv.t1, i, a, b, C, seq.site.heading_rad)

@@ -77,6 +77,4 @@ class ReferenceEngine(FastEngine):
         kf.dim_z = meas.dim
         kf.update(meas.z.reshape(-1, 1), lambda x: H0, lambda x: (h0 + H0 @ x.ravel()).reshape(-1, 1), R=meas.R)
         self.x, self.P = kf.x.ravel().copy(), 0.5 * (kf.P + kf.P.T)
-        if not self.linearized:
-            self._inject()
         return nis, True, parts

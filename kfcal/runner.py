@@ -97,7 +97,7 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
     return Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source)
 
 
-def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin=None):
+def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin):
     if kind == "fast":
         return FastEngine(theta_prior, sigma, fixed, theta_lin)
     if kind == "reference":

@@ -308,7 +308,8 @@ def test_sequence_parser_never_crashes(text):
 
 def test_health_window_flags_a_disturbed_stretch():
     """20 consecutive updates that disagree with the data are flagged even when the whole log's mean is fine."""
-    from kfcal.api import make_result, simulate
+    from kfcal.api import simulate
+    from kfcal.outcome import make_result
     from kfcal.filter import RunStats
     from kfcal.runner import Options, prepare, run_filter
     from kfcal.sequences.simulate import SimConfig

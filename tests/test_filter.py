@@ -27,8 +27,7 @@ def _both(prep, theta_prior, sigma, fixed, lin):
     return out
 
 
-@pytest.mark.parametrize("mode", ["ekf", "linearized"])
-def test_fast_engine_matches_filterpy_reference(short_prep, demo_truth, mode):
+def test_fast_engine_matches_filterpy_reference(short_prep, demo_truth):
     """Composed numba blocks against one filterpy predict per sample.
 
     With a prior a hundred times tighter than the default the covariances
@@ -39,7 +38,7 @@ def test_fast_engine_matches_filterpy_reference(short_prep, demo_truth, mode):
     the covariances (normalised by the sigmas) to 1e-5.
     """
     _, s0, fixed = prior("hexahedron")
-    lin = demo_truth.copy() if mode == "linearized" else None
+    lin = demo_truth.copy()
     for fac, tol_x, tol_p in ((1e-2, 1e-7, 1e-9), (1.0, 1e-5, 1e-5)):
         s = s0 * fac
         tp = demo_truth + params.to_si(s) * 0.5

@@ -3,7 +3,7 @@ checkpoints (one module each)."""
 from .advisor import advise
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
 from .earlystop import DEFAULT_TARGETS, EarlyStop
-from .follower import FollowSettings, follow
+from .follower import Follower, FollowSettings, follow
 
-__all__ = ["CHECKPOINT_VERSION", "DEFAULT_TARGETS", "EarlyStop", "FollowSettings", "advise", "follow",
+__all__ = ["CHECKPOINT_VERSION", "DEFAULT_TARGETS", "EarlyStop", "FollowSettings", "Follower", "advise", "follow",
            "load_checkpoint", "save_checkpoint"]

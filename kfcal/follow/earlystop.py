@@ -28,6 +28,12 @@ class EarlyStop:
     settle_positions: int = 6
     exclude: tuple = ("dgamma0",)
 
+    @classmethod
+    def for_sequence(cls, seq, overrides: dict | None = None) -> "EarlyStop":
+        """The default targets, then the sequence file's ``[early_stop]``, then ``overrides`` (e.g. the
+        command line's ``--target``), each group's value replacing the one before."""
+        return cls({**DEFAULT_TARGETS, **seq.early_stop, **(overrides or {})})
+
     def state_targets(self) -> np.ndarray:
         out = np.full(params.N_PARAMS, np.nan)
         for g in params.GROUPS:

@@ -25,7 +25,11 @@ from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
 from kfcal.sequences.static import StaticConfig, detect_static, resting_rate
 
-from ..plan import Plan, noise_terms, position_events
+from .. import state
+from ..outcome import make_result
+from ..plan import Plan, noise_terms, position_events, unused_samples
+from ..progress import show_position, viewer_hooks
+from ..result import CalibrationResult
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
@@ -57,28 +61,39 @@ def _warm_up():
 
 @dataclass
 class FollowSettings:
-    idle_s: float = 10.0  # end when the log has not grown for this long
-    poll_s: float = 0.02
-    early_stop: EarlyStop | None = None
-    checkpoint: str | None = None
-    resume: str | None = None
-    events: object = None  # callable(dict) for machine-readable events
+    idle_s: float = 10.0  # end when the log has not grown for this long, s
+    poll_s: float = 0.02  # wait between looks at a log that has not grown, s
+    early_stop: EarlyStop | None = None  # stop once this rule is met (None: follow to the end)
+    checkpoint: str | None = None  # write the run's state there after each position
+    resume: str | None = None  # continue from this checkpoint
 
 
-def follow(path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer=None):
-    """Follow ``path``; returns (Prepared of the data used, OnlineFilter after finish, info dict)."""
-    return _Follower(path, seq, opts, fs, viewer).run()
+def follow(path: str, seq: Sequence, opts: Options | None = None, settings: FollowSettings | None = None,
+           viewer=None, on_event=None) -> CalibrationResult:
+    """Follow the log at ``path`` (``-``: standard input) to its end; returns the result
+    (see :class:`Follower`)."""
+    return Follower(path, seq, opts, settings, viewer, on_event).run()
 
 
-class _Follower:
-    """The follow loop's state: the growing log, the rests found, the filter, what was given back."""
+class Follower:
+    """Calibration of a log that is still being written, position by position as its rests end.
 
-    def __init__(self, path: str, seq: Sequence, opts: Options, fs: FollowSettings, viewer):
-        from ..api import viewer_hooks
+    ``run()`` reads what the log holds, waits for more, and ends when the
+    early-stop rule is met, when the log has not grown for ``settings.idle_s``,
+    at the end of the sequence or of standard input, or when :data:`STOP` is
+    set (Ctrl-C); in every case it relinearises what it has and returns the
+    result, marked complete or not.  ``on_event(dict)`` is told of each step
+    (``{"event": "position" | "advice" | "early_stop" | "resumed", ...}``);
+    ``viewer`` (the interface of :class:`kfcal.progress.NullViewer`) draws the
+    filter's updates.  The caller prints or draws; the follower decides.
+    """
 
+    def __init__(self, path: str, seq: Sequence, opts: Options | None = None, settings: FollowSettings | None = None,
+                 viewer=None, on_event=None):
+        opts, fs = opts or Options(), settings or FollowSettings()
         self.path, self.seq, self.opts, self.fs, self.viewer = path, seq, opts, fs, viewer
         self.cfg: StaticConfig = opts.static
-        self.emit = fs.events or (lambda d: None)
+        self.emit = on_event or (lambda d: None)
         _warm_up()
         state = load_checkpoint(fs.resume) if fs.resume else None
         if state is not None and path == "-":
@@ -179,8 +194,6 @@ class _Follower:
         self.held["max"] = max(self.held["max"], self.held["before"])
 
     def _end_rest(self, iv) -> bool:
-        from ..api import show_position
-
         ok = self._rest_blocks(iv, True)
         p, seq = self.live["p"], self.seq
         self._forget_rest(p)
@@ -251,7 +264,30 @@ class _Follower:
                 self._checkpoint()
         return None
 
-    def run(self):
+    def run(self) -> CalibrationResult:
+        """Follow the log to its end (see the class); returns the result."""
+        prep, info = self._follow()
+        of, opts, viewer = self.of, self.opts, self.viewer
+        eng, stats, passes = of.finish()
+        prep.noise = of.noise
+        if viewer is not None:
+            viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta),
+                         eng.sigma, f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
+        done_all = info["positions_done"] == info["positions_total"]
+        warn = []
+        if info["stop_reason"] == "early_stop":
+            short = info["early_stop"]["settled_short"]
+            warn.append(f"early stop after {info['positions_done']} of {info['positions_total']} positions"
+                        + (f"; settled short of their targets: {', '.join(short)}" if short else ""))
+        elif not done_all:
+            warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
+                        f"({info['stop_reason']})")
+        return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, opts.model,
+                           "filter", warn, {"follow": info},
+                           complete=done_all or info["stop_reason"] == "early_stop")
+
+    def _follow(self):
+        """The loop: poll, detect, filter, until a stop. Returns (Prepared of the data used, info)."""
         gl, fs, seq = self.gl, self.fs, self.seq
         last_growth = time.monotonic()
         while True:
@@ -274,11 +310,12 @@ class _Follower:
                 stop = "interrupted" if STOP.is_set() else ("end_of_input" if gl.eof else "idle")
             if stop is not None:
                 self.stop_reason = stop
-                return self._result()
+                return self._used()
             if not new:
                 time.sleep(fs.poll_s)
 
-    def _result(self):
+    def _used(self):
+        """(Prepared of the data used, info) at the stop; the filter set for its final passes."""
         of, intervals, seq, gl = self.of, self.intervals, self.seq, self.gl
         if of is None:
             raise KfcalError("no complete rest in the log: nothing to calibrate", path=self.path)
@@ -291,7 +328,7 @@ class _Follower:
                              list(self.noise_done.values()))
         of.replay_first = True
         plan = Plan(events=of.events, spikes=self.spikes, reanchored=self.reanchored,
-                    unused_samples=intervals[0].i0 + (len(log) - intervals[-1].i1))
+                    unused_samples=unused_samples(log, intervals))
         prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise),
                         intervals, plan, of.noise)
         info = {"stop_reason": self.stop_reason, "positions_done": len(intervals),
@@ -300,4 +337,4 @@ class _Follower:
                 "samples": len(log), "samples_held_max": max(self.held["max"], gl.samples.kept())}
         if self.early is not None:
             info["early_stop"] = {k: v for k, v in self.early.items() if k != "stop"}
-        return prep, of, info
+        return prep, info
