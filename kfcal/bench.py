@@ -62,7 +62,7 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
     from kfcal.models.earth import omega_ie_n
 
     from . import state
-    from .filter import FastEngine
+    from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine
     from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
     from .reference import ReferenceEngine
     from .runner import prior
@@ -79,7 +79,7 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
         rest_of[iv.i0:iv.i1] = p
     first = prep.intervals[0].i0
     C = position_attitude(t0, site.heading_rad, *seq.positions[0])
-    FastEngine.anchor(eng, ContactMeasurement(C, t0, site.heading_rad, *seq.positions[0], 0.01))
+    FastEngine.anchor(eng, ContactMeasurement(C, t0, site.heading_rad, *seq.positions[0], PLACEMENT_FLOOR_ARCSEC))
     n = min(len(log) - first, max_samples)
     tic = time.perf_counter()
     for k in range(first, first + n):
@@ -88,7 +88,7 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
             eng.propagate(log.dtheta[k:k + 1], log.dt, w_ie, noise.gyro_psd)
             continue
         if k == prep.intervals[p].i0 and p > 0:
-            eng.update(ContactMeasurement(eng.C_nom, eng.theta_nom, site.heading_rad, *seq.positions[p], 0.01), None)
+            eng.update(ContactMeasurement(eng.C_nom, eng.theta_nom, site.heading_rad, *seq.positions[p], PLACEMENT_FLOOR_ARCSEC), None)
         kf.F, kf.Q = np.eye(state.N), np.zeros((state.N, state.N))  # at rest: a predict with no motion
         kf.x, kf.P = eng.x.reshape(-1, 1), eng.P
         kf.predict()

@@ -15,7 +15,7 @@ from kfcal.sequences.matching import identify_positions, match_positions
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
-from .filter import FastEngine, RunStats, run_plan
+from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests
 
 MODELS = ("hexahedron", "traditional")
@@ -237,7 +237,7 @@ class OnlineFilter:
         ratio above PLACEMENT_RATIO (about 4 sigma for 50 positions) means the
         placement is worse than assumed.  The excess variance is split between
         the two contacts each innovation sees, the data are run again, and so on
-        until the ratio is near one (at most 6 times).  Not for the traditional
+        until the ratio is near one (at most PLACEMENT_MAX_ROUNDS times).  Not for the traditional
         model (its misfit is the faces', not the placement's), nor when the
         sequence file gives the repeatability.
         """
@@ -245,18 +245,18 @@ class OnlineFilter:
             return
         from dataclasses import replace as dc_replace
 
-        for _ in range(6):
+        for _ in range(PLACEMENT_MAX_ROUNDS):
             c = self.stats.contacts
             if len(c) < PLACEMENT_MIN_CONTACTS:
                 return
             r = np.concatenate([y * y for y, _ in c])
             v = np.concatenate([vv for _, vv in c])
             ratio = float(np.mean(r / v))  # 1 when the contact innovations are as predicted
-            if ratio < (PLACEMENT_RATIO if self.noise.source != "placement estimated" else 1.1):
+            if ratio < (PLACEMENT_RATIO if self.noise.source != "placement estimated" else PLACEMENT_RATIO_DONE):
                 return
             w = 1.0 / v**2  # var(y^2) = 2 v^2: the tight (late) contacts carry the estimate
             excess = float(np.sum(w * (r - v)) / np.sum(w))
-            old = max(self.noise.placement_arcsec, 0.01)
+            old = max(self.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
             new = float(np.sqrt(old**2 + max(excess, 0.0) / 2.0))
             self.noise = dc_replace(self.noise, placement_arcsec=new, source="placement estimated")
             self.passes.append({"kind": "placement", "contact_ratio": float(ratio), "placement_arcsec": new})
@@ -268,8 +268,10 @@ class OnlineFilter:
                 self._replay()
 
 
-PLACEMENT_MIN_CONTACTS = 8
-PLACEMENT_RATIO = 1.5
+PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement
+PLACEMENT_RATIO = 1.5  # contact innovations' mean normalised square above this: about 4 sigma for 50 positions
+PLACEMENT_RATIO_DONE = 1.1  # once estimated, rounds go on until the ratio is this near one
+PLACEMENT_MAX_ROUNDS = 6  # the estimate converges in two or three rounds; this bounds a misbehaving log
 
 
 def split_by_position(events: list) -> list[list]:
