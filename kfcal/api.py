@@ -12,6 +12,8 @@ from kfcal.sequences.schemes import preset_positions
 from kfcal.sequences.seqfile import Sequence, Site
 from kfcal.sequences.simulate import SimConfig, simulate_log
 
+from kfcal.models.errors import KfcalError
+
 from . import state
 from .outcome import make_result
 from .progress import show_position, viewer_hooks
@@ -53,25 +55,26 @@ def simulate(out_dir: str | Path | None = None, truth: dict | None = None, schem
     return log, seq, tj
 
 
+METHODS = ("filter", "batch")
+
+
 def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: str = "hexahedron",
               method: str = "filter", options: Options | None = None, viewer=None,
               auto_positions: bool = False) -> CalibrationResult:
     """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`.
 
+    ``method``: "filter" (the sequential filter) or "batch" (the batch least-squares solver of the same
+    model; it takes the filter's outlier decisions and noise levels, so that both use the same data).
     ``viewer``: an optional stream (e.g. :class:`kfcal.viz.rerun_stream.RerunStream`) told of positions,
     updates and events as the filter runs.
     """
+    if method not in METHODS:
+        raise KfcalError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
     opts = options or Options()
     opts.model, opts.method = model, method
     opts.auto_positions = opts.auto_positions or auto_positions
-    theta0, sigma0, fixed = prior(model)
     prep = prepare(log if isinstance(log, ImuLog) else str(log),
                    sequence if isinstance(sequence, Sequence) else str(sequence), opts)
-    if method == "batch":
-        from .batch import solve_batch
-
-        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed)
-        return make_result(prep, theta, cov, None, [info], model, method)
     if viewer is not None:
         for i in range(len(prep.intervals)):
             show_position(viewer, prep.seq, prep.intervals, i)
@@ -80,4 +83,10 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     if viewer is not None:
         viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
+    if method == "batch":
+        from .batch import solve_batch
+
+        theta0, sigma0, fixed = prior(model)
+        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers)
+        return make_result(prep, theta, cov, stats, [info], model, method, batch=info)
     return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, model, method)

@@ -10,8 +10,10 @@ solution is the Cramer-Rao bound of the log under the model.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import OptimizeResult, least_squares
 
 from kfcal.models import params
 from kfcal.models.contact import position_attitude_jacobian
@@ -27,7 +29,11 @@ ARC = params.ARCSEC
 
 
 class BatchProblem:
-    def __init__(self, prep, theta0, sigma0, fixed):
+    """``outliers`` (:class:`kfcal.filter.Outliers`): the filter's decisions, taken here too: its rest
+    blocks are left out, and a position whose contact is an outlier has no placement prior (its
+    attitude is then free, as the filter's is without that contact)."""
+
+    def __init__(self, prep, theta0, sigma0, fixed, outliers=None):
         self.prep, self.theta0, self.sigma0, self.fixed = prep, theta0, sigma0, fixed
         self.free = np.flatnonzero(~fixed)
         self.P = len(prep.seq.positions)
@@ -38,7 +44,11 @@ class BatchProblem:
         self.g_n = np.array([0.0, 0.0, site.gravity_mps2])
         self.place = max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
         ev = prep.plan.events
-        self.blocks = [e[1] for e in ev if e[0] == "static"]
+        rejected = outliers.blocks if outliers is not None else set()
+        self.blocks = [e[1] for e in ev if e[0] == "static" and e[1].i0 not in rejected]
+        self.placed = np.ones(self.P, bool)  # positions whose placement prior holds
+        if outliers is not None:
+            self.placed[list(outliers.contacts)] = False
         self.moves = [(e[1], e[2], e[3]) for e in ev if e[0] == "move"]
 
     def theta_of(self, u):
@@ -46,6 +56,33 @@ class BatchProblem:
         th[self.free] = params.to_si(np.zeros(params.N_PARAMS))[self.free] + u[:self.nf] * params.SCALE[self.free]
         th[self.fixed] = self.theta0[self.fixed]
         return th
+
+    def groups(self) -> list:
+        """The residual rows that belong together, for the outlier tests: ("rest", block, rows) for each
+        rest block's 6 rows and ("contact", position, rows) for each placement prior's 3 rows."""
+        out, i = [], self.nf
+        for p in np.flatnonzero(self.placed):
+            out.append(("contact", int(p), slice(i, i + 3)))
+            i += 3
+        for blk in self.blocks:
+            out.append(("rest", blk, slice(i, i + 6)))
+            i += 6
+        return out
+
+    def residuals_by_kind(self, r: np.ndarray) -> dict:
+        """The whitened residuals at the solution as mean squares per 3-vector, like the filter's mean
+        NIS: the accelerometer and gyro means of the rest blocks, and the contacts (the moves' rotations
+        with the placement priors, less the 3 unknowns of each position's placement they determine)."""
+        nb, P, npl = len(self.blocks), self.P, 3 * int(self.placed.sum())
+        i = self.nf
+        place = r[i:i + npl]
+        i += npl
+        blocks = r[i:i + 6 * nb].reshape(nb, 2, 3) if nb else np.zeros((0, 2, 3))
+        moves = r[i + 6 * nb:]
+        n_c = max(1, (len(moves) + len(place)) // 3 - P)  # residual 3-vectors left by the placement unknowns
+        return {"accel": {"count": nb, "dof": 3, "mean_nis": float(np.sum(blocks[:, 0] ** 2) / max(nb, 1))},
+                "gyro": {"count": nb, "dof": 3, "mean_nis": float(np.sum(blocks[:, 1] ** 2) / max(nb, 1))},
+                "contact": {"count": n_c, "dof": 3, "mean_nis": float((moves @ moves + place @ place) / n_c)}}
 
     def residuals_and_jacobian(self, u):
         prep, nf, P = self.prep, self.nf, self.P
@@ -58,10 +95,11 @@ class BatchProblem:
         J[np.arange(nf), np.arange(nf)] = 1.0 / self.sigma0[self.free]
         rows_r.append((params.from_si(th - self.theta0)[self.free]) / self.sigma0[self.free])
         rows_J.append(J)
-        # placement prior
-        J = np.zeros((3 * P, self.n))
-        J[np.arange(3 * P), nf + np.arange(3 * P)] = 1.0 / self.place
-        rows_r.append(eps.ravel() / self.place)
+        # placement prior, at the positions whose contact is not an outlier
+        k = np.flatnonzero(np.repeat(self.placed, 3))
+        J = np.zeros((len(k), self.n))
+        J[np.arange(len(k)), nf + k] = 1.0 / self.place
+        rows_r.append(eps.ravel()[k] / self.place)
         rows_J.append(J)
         # attitude of each position and d(attitude) as a left perturbation (arcsec) per unknown
         C, dC = [], []
@@ -107,9 +145,33 @@ class BatchProblem:
         return np.concatenate(rows_r), np.vstack(rows_J)
 
 
-def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None):
-    """Least-squares solution. Returns (theta SI, covariance display (36x36), info dict)."""
-    prob = BatchProblem(prep, theta0, sigma0, fixed)
+def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None):
+    """Least-squares solution. Returns (theta SI, covariance display (36x36), info dict).
+
+    ``u0_theta``: where to start (SI); ``outliers``: the updates to leave out (see BatchProblem)."""
+    sol = batch_solution(prep, theta0, sigma0, fixed, u0_theta, outliers)
+    return sol.theta, sol.cov, sol.info
+
+
+@dataclass
+class BatchSolution:
+    theta: np.ndarray  # SI
+    cov: np.ndarray  # of the parameters, display units (36 x 36)
+    info: dict
+    r: np.ndarray  # whitened residuals at the solution
+    J: np.ndarray  # their Jacobian
+    cov_u: np.ndarray  # of all unknowns (free parameters, then placements)
+    problem: BatchProblem
+
+
+def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, steps: int | None = None
+                   ) -> BatchSolution:
+    """:func:`solve_batch` with the residuals and Jacobian at the solution (for the outlier tests).
+
+    ``steps``: take that many Gauss-Newton steps from ``u0_theta`` instead of iterating to the solver's
+    tolerance (from the filter's converged estimate, one step gives the placements and the residuals
+    to second order, at a fraction of the cost)."""
+    prob = BatchProblem(prep, theta0, sigma0, fixed, outliers)
     cache = {}
 
     def both(u):
@@ -122,12 +184,20 @@ def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None):
     u0 = np.zeros(prob.n)
     if u0_theta is not None:
         u0[:prob.nf] = params.from_si(u0_theta)[prob.free]
-    sol = least_squares(lambda u: both(u)[0], u0, jac=lambda u: both(u)[1], method="lm", xtol=1e-15, ftol=1e-15,
-                        gtol=1e-15, max_nfev=200)
+    if steps is not None:
+        x = u0
+        for _ in range(steps):
+            r, J = both(x)
+            x = x - np.linalg.lstsq(J, r, rcond=None)[0]
+        sol = OptimizeResult(x=x, nfev=steps + 1, status=1, success=True, message=f"{steps} Gauss-Newton step(s)")
+    else:
+        sol = least_squares(lambda u: both(u)[0], u0, jac=lambda u: both(u)[1], method="lm", xtol=1e-15,
+                            ftol=1e-15, gtol=1e-15, max_nfev=200)
     r, J = both(sol.x)
     cov_u = np.linalg.inv(J.T @ J)
     cov = np.zeros((params.N_PARAMS, params.N_PARAMS))
     cov[np.ix_(prob.free, prob.free)] = cov_u[:prob.nf, :prob.nf]
     info = {"cost": float(r @ r), "residuals": int(len(r)), "unknowns": int(prob.n), "nfev": int(sol.nfev),
-            "status": int(sol.status)}
-    return prob.theta_of(sol.x), cov, info
+            "status": int(sol.status), "success": bool(sol.success), "solver_message": str(sol.message),
+            "residuals_by_kind": prob.residuals_by_kind(r)}
+    return BatchSolution(prob.theta_of(sol.x), cov, info, r, J, cov_u, prob)

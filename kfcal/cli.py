@@ -1,6 +1,8 @@
-"""The command line: ``kfcal simulate | calibrate | show | apply``.
+"""The command line: ``kfcal simulate | calibrate | show | apply | export | view | demo | bench``.
 
-Exit 0 on success; 2 with a one-line error on bad input or usage.
+Arguments in, printing out; the work is the library's.  Exit codes: EXIT_OK, EXIT_ERROR (a one-line
+error on bad input or usage), EXIT_INCOMPLETE (a result was written but does not cover the sequence),
+EXIT_INTERRUPTED (Ctrl-C or SIGTERM; the result so far was written).
 """
 from __future__ import annotations
 
@@ -10,6 +12,30 @@ import sys
 from pathlib import Path
 
 from kfcal.models.errors import KfcalError
+
+EXIT_OK, EXIT_ERROR, EXIT_INCOMPLETE, EXIT_INTERRUPTED = 0, 2, 3, 130
+IDLE_TIMEOUT_S = 10.0  # --follow's default --idle-timeout
+
+
+def _check_modes(a) -> None:
+    """Every option works in every mode or is refused here, with its reason (exit 2)."""
+    def refuse(why):
+        raise KfcalError(why)
+
+    if not a.follow:
+        for flag, given in (("--idle-timeout", a.idle_timeout is not None), ("--checkpoint", a.checkpoint),
+                            ("--resume", a.resume)):
+            if given:
+                refuse(f"{flag} applies to a followed log (--follow): a whole file is read at once")
+    else:
+        if a.method == "batch":
+            refuse("--method batch solves a whole log at once: it does not follow one (leave out --follow)")
+        if a.auto_positions:
+            refuse("--auto-positions identifies the positions from the whole log: not with --follow")
+    if a.early_stop and a.method == "batch":
+        refuse("--early-stop stops the filter where its rule is met: not with --method batch")
+    if a.target and not a.early_stop:
+        refuse("--target sets an early-stop target: give --early-stop with it")
 
 
 def _simulate(a) -> int:
@@ -28,9 +54,10 @@ def _simulate(a) -> int:
 
 
 def _calibrate(a) -> int:
+    _check_modes(a)
     from kfcal.sequences.filehash import file_digest
 
-    digest = None if a.follow else file_digest(a.log)  # hashed beside the imports
+    digest = None if (a.follow or a.early_stop) else file_digest(a.log)  # hashed beside the imports
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.seqfile import load_sequence
 
@@ -67,12 +94,16 @@ def _calibrate(a) -> int:
 
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions)
     try:
-        if a.follow:
+        if a.follow or a.early_stop:
+            # a whole file with --early-stop is followed as a complete log: the same rule, the same
+            # result as --follow --early-stop on that file
             from .follow import EarlyStop, FollowSettings, Follower
 
             seq = load_sequence(a.sequence)
             es = EarlyStop.for_sequence(seq, _targets(a.target)) if a.early_stop else None
-            fs = FollowSettings(idle_s=a.idle_timeout, early_stop=es, checkpoint=a.checkpoint, resume=a.resume)
+            fs = FollowSettings(idle_s=IDLE_TIMEOUT_S if a.idle_timeout is None else a.idle_timeout,
+                                early_stop=es, checkpoint=a.checkpoint, resume=a.resume, complete=not a.follow,
+                                strict=a.strict)
             viewer = make_viewer()
             res = Follower(a.log, seq, opts, fs, viewer, on_event=emit or (None if quiet else _print_event)).run()
         else:
@@ -100,9 +131,10 @@ def _calibrate(a) -> int:
     if emit:
         emit({"event": "done", "result": str(a.output), "complete": res.complete, "warnings": res.warnings})
     if not res.complete:
-        print(f"kfcal: interrupted; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
-        return 130 if STOP.is_set() else 0
-    return 0
+        why = "interrupted" if STOP.is_set() else "the log ended before the sequence"
+        print(f"kfcal: {why}; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
+        return EXIT_INTERRUPTED if STOP.is_set() else EXIT_INCOMPLETE
+    return EXIT_OK
 
 
 def _import_viewer():
@@ -172,7 +204,8 @@ def _show(a) -> int:
     if truth is not None:
         head += f" {'error':>11s} {'err/sigma':>9s}"
     print(f"model {res.model}, method {res.method}, scheme {res.scheme}, "
-          f"{'complete' if res.complete else 'INCOMPLETE'}")
+          f"{'complete' if res.complete else 'INCOMPLETE'}, "
+          f"{'trusted' if res.trusted else 'NOT TO BE TRUSTED' if res.health else 'not assessed'}")
     print(head)
     for i, (n, u) in enumerate(zip(params.NAMES, params.UNITS)):
         line = f"{n:10s} {res.values[i]:14.5f} {sig[i]:11.5f} {u:7s}"
@@ -184,24 +217,61 @@ def _show(a) -> int:
         print(line)
     for k, v in res.innovations.items():
         print(f"innovations {k}: {v['count']} updates, mean NIS {v['mean_nis']:.2f} (expected {v['dof']})")
+    for k, v in (res.residuals or {}).items():
+        print(f"batch residuals {k}: {v['count']} updates, mean NIS {v['mean_nis']:.2f} (expected {v['dof']})")
+    for o in res.outliers:
+        print(f"outlier: {o['kind']} update of position {o['position']} at t={o['t']:.1f} s left out, NIS {o['nis']:.3g}"
+              f" (gate {o['gate']:.3g}, {o['dof']} dof)")
+    if not res.health:
+        print("health: not assessed (a result of an older kfcal)")
+    elif res.health["trusted"]:
+        print("health: trusted (innovations consistent with their covariance)")
+    else:
+        for p_ in res.health["problems"]:
+            print(f"health: NOT TO BE TRUSTED: {p_['message']}")
     return 0
 
 
 def _apply(a) -> int:
-    from kfcal.models.sensors import inverse
+    import numpy as np
+
     from kfcal.sequences.imulog import ImuLog
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.writer import write_log
 
+    from .compensate import compensate, refusal
     from .result import load_result
 
     res = load_result(a.result)
-    log = read_log(a.log, strict=a.strict)
-    th = res.theta
-    out = ImuLog(log.t, log.dt, inverse(th, "gyro", log.dtheta, log.dt), inverse(th, "accel", log.dvel, log.dt),
-                 log.form)
-    write_log(a.output, out)
-    print(f"wrote {a.output}: {len(log)} samples compensated with {a.result}")
+    why = refusal(res)
+    if why and not a.force:
+        raise KfcalError(f"not applied: {why} (--force to apply it anyway)", path=a.result)
+    log = read_log(a.log, strict=a.strict, raw=True)  # row for row: nothing dropped, nothing inserted
+    bad = ~(np.isfinite(log.dtheta).all(axis=1) & np.isfinite(log.dvel).all(axis=1) & np.isfinite(log.t))
+    g, acc = compensate(res, log.dtheta, log.dvel, dt=log.dt, force=True)
+    g[bad], acc[bad] = log.dtheta[bad], log.dvel[bad]  # a bad row stays the row it was
+    write_log(a.output, ImuLog(log.t, log.dt, g, acc, log.form), flags=bad if a.bad_rows == "flag" else None)
+    print(f"wrote {a.output}: {len(log)} rows compensated with {a.result}"
+          + (f", {int(bad.sum())} bad rows {'flagged' if a.bad_rows == 'flag' else 'passed through'}" if bad.any()
+             else "") + (f" (forced: {why})" if why else ""))
+    return 0
+
+
+def _export(a) -> int:
+    from .export import FORMATS, write_export
+    from .compensate import refusal
+    from .result import load_result
+
+    res = load_result(a.result)
+    fmt = a.format or Path(a.output).suffix.lstrip(".").lower()
+    if fmt not in FORMATS:
+        raise KfcalError(f"--format {fmt or '(none)'}: known formats are {', '.join(FORMATS)} (or name the output "
+                         "file with one of them as its suffix)")
+    why = refusal(res)
+    if why and not a.force:
+        raise KfcalError(f"not exported: {why} (--force to export it anyway)", path=a.result)
+    write_export(res, a.output, fmt)
+    print(f"wrote {a.output}: the compensation matrices and biases of {a.result}" + (f" (forced: {why})" if why else ""))
     return 0
 
 
@@ -249,10 +319,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json-events", action="store_true", help="machine-readable events on standard output")
     c.add_argument("--follow", action="store_true",
                    help="follow a log being written (LOG may be - for standard input)")
-    c.add_argument("--idle-timeout", type=float, default=10.0,
-                   help="with --follow: end when the log has not grown for this long, s")
+    c.add_argument("--idle-timeout", type=float, default=None,
+                   help=f"with --follow: end when the log has not grown for this long, s ({IDLE_TIMEOUT_S:g})")
     c.add_argument("--early-stop", action="store_true",
-                   help="with --follow: stop once the targeted groups have settled")
+                   help="stop once the targeted groups have settled (a followed log, or a whole file: "
+                        "where the rule is met)")
     c.add_argument("--target", action="append", metavar="GROUP=VALUE",
                    help="early-stop target (1 sigma, the group's unit), e.g. gyro_bias=0.003")
     c.add_argument("--checkpoint", metavar="FILE", help="with --follow: write the filter state after each position")
@@ -277,8 +348,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("result")
     ap.add_argument("log")
     ap.add_argument("-o", "--output", required=True)
-    ap.add_argument("--strict", action="store_true")
+    ap.add_argument("--strict", action="store_true", help="a truncated last line is an error")
+    ap.add_argument("--bad-rows", choices=["pass", "flag"], default="pass",
+                    help="rows with NaN or infinite values: written as they came (pass), or also marked in an "
+                         "extra last column flag = 1 (flag)")
+    ap.add_argument("--force", action="store_true", help="apply an incomplete or untrusted result anyway")
     ap.set_defaults(func=_apply)
+    ex = sub.add_parser("export", help="write the compensation (a 3x3 matrix and a bias per triad) for a "
+                                       "navigation program")
+    ex.add_argument("result")
+    ex.add_argument("-o", "--output", required=True, help="FILE.json, FILE.txt or FILE.h")
+    ex.add_argument("--format", choices=["json", "txt", "h"], help="default: from the output's suffix")
+    ex.add_argument("--force", action="store_true", help="export an incomplete or untrusted result anyway")
+    ex.set_defaults(func=_export)
     return p
 
 
@@ -294,10 +376,10 @@ def main(argv=None) -> int:
         return a.func(a)
     except KfcalError as e:
         print(f"kfcal: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
     except KeyboardInterrupt:
         print("kfcal: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except BrokenPipeError:
         return 0
 

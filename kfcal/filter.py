@@ -151,6 +151,17 @@ class FastEngine:
                                       np.inf if gate is None else gate, *_REST_ARGS)
         return nis, ok, {"accel": na, "gyro": ng}
 
+    # -- as data (checkpoints) ------------------------------------------------
+    def to_data(self) -> dict:
+        return {"theta_nom": self.theta_nom.tolist(), "x": self.x.tolist(), "P": self.P.tolist(),
+                "C_nom": self.C_nom.tolist()}
+
+    def load_data(self, d: dict) -> None:
+        self.theta_nom, self.x = np.array(d["theta_nom"], float), np.array(d["x"], float)
+        self.P, self.C_nom = np.array(d["P"], float), np.array(d["C_nom"], float)
+        if self.x.shape != (state.N,) or self.P.shape != (state.N, state.N) or self.C_nom.shape != (3, 3):
+            raise ValueError("engine state of another layout")
+
     # -- read-outs ------------------------------------------------------------
     @property
     def theta(self) -> np.ndarray:
@@ -164,37 +175,81 @@ class FastEngine:
 
 
 @dataclass
+class Outliers:
+    """Updates left out as outliers: rest blocks (by their first sample index) and contacts (by
+    position), with what each failed by (``found``: kind, position, t, NIS, dof, gate)."""
+
+    blocks: set = field(default_factory=set)
+    contacts: set = field(default_factory=set)
+    found: list = field(default_factory=list)
+
+    def copy(self) -> "Outliers":
+        return Outliers(set(self.blocks), set(self.contacts), [dict(f) for f in self.found])
+
+    def same_decisions(self, other: "Outliers") -> bool:
+        return self.blocks == other.blocks and self.contacts == other.contacts
+
+    def add(self, kind: str, position: int, t: float, nis: float, dof: int, gate: float, i0: int | None = None):
+        (self.blocks if kind == "rest" else self.contacts).add(i0 if kind == "rest" else position)
+        self.found.append({"kind": kind, "position": position + 1, "t": float(t), "nis": float(nis), "dof": dof,
+                           "gate": float(gate)})
+
+
+@dataclass
 class RunStats:
     nis: dict = field(default_factory=dict)  # kind -> list of (t, NIS)
-    rejected: dict = field(default_factory=dict)  # kind -> count of gated updates
-    rejected_blocks: set = field(default_factory=set)  # first sample index of each gated rest block
+    outliers: Outliers = field(default_factory=Outliers)
     stopped_at: int | None = None  # index of the first event not run, when asked to stop
-    contacts: list = field(default_factory=list)  # (innovation, its predicted variances) of each contact, arcsec
-    history: list = field(default_factory=list)  # (t, position, theta display, sigma display)
+    contacts: list = field(default_factory=list)  # (innovation, its predicted variances, position) arcsec
+
+    def to_data(self) -> dict:
+        o = self.outliers
+        return {"nis": {k: [[None if t is None else float(t), float(v)] for t, v in lst] for k, lst in self.nis.items()},
+                "outliers": {"blocks": sorted(int(b) for b in o.blocks), "contacts": sorted(int(c) for c in o.contacts),
+                             "found": o.found},
+                "contacts": [[y.tolist(), v.tolist(), int(p)] for y, v, p in self.contacts]}
+
+    @classmethod
+    def from_data(cls, d: dict) -> "RunStats":
+        o = d["outliers"]
+        return cls(nis={k: [(t, v) for t, v in lst] for k, lst in d["nis"].items()},
+                   outliers=Outliers(set(o["blocks"]), set(o["contacts"]), list(o["found"])),
+                   contacts=[(np.array(y, float), np.array(v, float), int(p)) for y, v, p in d["contacts"]])
+
+    @property
+    def rejected(self) -> dict:
+        """Counts of updates left out, by kind."""
+        out: dict = {}
+        for f in self.outliers.found:
+            out[f["kind"]] = out.get(f["kind"], 0) + 1
+        return out
 
 
-def _account(stats, parts, t, ok, kind, blk):
+def _account(stats, parts, t):
     for name, v in parts.items():
         stats.nis.setdefault(name, []).append((t, v))
-    if not ok:
-        stats.rejected[kind] = stats.rejected.get(kind, 0) + 1
-        stats.rejected_blocks.add(blk.i0)
+
+
+GATES = ("rest", "contact")  # the kinds of update a gated pass may reject
 
 
 def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None,
-             gating: bool = True, should_stop=None) -> RunStats:
+             gates: tuple = GATES, should_stop=None) -> RunStats:
     """Run ``engine`` through ``plan``.
 
     ``on_update(t, position, engine, kind, {part: NIS}, accepted, gate)`` is
-    called after each update.  Rest blocks whose innovation fails the gate are rejected
-    and their first sample index recorded in ``stats.rejected_blocks``.
+    called after each update.  Updates of the kinds in ``gates`` ("rest",
+    "contact") whose innovation fails the chi-square gate (GATE_PROBABILITY)
+    are left out and recorded in ``stats.outliers``; a plan replayed with
+    decisions already taken has them applied to its events (``gates=()``).
     """
     site = seq.site
     from kfcal.models.earth import omega_ie_n
 
     w_ie = omega_ie_n(site.latitude_rad)
     g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    gate = chi2.isf(GATE_PROBABILITY, 6) if gating else None
+    gate = chi2.isf(GATE_PROBABILITY, 6) if "rest" in gates else None
+    gate_c = chi2.isf(GATE_PROBABILITY, 3) if "contact" in gates else None
     stats = stats or RunStats()
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
     accel_R = np.diag(noise.accel_psd)
@@ -228,18 +283,24 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
         if kind == "contact":
             p, t = ev[1], ev[2]
             m = ContactMeasurement(engine.C_nom, engine.theta_nom, site.heading_rad, *seq.positions[p], placement)
-            nis, ok, parts = engine.update(m, None)
-            _account(stats, parts, t, ok, m.kind, None)
+            nis, ok, parts = engine.update(m, gate_c)
             y, S = engine.last_innovation
-            stats.contacts.append((y.copy(), np.diag(S).copy()))
+            stats.contacts.append((y.copy(), np.diag(S).copy(), p))
+            if ok:
+                _account(stats, parts, t)
+            else:
+                stats.outliers.add("contact", p, t, nis, 3, gate_c)
             if on_update is not None:
-                on_update(t, p, engine, m.kind, parts, ok, None)
+                on_update(t, p, engine, m.kind, parts, ok, gate_c)
             continue
         # a rest block ("static")
         blk = ev[1]
         T = blk.n * log.dt
         nis, ok, parts = engine.update_rest(g_n, w_ie, blk, accel_R / T, gyro_R / T, gate)
-        _account(stats, parts, blk.t_end, ok, "rest", blk)
+        if ok:
+            _account(stats, parts, blk.t_end)
+        else:
+            stats.outliers.add("rest", blk.position, blk.t_end, nis, 6, gate, blk.i0)
         if on_update is not None:
             on_update(blk.t_end, blk.position, engine, "rest", parts, ok, gate)
     return stats

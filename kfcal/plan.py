@@ -109,8 +109,9 @@ def unused_samples(log: ImuLog, intervals: list[Interval]) -> int:
     return intervals[0].i0 + (len(log) - intervals[-1].i1)
 
 
-def merge_rests(events: list, rejected_blocks=frozenset()) -> list:
-    """The same events with each position's accepted rest blocks merged into one block.
+def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=frozenset()) -> list:
+    """The same events without the rejected rest blocks (by first sample) and contacts (by position),
+    and with each position's accepted rest blocks merged into one block.
 
     For a filter linearised about a fixed point the rest blocks of a position
     share one H, so one update with their mean (weighted by length) carries
@@ -118,6 +119,8 @@ def merge_rests(events: list, rejected_blocks=frozenset()) -> list:
     """
     out = []
     for ev in events:
+        if ev[0] == "contact" and ev[1] in rejected_contacts:
+            continue
         if ev[0] != "static":
             out.append(ev)
             continue
@@ -137,12 +140,17 @@ def merge_rests(events: list, rejected_blocks=frozenset()) -> list:
 
 @dataclass
 class Noise:
-    """White-noise densities per axis: gyro rad^2/s, accel (m/s^2)^2/s; placement arcsec."""
+    """White-noise densities per axis: gyro rad^2/s, accel (m/s^2)^2/s; placement arcsec; where each
+    came from: "given" (the sequence file's [noise]), "estimated" (gyro and accel: from the rests;
+    placement: from the contact innovations) or, for the placement, "floor" (neither: the filter's
+    smallest, PLACEMENT_FLOOR_ARCSEC)."""
 
     gyro_psd: np.ndarray
     accel_psd: np.ndarray
     placement_arcsec: float
-    source: str = "estimated"
+    gyro_source: str = "estimated"
+    accel_source: str = "estimated"
+    placement_source: str = "floor"
 
 
 def noise_terms(log: ImuLog, iv: Interval, tau_s: float = 0.1) -> np.ndarray:
@@ -171,3 +179,46 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], tau_s: float = 0.1,
         raise ValueError("no rest long enough to estimate noise")
     tau = max(1, int(round(tau_s / log.dt))) * log.dt
     return t[3:6] / t[6] * tau, t[:3] / t[6] * tau
+
+
+# -- as data (checkpoints): plain lists, numbers and strings, no code -----------------------------------
+
+def events_to_data(events: list) -> list:
+    out = []
+    for ev in events:
+        if ev[0] == "static":
+            b = ev[1]
+            out.append(["static", int(b.position), int(b.i0), int(b.i1), float(b.t_end), int(b.n),
+                        [float(v) for v in b.accel_mean], [float(v) for v in b.gyro_mean]])
+        elif ev[0] == "contact":
+            out.append(["contact", int(ev[1]), float(ev[2])])
+        else:  # anchor, move: integers
+            out.append([ev[0], *(int(v) for v in ev[1:])])
+    return out
+
+
+def events_from_data(data: list) -> list:
+    out = []
+    for ev in data:
+        if ev[0] == "static":
+            p, i0, i1, t, n, a, g = ev[1:]
+            out.append(("static", StaticBlock(int(p), int(i0), int(i1), float(t), int(n), np.array(a, float),
+                                              np.array(g, float))))
+        elif ev[0] == "contact":
+            out.append(("contact", int(ev[1]), float(ev[2])))
+        elif ev[0] in ("anchor", "move"):
+            out.append((ev[0], *(int(v) for v in ev[1:])))
+        else:
+            raise ValueError(f"unknown event {ev[0]!r}")
+    return out
+
+
+def noise_to_data(n: Noise) -> dict:
+    return {"gyro_psd": [float(v) for v in n.gyro_psd], "accel_psd": [float(v) for v in n.accel_psd],
+            "placement_arcsec": float(n.placement_arcsec), "gyro_source": n.gyro_source,
+            "accel_source": n.accel_source, "placement_source": n.placement_source}
+
+
+def noise_from_data(d: dict) -> Noise:
+    return Noise(np.array(d["gyro_psd"], float), np.array(d["accel_psd"], float), float(d["placement_arcsec"]),
+                 str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]))

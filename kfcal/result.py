@@ -17,7 +17,8 @@ from kfcal.sequences.writer import atomic_open
 from kfcal.models.errors import KfcalError
 
 FORMAT = "kfcal-result"
-VERSION = 1
+VERSION = 2  # 2: health, outliers, residuals; noise sources per quantity
+READABLE = (1, 2)  # versions this kfcal reads (a version-1 file has no health: it loads as not assessed)
 
 
 @dataclass
@@ -39,6 +40,14 @@ class CalibrationResult:
     warnings: list = field(default_factory=list)
     kfcal_version: str = ""
     extra: dict = field(default_factory=dict)
+    health: dict = field(default_factory=dict)  # {"trusted": bool, "problems": [{"check", "message", ...}]}
+    outliers: list = field(default_factory=list)  # updates left out: {"kind", "position", "t", "nis", "dof", "gate"}
+    residuals: dict | None = None  # the batch solver's residuals per kind (a batch result)
+
+    @property
+    def trusted(self) -> bool:
+        """Complete, assessed and without a health problem: a calibration to act on."""
+        return bool(self.complete and self.health.get("trusted", False))
 
     @property
     def sigma(self) -> np.ndarray:
@@ -76,8 +85,12 @@ class CalibrationResult:
             "innovations": self.innovations,
             "weakly_observable": list(self.weak),
             "linearization": self.linearization,
+            "health": self.health,
+            "outliers": self.outliers,
             "warnings": list(self.warnings),
         }
+        if self.residuals is not None:
+            d["residuals"] = self.residuals
         if self.extra:
             d["extra"] = self.extra
         return d
@@ -93,9 +106,9 @@ class CalibrationResult:
     def from_json(cls, d: dict, path: str = "<result>") -> "CalibrationResult":
         if d.get("format") != FORMAT:
             raise KfcalError("not a kfcal result file (no \"format\": \"kfcal-result\")", path=path)
-        if d.get("version") != VERSION:
-            raise KfcalError(f"result format version {d.get('version')!r} is not supported (this is {VERSION})",
-                             path=path)
+        if d.get("version") not in READABLE:
+            raise KfcalError(f"result format version {d.get('version')!r} is not supported (this kfcal reads "
+                             f"{', '.join(map(str, READABLE))})", path=path)
         try:
             pr = d["parameters"]
             values = np.array([pr[n]["value"] for n in params.NAMES], dtype=float)
@@ -106,7 +119,8 @@ class CalibrationResult:
                        list(d["positions"]), d.get("log", {}), d.get("noise", {}),
                        d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
                        d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
-                       d.get("kfcal_version", ""), d.get("extra", {}))
+                       d.get("kfcal_version", ""), d.get("extra", {}), d.get("health", {}), d.get("outliers", []),
+                       d.get("residuals"))
         except (KeyError, TypeError, ValueError) as e:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
 

@@ -15,8 +15,10 @@ from kfcal.sequences.matching import identify_positions, match_positions
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
-from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
-from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests
+from . import chi2
+from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
+from .plan import (Noise, Plan, build_plan, estimate_noise, events_from_data, events_to_data, merge_rests,
+                   noise_from_data, noise_to_data)
 
 MODELS = ("hexahedron", "traditional")
 WEAK_RATIO = 0.3  # posterior/prior sigma above this: the data say little (weakly observable)
@@ -86,15 +88,14 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
     """The noise levels: the sequence file's where it gives them, else estimated from the rests
     (``terms``: see :func:`kfcal.plan.estimate_noise`)."""
     gyro_psd, accel_psd = estimate_noise(log, intervals, terms=terms)
-    source = "estimated from the rests"
     nz = seq.noise
+    out = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0),
+                placement_source="given" if "placement_arcsec" in nz else "floor")
     if "gyro_arw_deg_rth" in nz:
-        gyro_psd = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2)
-        source = "given"
+        out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"
     if "accel_vrw_ug_rthz" in nz:
-        accel_psd = np.full(3, (nz["accel_vrw_ug_rthz"] * params.UG) ** 2)
-        source = "given"
-    return Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source)
+        out.accel_psd, out.accel_source = np.full(3, (nz["accel_vrw_ug_rthz"] * params.UG) ** 2), "given"
+    return out
 
 
 def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin):
@@ -108,8 +109,8 @@ def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin):
 
 
 def _replay_stats(stats: RunStats) -> RunStats:
-    """Replays keep the gating decisions and counts of the run; their innovations are those of the data."""
-    return RunStats(rejected=dict(stats.rejected), rejected_blocks=set(stats.rejected_blocks))
+    """Replays keep the outlier decisions of the run; their innovations are those of the data."""
+    return RunStats(outliers=stats.outliers.copy())
 
 
 STOP = threading.Event()  # set (by a signal handler) to end a run at the next event, keeping what it has
@@ -138,7 +139,11 @@ class OnlineFilter:
         self.theta0, self.sigma0, self.fixed = prior(opts.model)
         # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
         # traditional model runs ungated (its innovation statistics then say how badly it fits).
-        self.gating = opts.model != "traditional"
+        # Contacts are gated live only when the placement repeatability is given: otherwise it is
+        # estimated at the end, and every contact would fail against the floor (the final decisions
+        # are taken again then, see finish).
+        self.final_gates = () if opts.model == "traditional" else GATES
+        self.gates = tuple(g for g in self.final_gates if g == "rest" or "placement_arcsec" in seq.noise)
         self.events: list = []
         self.lin = self.theta0.copy()
         self.passes: list = []
@@ -147,6 +152,24 @@ class OnlineFilter:
         self.sigma_history: list = []  # sigma (display units) after each position
         self.stats = RunStats()
         self.eng = self._engine()
+
+    def to_data(self) -> dict:
+        """The filter's state as plain data (a checkpoint); :meth:`load_data` takes it back."""
+        return {"model": self.opts.model, "events": events_to_data(self.events), "lin": self.lin.tolist(),
+                "passes": self.passes, "restarts": self.restarts, "interrupted": self.interrupted,
+                "sigma_history": [s.tolist() for s in self.sigma_history], "stats": self.stats.to_data(),
+                "noise": noise_to_data(self.noise), "engine": self.eng.to_data()}
+
+    def load_data(self, d: dict) -> None:
+        if d["model"] != self.opts.model:
+            raise ValueError(f"the checkpoint is of the {d['model']} model, not {self.opts.model}")
+        self.events, self.lin = events_from_data(d["events"]), np.array(d["lin"], float)
+        self.passes, self.restarts, self.interrupted = list(d["passes"]), int(d["restarts"]), bool(d["interrupted"])
+        self.sigma_history = [np.array(s, float) for s in d["sigma_history"]]
+        self.stats, self.noise = RunStats.from_data(d["stats"]), noise_from_data(d["noise"])
+        self.eng = self._engine()
+        self.eng.load_data(d["engine"])
+        self._merged_cache = ([], 0)
 
     def _engine(self):
         return make_engine(self.opts.engine, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin)
@@ -162,20 +185,20 @@ class OnlineFilter:
             new = self.events[upto:]
             if merged and merged[-1][0] == "static":  # a rest may go on across the two parts
                 new = [merged.pop()] + new
-            merged += merge_rests(new, self.stats.rejected_blocks)
+            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts)
         self._merged_cache = (merged, len(self.events))
         return merged
 
     def _replay(self):
         self.eng = self._engine()
         self.stats = run_plan(self.eng, Plan(events=list(self._merged())), self.log, self.seq, self.noise,
-                              stats=_replay_stats(self.stats), gating=False)
+                              stats=_replay_stats(self.stats), gates=())
 
     def add(self, new_events: list, position_done: bool = True) -> bool:
         """Run events of a position (its move, anchor or contact, rest blocks); with ``position_done``
         (its last events) the relinearisation check follows."""
         st = run_plan(self.eng, Plan(events=new_events), self.log, self.seq, self.noise, self.on_update,
-                      stats=self.stats, gating=self.gating, should_stop=STOP.is_set)
+                      stats=self.stats, gates=self.gates, should_stop=STOP.is_set)
         self.stats = st
         if st.stopped_at is not None:
             self.events += new_events[:st.stopped_at]
@@ -199,18 +222,17 @@ class OnlineFilter:
         return True
 
     def finish(self):
-        """Relinearise to convergence. Returns (engine, stats, passes)."""
+        """Relinearise to convergence, with the outliers decided again at the final linearisation.
+        Returns (engine, stats, passes)."""
         opts = self.opts
         if getattr(self, "replay_first", False):  # e.g. the noise levels changed (a followed log's end)
             self._replay()
-        for _ in range(opts.max_passes):
-            d = self.drift()
-            if d <= opts.converged_sigma:
-                break
-            self.lin = self.eng.theta.copy()
-            self.passes.append({"after_event": len(self.events) - 1, "kind": "final", "moved_sigma": d})
-            self._replay()
-        self._placement_from_contacts()
+        self._converge("final")
+        if not self.interrupted:
+            for _ in range(OUTLIER_ROUNDS):
+                self._placement_from_contacts()
+                if not self._redecide_outliers():
+                    break
         d = self.drift()
         if d > opts.converged_sigma and not self.interrupted:
             # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
@@ -219,7 +241,7 @@ class OnlineFilter:
             from .batch import solve_batch
 
             prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
-            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed)
+            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers)
             self.passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
             self._replay()
             d = self.drift()
@@ -229,49 +251,83 @@ class OnlineFilter:
                                 "t_reached": _time_of(self.log, self.events)})
         return self.eng, self.stats, self.passes
 
+    def _converge(self, kind: str) -> None:
+        """Passes about the latest estimate until no estimate moves by more than converged_sigma."""
+        for _ in range(self.opts.max_passes):
+            d = self.drift()
+            if d <= self.opts.converged_sigma:
+                return
+            self.lin = self.eng.theta.copy()
+            self.passes.append({"after_event": len(self.events) - 1, "kind": kind, "moved_sigma": d})
+            self._replay()
+
+    def _redecide_outliers(self) -> bool:
+        """The outliers decided again at the final linearisation, with all the data in view
+        (:mod:`kfcal.outliers`), not against the first pass's poor one.  If the decisions changed, the
+        data are run again with them and relinearised.  Returns True then."""
+        if not self.final_gates:
+            return False
+        from .outliers import decide
+
+        anchors = {e[1] for e in self.events if e[0] == "anchor"}
+        prep = Prepared(self.log, self.seq, None, None, self.noise)
+        new = decide(self.events, prep, self.theta0, self.sigma0, self.fixed, self.eng.theta, anchors)
+        changed = not new.same_decisions(self.stats.outliers)
+        self.stats.outliers = new
+        if changed:
+            self._merged_cache = ([], 0)
+            self.passes.append({"kind": "outliers", "rejected_rest_blocks": len(new.blocks),
+                                "rejected_contacts": len(new.contacts), "moved_sigma": self.drift()})
+            self._replay()
+            self._converge("final")
+        return changed
 
     def _placement_from_contacts(self):
         """Estimate the placement repeatability when the contact innovations say it was too small.
 
         The contact innovations' squares against their predicted variances: a
-        ratio above PLACEMENT_RATIO (about 4 sigma for 50 positions) means the
-        placement is worse than assumed.  The excess variance is split between
-        the two contacts each innovation sees, the data are run again, and so on
-        until the ratio is near one (at most PLACEMENT_MAX_ROUNDS times).  Not for the traditional
+        robust ratio (their median over chi-square's) above PLACEMENT_RATIO
+        (about 4 sigma for 50 positions) means the placement is worse than
+        assumed.  The excess variance (of the contacts that are not outliers) is
+        split between the two contacts each innovation sees, the data are run
+        again, and so on until the ratio is within 10 % of one (at most
+        PLACEMENT_MAX_ROUNDS times); once estimated, it may also come down (an
+        estimate made while an outlier was still in).  Not for the traditional
         model (its misfit is the faces', not the placement's), nor when the
         sequence file gives the repeatability.
         """
         if self.opts.model == "traditional" or "placement_arcsec" in self.seq.noise or self.interrupted:
             return
-        from dataclasses import replace as dc_replace
-
         for _ in range(PLACEMENT_MAX_ROUNDS):
-            c = self.stats.contacts
+            c = self.stats.contacts  # of the last pass: the contacts decided to be outliers are not in it
             if len(c) < PLACEMENT_MIN_CONTACTS:
                 return
-            r = np.concatenate([y * y for y, _ in c])
-            v = np.concatenate([vv for _, vv in c])
-            ratio = float(np.mean(r / v))  # 1 when the contact innovations are as predicted
-            if ratio < (PLACEMENT_RATIO if self.noise.source != "placement estimated" else PLACEMENT_RATIO_DONE):
+            r = np.concatenate([y * y for y, _, _ in c])
+            v = np.concatenate([vv for _, vv, _ in c])
+            # robust (a median), so that one badly seated position does not inflate the placement of all:
+            # 1 when the contact innovations are as predicted
+            ratio = float(np.median(r / v) / CHI2_1_MEDIAN)
+            estimated = self.noise.placement_source == "estimated"
+            if (not estimated and ratio < PLACEMENT_RATIO) or (estimated and abs(ratio - 1) < PLACEMENT_RATIO_DONE - 1):
                 return
-            w = 1.0 / v**2  # var(y^2) = 2 v^2: the tight (late) contacts carry the estimate
-            excess = float(np.sum(w * (r - v)) / np.sum(w))
+            keep = r / v <= OUTLIER_SQUARE * ratio  # the estimate from the contacts that are not outliers
+            w = 1.0 / v[keep] ** 2  # var(y^2) = 2 v^2: the tight (late) contacts carry the estimate
+            excess = float(np.sum(w * (r[keep] - v[keep])) / np.sum(w))  # < 0: the placement was overstated
             old = max(self.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
-            new = float(np.sqrt(old**2 + max(excess, 0.0) / 2.0))
-            self.noise = dc_replace(self.noise, placement_arcsec=new, source="placement estimated")
-            self.passes.append({"kind": "placement", "contact_ratio": float(ratio), "placement_arcsec": new})
+            new = float(np.sqrt(max(old**2 + excess / 2.0, PLACEMENT_FLOOR_ARCSEC**2)))
+            self.noise = replace(self.noise, placement_arcsec=new, placement_source="estimated")
+            self.passes.append({"kind": "placement", "contact_ratio": ratio, "placement_arcsec": new})
             self._replay()
-            for _ in range(self.opts.max_passes):  # relinearise about the new noise's estimate
-                if self.drift() <= self.opts.converged_sigma:
-                    break
-                self.lin = self.eng.theta.copy()
-                self._replay()
+            self._converge("placement")  # relinearise about the new noise's estimate
 
 
 PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement
 PLACEMENT_RATIO = 1.5  # contact innovations' mean normalised square above this: about 4 sigma for 50 positions
-PLACEMENT_RATIO_DONE = 1.1  # once estimated, rounds go on until the ratio is this near one
+PLACEMENT_RATIO_DONE = 1.1  # once estimated, rounds go on until the ratio is within 10 % of one
 PLACEMENT_MAX_ROUNDS = 6  # the estimate converges in two or three rounds; this bounds a misbehaving log
+CHI2_1_MEDIAN = 0.454936423119572  # the median of chi-square with one degree of freedom
+OUTLIER_SQUARE = chi2.isf(GATE_PROBABILITY, 1)  # a normalised square beyond this is an outlier
+OUTLIER_ROUNDS = 3  # placement estimate and outlier decisions alternate until stable (twice at most, seen)
 
 
 def split_by_position(events: list) -> list[list]:

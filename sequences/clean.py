@@ -26,8 +26,10 @@ class RowCleaner:
     same object serves a whole file and a followed, growing one.
     """
 
-    def __init__(self, path: str, form: str, max_bad_fraction: float = 0.01):
-        self.path, self.form, self.max_bad = path, form, max_bad_fraction
+    def __init__(self, path: str, form: str, max_bad_fraction: float = 0.01, raw: bool = False):
+        """``raw``: keep every row as it is (NaN rows, duplicates, gaps: nothing dropped, nothing
+        inserted), for compensating a log row for row; only the sample interval is found."""
+        self.path, self.form, self.max_bad, self.raw = path, form, max_bad_fraction, raw
         self.dt: float | None = None
         self.prev: np.ndarray | None = None  # last valid row
         self.n_out = 0  # samples emitted
@@ -57,6 +59,10 @@ class RowCleaner:
             self.set_dt(data)
         dt, path = self.dt, self.path
         n = len(data)
+        if self.raw:
+            self.n_in += n
+            self.n_out += n
+            return data
         if n:  # the common case in one pass: all finite, time steps within (0, GAP_FACTOR dt]
             finite_all, smin, smax = _scan(data, np.nan if self.prev is None else self.prev[0])
             if finite_all and smin > 0 and smax <= GAP_FACTOR * dt:

@@ -23,9 +23,11 @@ POLL_CHUNKS = 4  # pieces queued and taken at a time (1 MB): what the loop holds
 class GrowingLog:
     """A CSV log being written: complete lines are parsed as they arrive (a thread reads the bytes)."""
 
-    def __init__(self, path: str, resume_bytes: int = 0):
-        """``resume_bytes``: take the file's first bytes at once (a resumed run), then follow from there."""
-        self.path = path
+    def __init__(self, path: str, resume_bytes: int = 0, complete: bool = False, strict: bool = False):
+        """``resume_bytes``: take the file's first bytes at once (a resumed run), then follow from there;
+        ``complete``: the file is whole (its end is the end of the log, as standard input's is);
+        ``strict``: a last line without its newline at the end is an error (else dropped and counted)."""
+        self.path, self.complete, self.strict = path, complete or path == "-", strict
         # bounded: a log that is already long (or written faster than it is calibrated) waits in its
         # file, not in memory
         self.q: queue.Queue = queue.Queue(maxsize=POLL_CHUNKS)
@@ -60,7 +62,7 @@ class GrowingLog:
             chunk = src.read1(READ_PIECE) if hasattr(src, "read1") else src.read(READ_PIECE)
             if chunk:
                 self.q.put(chunk)
-            elif self.path == "-":
+            elif self.complete:
                 self.q.put(None)
                 return
             else:
@@ -110,7 +112,14 @@ class GrowingLog:
         return self._add(self.cleaner.push(rows, first, final=self.eof))
 
     def flush_pending(self):
-        """At the end: samples still waiting for the sample interval."""
+        """At the end: samples still waiting for the sample interval; a last line cut off."""
+        if self.buf.strip():
+            if self.strict:
+                raise KfcalError(f"truncated last line {self.buf.decode('utf-8', 'replace')!r}", path=self.path,
+                                 line=self.lines + 1)
+            if self.cleaner is not None:
+                self.cleaner.faults["truncated_last_line"] = 1
+            self.buf = b""
         if self.cleaner is not None:
             self._add(self.cleaner.push(np.empty((0, 7)), self.lines + 1, final=True))
 

@@ -33,7 +33,8 @@ def _last_newline(buf: np.ndarray, n: int) -> int:
     return -1
 
 
-def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01, digest=None) -> ImuLog:
+def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01, digest=None,
+             raw: bool = False) -> ImuLog:
     """Read a CSV log of either form (told apart by the header), chunk by chunk.
 
     Non-finite rows and exact duplicate rows are dropped and counted; a
@@ -42,7 +43,8 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
     naming the file and line.  Each chunk is parsed straight into the one
     (N, 7) sample array and cleaned there, so peak memory is the samples
     (seven doubles each) plus one chunk.  ``digest``: a Future of the file's
-    SHA-256 (:func:`file_digest`) when the caller started it early.
+    SHA-256 (:func:`file_digest`) when the caller started it early.  ``raw``: every data row as it
+    is, one sample each (see :class:`RowCleaner`).
     """
     p = Path(path)
     spath = str(p)
@@ -71,7 +73,7 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
                 _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header)", spath, 1)
             _fail(f"unknown columns {header!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values())
                   + ")", spath, 1)
-        cleaner = RowCleaner(spath, form, max_bad_fraction)
+        cleaner = RowCleaner(spath, form, max_bad_fraction, raw=raw)
         nl_head = max(1, head.count(b"\n") - 1)
         rows_est = size / max(1.0, (len(head) - nl) / nl_head)
         # rows are only backed by memory when written: a generous estimate costs nothing

@@ -45,6 +45,10 @@ class SimConfig:
     wobble_arcsec: float = 200.0  # wobble amplitude during motions
     wobble_hz: float = 1.3
     placement_arcsec: float = 0.0  # repeatability of the placement (1 sigma per axis)
+    # faults on purpose (tests of outlier handling): ((position from 1, (ex, ey, ez) arcsec in n), ...) badly
+    # seated positions; ((t_start s, t_end s, (x, y, z) ug), ...) accelerometer disturbances (a knock)
+    bad_seats: tuple = ()
+    accel_disturbances: tuple = ()
     form: str = "rates"
     seed: int = 1
 
@@ -92,6 +96,8 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     g_n = np.array([0.0, 0.0, site.gravity_mps2])
     P = len(sequence.positions)
     eps = rng.normal(0.0, cfg.placement_arcsec * params.ARCSEC, (P, 3))
+    for pos, e in cfg.bad_seats:
+        eps[pos - 1] += np.asarray(e, dtype=float) * params.ARCSEC
     C_pos = [exp_so3(eps[i]) @ position_attitude(theta, site.heading_rad, a, b)
              for i, (a, b) in enumerate(sequence.positions)]
     n_static = int(round(cfg.static_s * cfg.rate_hz))
@@ -153,6 +159,8 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     gyro_out += bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H) * dt
     acc_out = forward(theta, "accel", f_b * dt, dt) + rng.normal(0.0, vrw * np.sqrt(dt), (N, 3))
     acc_out += bias_walk(cfg.accel_bias_instability_ug * params.UG) * dt
+    for t0, t1, ug in cfg.accel_disturbances:
+        acc_out[(t > t0) & (t <= t1)] += np.asarray(ug, dtype=float) * params.UG * dt
     gyro_out = _quantize(gyro_out, cfg.gyro_quantum_rad)
     acc_out = _quantize(acc_out, cfg.accel_quantum_mps)
     log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>")

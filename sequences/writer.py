@@ -27,14 +27,16 @@ def atomic_open(path: str | Path, mode: str = "w"):
         raise
 
 
-def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:
-    """Write a log as CSV in ``form`` ("rates" or "increments"), full double precision."""
+def write_log(path: str | Path, log: ImuLog, form: str | None = None, flags: np.ndarray | None = None) -> None:
+    """Write a log as CSV in ``form`` ("rates" or "increments"), full double precision; ``flags``: an
+    extra last column ``flag`` (1 marks a row, 0 the others)."""
     form = form or log.form
     g, a = log.dtheta, log.dvel
     if form == "rates":
         g, a = g / log.dt, a / log.dt
-    data = np.column_stack([log.t, g, a])
-    header = ",".join(HEADERS[form])
+    cols = [log.t, g, a] + ([np.asarray(flags, float)] if flags is not None else [])
+    data = np.column_stack(cols)
+    header = ",".join(HEADERS[form] + (("flag",) if flags is not None else ()))
     with atomic_open(path) as f:
         f.write(header + "\n")
         np.savetxt(f, data, fmt="%.17g", delimiter=",")

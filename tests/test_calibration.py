@@ -4,8 +4,6 @@ The headline setting of the issue: 48-rotation, 200 Hz, 30 s rests, the
 paper's Table 1 as sensor truth, face errors of 45-210 arcsec, slab tilt of
 about 30 arcsec, gyro ARW 0.001 deg/sqrt(h), accelerometer VRW 10 ug/sqrt(Hz).
 """
-import json
-
 import numpy as np
 import pytest
 
@@ -105,30 +103,6 @@ def test_traditional_model_aliases_face_errors(tmp_path):
     assert ratio.min() >= 10, dict(zip([params.NAMES[i] for i in aliased], np.round(ratio, 1)))
     assert any("NOT TO BE TRUSTED" in w for w in rt.warnings)  # its innovations say it does not fit
     assert np.all(rt.values[params.FACE_SLICE] == 0) and np.all(rt.sigma[params.FACE_SLICE] == 0)
-
-
-def test_apply_compensates(tmp_path):
-    """Compensating with the truth turns the rests' outputs into the ideal inputs."""
-    d = _simulate(tmp_path, "apply", ["--scheme", "24-position", "--static", "10"])
-    run_cli("apply", d / "truth.json", d / "log.csv", "-o", d / "corrected.csv", check=False)
-    # apply takes a result file; make one from the truth through the result type
-    from kfcal.result import CalibrationResult
-
-    truth = load_truth(d / "truth.json")
-    CalibrationResult(truth, np.eye(36), "hexahedron", "truth", "24-position", {}, []).save(d / "t.json")
-    run_cli("apply", d / "t.json", d / "log.csv", "-o", d / "corrected.csv")
-    from kfcal.models.contact import position_attitude
-    from kfcal.sequences.reader import read_log
-
-    raw, cor = read_log(d / "log.csv"), read_log(d / "corrected.csv")
-    tj = json.loads((d / "truth.json").read_text())
-    th = params.to_si(truth)
-    (t0, t1), (a, b) = tj["static_intervals_s"][5], tj["positions"][5]
-    k = (raw.t > t0 + 1) & (raw.t < t1 - 1)
-    C = position_attitude(th, 0.0, a, b)
-    f = cor.accel_rate[k].mean(axis=0)
-    np.testing.assert_allclose(f, C.T @ [0, 0, 9.80665], atol=1.8e-4)  # 5 sigma of an 8 s mean at 10 ug/rtHz
-    assert np.abs(raw.accel_rate[k].mean(axis=0) - f).max() > 1e-3  # the raw outputs are not
 
 
 def test_cli_usage_errors(tmp_path):

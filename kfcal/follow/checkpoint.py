@@ -1,28 +1,65 @@
-"""Checkpoints of a followed run: the filter's state after a position, to resume a run cut off."""
+"""Checkpoints of a followed run: its state after a position, as data, to resume a run cut off.
+
+A checkpoint is a JSON file (numbers, strings and lists only: loading it runs no code), versioned,
+holding the identity of what it belongs to: the log (its path, the bytes and lines consumed and the
+SHA-256 of those bytes), the sequence (the SHA-256 of its canonical text), the model and the kfcal
+version.  Resuming against anything else is refused with an error naming what differs.
+"""
 from __future__ import annotations
 
-import pickle
+import hashlib
+import json
 
+from kfcal import __version__
 from kfcal.models.errors import KfcalError
 from kfcal.sequences.writer import atomic_open
 
-CHECKPOINT_VERSION = 1
+FORMAT = "kfcal-checkpoint"
+CHECKPOINT_VERSION = 2  # 1 was a pickle (never loaded again: it could run code)
 
 
-def save_checkpoint(path: str, state: dict) -> None:
-    """Atomically (an interrupted write leaves the previous checkpoint)."""
-    with atomic_open(path, "wb") as f:
-        pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+def sequence_digest(seq) -> str:
+    """The SHA-256 of a sequence's canonical text (site, positions, noise): what a checkpoint is of."""
+    text = seq.to_toml() + repr(list(map(tuple, seq.positions))) + repr(sorted(seq.early_stop.items()))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def load_checkpoint(path: str) -> dict:
+def save_checkpoint(path: str, log_id: dict, seq, state: dict) -> None:
+    """Write ``state`` (plain data) with the identity of the log (``log_id``) and sequence, atomically
+    (an interrupted write leaves the previous checkpoint)."""
+    doc = {"format": FORMAT, "version": CHECKPOINT_VERSION, "kfcal_version": __version__, "log": log_id,
+           "sequence_sha256": sequence_digest(seq), "state": state}
+    text = json.dumps(doc, allow_nan=False)
+    with atomic_open(path) as f:
+        f.write(text)
+
+
+def load_checkpoint(path: str, seq) -> dict:
+    """The checkpoint's document, checked: its format, version, kfcal version and sequence (the log is
+    checked by the caller once it has read the log's first bytes again)."""
     try:
         with open(path, "rb") as f:
-            st = pickle.load(f)
+            doc = json.loads(f.read().decode("utf-8"))
     except FileNotFoundError:
         raise KfcalError("no such checkpoint", path=path) from None
-    except Exception as e:  # a checkpoint of another version or a damaged file
-        raise KfcalError(f"not a kfcal checkpoint ({type(e).__name__})", path=path) from None
-    if not isinstance(st, dict) or st.get("version") != CHECKPOINT_VERSION:
-        raise KfcalError("not a kfcal checkpoint of this version", path=path)
-    return st
+    except (OSError, UnicodeDecodeError, ValueError):  # a pickle of version 1, a damaged or foreign file
+        raise KfcalError("not a kfcal checkpoint (not JSON: an old or damaged file)", path=path) from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise KfcalError("not a kfcal checkpoint", path=path)
+    if doc.get("version") != CHECKPOINT_VERSION:
+        raise KfcalError(f"checkpoint version {doc.get('version')!r}, this kfcal reads {CHECKPOINT_VERSION}", path=path)
+    if doc.get("kfcal_version") != __version__:
+        raise KfcalError(f"a checkpoint of kfcal {doc.get('kfcal_version')}, this is {__version__}: calibrate "
+                         "again from the start", path=path)
+    if doc.get("sequence_sha256") != sequence_digest(seq):
+        raise KfcalError("a checkpoint of another sequence file (its site, positions or noise differ)", path=path)
+    return doc
+
+
+def check_log(doc: dict, path: str, log_id: dict, ckpt_path: str) -> None:
+    """Refuse a log that is not the one the checkpoint was written from."""
+    want = doc["log"]
+    if want["sha256"] != log_id["sha256"] or want["consumed"] != log_id["consumed"] \
+            or want["lines"] != log_id["lines"]:
+        raise KfcalError(f"the checkpoint is of another log (its first {want['consumed']} bytes differ from "
+                         f"{path}'s, or it changed since)", path=ckpt_path)

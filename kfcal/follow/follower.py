@@ -23,16 +23,16 @@ from kfcal.sequences.imulog import ImuLog, SampleBuffer
 from kfcal.sequences.matching import check_position
 from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
-from kfcal.sequences.static import StaticConfig, detect_static, resting_rate
+from kfcal.sequences.static import Interval, StaticConfig, detect_static, resting_rate
 
 from .. import state
 from ..outcome import make_result
-from ..plan import Plan, noise_terms, position_events, unused_samples
+from ..plan import Plan, noise_from_data, noise_terms, position_events, unused_samples
 from ..progress import show_position, viewer_hooks
 from ..result import CalibrationResult
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
-from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
+from .checkpoint import check_log, load_checkpoint, save_checkpoint
 from .earlystop import EarlyStop
 
 
@@ -66,6 +66,8 @@ class FollowSettings:
     early_stop: EarlyStop | None = None  # stop once this rule is met (None: follow to the end)
     checkpoint: str | None = None  # write the run's state there after each position
     resume: str | None = None  # continue from this checkpoint
+    complete: bool = False  # the log is a whole file: its end is the end of the log (no waiting)
+    strict: bool = False  # a last line cut off at the end is an error (else dropped and counted)
 
 
 def follow(path: str, seq: Sequence, opts: Options | None = None, settings: FollowSettings | None = None,
@@ -73,6 +75,15 @@ def follow(path: str, seq: Sequence, opts: Options | None = None, settings: Foll
     """Follow the log at ``path`` (``-``: standard input) to its end; returns the result
     (see :class:`Follower`)."""
     return Follower(path, seq, opts, settings, viewer, on_event).run()
+
+
+def saved(intervals: list, positions_total: int) -> dict:
+    """What an early stop after these rests saves of a sequence of ``positions_total``: the positions
+    not done and their time at the mean pace so far (a rest and the move before it)."""
+    done = len(intervals)
+    left = positions_total - done
+    pace = (intervals[-1].t1 - intervals[0].t0) / max(done - 1, 1) if done > 1 else intervals[-1].t1 - intervals[0].t0
+    return {"positions_saved": left, "seconds_saved_estimate": float(left * pace)}
 
 
 class Follower:
@@ -95,10 +106,11 @@ class Follower:
         self.cfg: StaticConfig = opts.static
         self.emit = on_event or (lambda d: None)
         _warm_up()
-        state = load_checkpoint(fs.resume) if fs.resume else None
-        if state is not None and path == "-":
+        ckpt = load_checkpoint(fs.resume, seq) if fs.resume else None
+        if ckpt is not None and path == "-":
             raise KfcalError("--resume needs the log file, not standard input")
-        self.gl = GrowingLog(path, state["consumed"] if state is not None else 0)
+        self.gl = GrowingLog(path, ckpt["log"]["consumed"] if ckpt is not None else 0, complete=fs.complete,
+                             strict=fs.strict)
         self.intervals: list = []
         self.spikes = 0
         self.reanchored: list = []
@@ -114,37 +126,45 @@ class Follower:
         self.noise_done: dict = {}  # position -> noise_terms of its rest, whose samples were given back
         self.held = {"max": 0, "before": 0}  # samples held in memory: the most, and before the last release
         self.live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample
-        if state is not None:
-            self._resume(state)
+        if ckpt is not None:
+            self._resume(ckpt)
 
-    def _resume(self, state):
-        """The samples up to the checkpoint came again from the file; the filter's work does not."""
+    def _log_id(self) -> dict:
         gl = self.gl
-        if gl.consumed != state["consumed"] or gl.lines != state["lines"]:
-            raise KfcalError("the log does not match the checkpoint (it changed since)", path=self.path)
-        for k in ("spikes", "reanchored", "search", "rest_rate", "lim", "repaired", "nb", "intervals"):
-            setattr(self, k, state[k])
+        return {"path": self.path, "consumed": gl.consumed, "lines": gl.lines, "sha256": gl.sha.hexdigest()}
+
+    def _resume(self, ckpt):
+        """The samples up to the checkpoint came again from the file (and were cleaned again, the same
+        way); the filter's work is not redone."""
+        gl = self.gl
+        check_log(ckpt, self.path, self._log_id(), self.fs.resume)
+        st = ckpt["state"]
+        try:
+            self.spikes, self.search, self.repaired = int(st["spikes"]), int(st["search"]), int(st["repaired"])
+            self.reanchored = [int(p) for p in st["reanchored"]]
+            self.nb = None if st["nb"] is None else int(st["nb"])
+            self.rest_rate = None if st["rest_rate"] is None else np.array(st["rest_rate"], float)
+            self.lim = None if st["lim"] is None else tuple(np.array(x, float) for x in st["lim"])
+            self.intervals = [Interval(int(a), int(b), float(c), float(d)) for a, b, c, d in st["intervals"]]
+            self.of = OnlineFilter(gl.log, self.seq, noise_from_data(st["filter"]["noise"]), self.opts,
+                                   self.on_update, self.on_note)
+            self.of.load_data(st["filter"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise KfcalError(f"a damaged checkpoint ({e})", path=self.fs.resume) from None
         if self.lim is not None:
             repair_spikes(gl.log, 0, self.repaired, self.lim)
-        self.of = state["filter"]
-        self.of.log, self.of.on_update, self.of.on_note = gl.log, self.on_update, self.on_note
-        gl.cleaner = state["cleaner"]
         self.emit({"event": "resumed", "positions": len(self.intervals),
                    "t": float(gl.samples.rows[gl.n - 1, 0]) if gl.n else 0.0})
         for p in range(len(self.intervals)):  # read again: give them back
             self._forget_rest(p)
 
     def _checkpoint(self):
-        of, gl = self.of, self.gl
-        of.log = of.on_update = of.on_note = None
-        try:
-            save_checkpoint(self.fs.checkpoint, {
-                "version": CHECKPOINT_VERSION, "path": self.path, "consumed": gl.consumed, "lines": gl.lines,
-                "spikes": self.spikes, "reanchored": self.reanchored, "search": self.search,
-                "rest_rate": self.rest_rate, "lim": self.lim, "repaired": self.repaired,
-                "intervals": self.intervals, "filter": of, "cleaner": gl.cleaner, "nb": self.nb})
-        finally:
-            of.log, of.on_update, of.on_note = gl.log, self.on_update, self.on_note
+        arr = (lambda x: None if x is None else np.asarray(x).tolist())
+        save_checkpoint(self.fs.checkpoint, self._log_id(), self.seq, {
+            "spikes": self.spikes, "reanchored": self.reanchored, "search": self.search,
+            "rest_rate": arr(self.rest_rate), "lim": None if self.lim is None else [arr(x) for x in self.lim],
+            "repaired": self.repaired, "nb": self.nb,
+            "intervals": [[iv.i0, iv.i1, iv.t0, iv.t1] for iv in self.intervals], "filter": self.of.to_data()})
 
     # -- a rest: its start, its blocks while it goes on, its end ----------------------------------
     def _start_rest(self, iv) -> bool:
@@ -276,8 +296,11 @@ class Follower:
         done_all = info["positions_done"] == info["positions_total"]
         warn = []
         if info["stop_reason"] == "early_stop":
-            short = info["early_stop"]["settled_short"]
-            warn.append(f"early stop after {info['positions_done']} of {info['positions_total']} positions"
+            es = info["early_stop"]
+            short = es["settled_short"]
+            warn.append(f"early stop after {info['positions_done']} of {info['positions_total']} positions at "
+                        f"t={prep.intervals[-1].t1:.1f} s: saves {es['positions_saved']} positions, about "
+                        f"{es['seconds_saved_estimate']:.0f} s of tumbling"
                         + (f"; settled short of their targets: {', '.join(short)}" if short else ""))
         elif not done_all:
             warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
@@ -337,4 +360,6 @@ class Follower:
                 "samples": len(log), "samples_held_max": max(self.held["max"], gl.samples.kept())}
         if self.early is not None:
             info["early_stop"] = {k: v for k, v in self.early.items() if k != "stop"}
+            if self.stop_reason == "early_stop":
+                info["early_stop"].update(saved(intervals, len(seq.positions)))
         return prep, info
