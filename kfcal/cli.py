@@ -235,9 +235,8 @@ def _show(a) -> int:
 def _apply(a) -> int:
     import numpy as np
 
-    from kfcal.sequences.imulog import ImuLog
-    from kfcal.sequences.reader import read_log
-    from kfcal.sequences.writer import write_log
+    from kfcal.sequences.reader import data_lines, read_log
+    from kfcal.sequences.writer import write_rows
 
     from .compensate import compensate, refusal
     from .result import load_result
@@ -246,11 +245,13 @@ def _apply(a) -> int:
     why = refusal(res)
     if why and not a.force:
         raise KfcalError(f"not applied: {why} (--force to apply it anyway)", path=a.result)
-    log = read_log(a.log, strict=a.strict, raw=True)  # row for row: nothing dropped, nothing inserted
-    bad = ~(np.isfinite(log.dtheta).all(axis=1) & np.isfinite(log.dvel).all(axis=1) & np.isfinite(log.t))
-    g, acc = compensate(res, log.dtheta, log.dvel, dt=log.dt, force=True)
-    g[bad], acc[bad] = log.dtheta[bad], log.dvel[bad]  # a bad row stays the row it was
-    write_log(a.output, ImuLog(log.t, log.dt, g, acc, log.form), flags=bad if a.bad_rows == "flag" else None)
+    # row for row, in the file's units: nothing dropped, nothing inserted
+    log = read_log(a.log, strict=a.strict, raw=True)
+    y_g, y_a = log.dtheta, log.dvel
+    bad = ~(np.isfinite(y_g).all(axis=1) & np.isfinite(y_a).all(axis=1) & np.isfinite(log.t))
+    g, acc = compensate(res, y_g, y_a, dt=None if log.form == "rates" else log.dt, force=True)
+    verbatim = data_lines(a.log, np.flatnonzero(bad)) if bad.any() else None  # a bad row stays the row it was
+    write_rows(a.output, log.form, log.t, g, acc, flags=bad if a.bad_rows == "flag" else None, verbatim=verbatim)
     print(f"wrote {a.output}: {len(log)} rows compensated with {a.result}"
           + (f", {int(bad.sum())} bad rows {'flagged' if a.bad_rows == 'flag' else 'passed through'}" if bad.any()
              else "") + (f" (forced: {why})" if why else ""))

@@ -27,8 +27,9 @@ class RowCleaner:
     """
 
     def __init__(self, path: str, form: str, max_bad_fraction: float = 0.01, raw: bool = False):
-        """``raw``: keep every row as it is (NaN rows, duplicates, gaps: nothing dropped, nothing
-        inserted), for compensating a log row for row; only the sample interval is found."""
+        """``raw``: keep every row as it is, in the file's units (NaN rows, duplicates, gaps: nothing
+        dropped, nothing inserted, rates not made increments), for compensating a log row for row;
+        only the sample interval is found."""
         self.path, self.form, self.max_bad, self.raw = path, form, max_bad_fraction, raw
         self.dt: float | None = None
         self.prev: np.ndarray | None = None  # last valid row
@@ -161,7 +162,7 @@ class RowCleaner:
             k = len(clean)
             if clean is not rows:  # a fault changed the rows: write them back (a bridge may need room)
                 buf.reserve(k)[:] = clean
-            if first and self.form == "rates":  # parsed before dt was known: scale them (and the last row)
+            if first and self.form == "rates" and not self.raw:  # parsed before dt was known: scale them
                 buf.rows[buf.n:buf.n + k, 1:] *= self.dt
                 if self.prev is not None:
                     self.prev[1:] *= self.dt

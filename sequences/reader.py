@@ -44,7 +44,8 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
     (N, 7) sample array and cleaned there, so peak memory is the samples
     (seven doubles each) plus one chunk.  ``digest``: a Future of the file's
     SHA-256 (:func:`file_digest`) when the caller started it early.  ``raw``: every data row as it
-    is, one sample each (see :class:`RowCleaner`).
+    is, one sample each, in the file's units (rates stay rates in ``dtheta``/``dvel``: see
+    :class:`RowCleaner`).
     """
     p = Path(path)
     spath = str(p)
@@ -145,3 +146,20 @@ def _is_number(s: str) -> bool:
         return True
     except ValueError:
         return False
+
+
+def data_lines(path: str | Path, rows) -> dict:
+    """{row: its text} of data rows (counted from 0 after the header, blank lines not counted): a row
+    passed through exactly as it came (one pass over the file's lines)."""
+    want, out, k = set(int(r) for r in rows), {}, -1
+    with open(path, "rb") as f:
+        next(f, None)  # the header
+        for line in f:
+            if not line.strip():
+                continue
+            k += 1
+            if k in want:
+                out[k] = line.decode("utf-8", "replace").rstrip("\r\n")
+                if len(out) == len(want):
+                    break
+    return out

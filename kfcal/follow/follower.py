@@ -11,7 +11,7 @@ at most a couple of seconds ahead), and the filter is the same
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -75,6 +75,9 @@ def follow(path: str, seq: Sequence, opts: Options | None = None, settings: Foll
     """Follow the log at ``path`` (``-``: standard input) to its end; returns the result
     (see :class:`Follower`)."""
     return Follower(path, seq, opts, settings, viewer, on_event).run()
+
+
+NOISE_UPDATE_FRACTION = 0.02  # a change of the noise densities (1 % in sigma) that is worth a rerun of the data
 
 
 def saved(intervals: list, positions_total: int) -> dict:
@@ -217,6 +220,7 @@ class Follower:
         ok = self._rest_blocks(iv, True)
         p, seq = self.live["p"], self.seq
         self._forget_rest(p)
+        self._update_noise()
         self.live["p"] = None
         if self.viewer is not None:
             show_position(self.viewer, seq, self.intervals, p)
@@ -224,6 +228,19 @@ class Follower:
                    "face_on_block": seq.positions[p][1], "t_start": iv.t0, "t_end": iv.t1,
                    "sigma": dict(zip(params.NAMES, map(float, self.of.eng.sigma)))})
         return ok
+
+    def _update_noise(self):
+        """The noise levels from every rest finished so far (the filter started with the first rest's):
+        when they moved by more than NOISE_UPDATE_FRACTION, the data so far are run again with them, so
+        that the live sigmas (and the early-stop rule) are the ones the final result will have."""
+        of = self.of
+        new = noise_for(self.gl.log, [], self.seq, list(self.noise_done.values()))
+        old = np.concatenate([of.noise.gyro_psd, of.noise.accel_psd])
+        if np.max(np.abs(np.concatenate([new.gyro_psd, new.accel_psd]) / old - 1.0)) > NOISE_UPDATE_FRACTION:
+            of.noise = replace(new, placement_arcsec=of.noise.placement_arcsec,
+                               placement_source=of.noise.placement_source)
+            of._replay()
+            of.sigma_history[-1] = of.eng.sigma.copy()
 
     def _early_stop_and_advice(self, iv) -> bool:
         """After a position: the early-stop rule and the advised next position. True: stop."""
@@ -298,6 +315,13 @@ class Follower:
         if info["stop_reason"] == "early_stop":
             es = info["early_stop"]
             short = es["settled_short"]
+            # the rule was met on the live sigmas; the final passes (all rests' noise) may move them a little
+            tgt = self.fs.early_stop.state_targets()
+            es["above_target_after_final"] = [n for n, s_, t_ in zip(params.NAMES, eng.sigma, tgt)
+                                              if np.isfinite(t_) and s_ > t_ and n not in short]
+            if es["above_target_after_final"]:
+                warn.append("the early-stop rule was met on the live sigmas; after the final passes these are "
+                            "above their target: " + ", ".join(es["above_target_after_final"]))
             warn.append(f"early stop after {info['positions_done']} of {info['positions_total']} positions at "
                         f"t={prep.intervals[-1].t1:.1f} s: saves {es['positions_saved']} positions, about "
                         f"{es['seconds_saved_estimate']:.0f} s of tumbling"
