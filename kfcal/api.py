@@ -20,7 +20,7 @@ HEALTH_NIS_RATIO = 2.0  # mean NIS above twice its degrees of freedom: the filte
 HEALTH_WINDOW = 20  # updates in the sliding window of the health check
 HEALTH_WINDOW_RATIO = 3.0  # a window's mean NIS above 3 times its dof (about 11 sigma of chi2(60)/20)
 
-from .runner import WEAK_RATIO, Options, prepare, prior, run_filter
+from .runner import WEAK_RATIO, Options, prepare, prior, prior_covariance, run_filter
 
 # The paper's Table 1 "calibration value" column, with face errors of
 # 45-210 arcsec and a slab tilt of about 30 arcsec (shared test vectors).
@@ -91,14 +91,16 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     opts = options or Options()
     opts.model, opts.method = model, method
     opts.auto_positions = opts.auto_positions or auto_positions
-    theta0, sigma0, fixed = prior(model)
+    theta0, sigma0, fixed = prior(model, opts.prior)
     prep = prepare(log if isinstance(log, ImuLog) else str(log),
                    sequence if isinstance(sequence, Sequence) else str(sequence), opts)
+    if opts.prior is not None:
+        opts.prior.check_site(prep.seq.site)
     if method == "batch":
         from .batch import solve_batch
 
-        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed)
-        return make_result(prep, theta, cov, None, [info], model, method)
+        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, prior_cov=prior_covariance(model, opts.prior))
+        return make_result(prep, theta, cov, None, [info], model, method, fixture=opts.prior)
     if viewer is not None:
         for i in range(len(prep.intervals)):
             show_position(viewer, prep.seq, prep.intervals, i)
@@ -107,13 +109,18 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     if viewer is not None:
         viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
-    return make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, model, method)
+    return make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, model, method, fixture=opts.prior)
 
 
 def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
-                complete: bool = True) -> CalibrationResult:
-    """The result file of a run: estimates, covariance, and what a reader needs to trust them."""
-    theta0, sigma0, fixed = prior(model)
+                complete: bool = True, fixture=None) -> CalibrationResult:
+    """The result file of a run: estimates, covariance, and what a reader needs to trust them.
+
+    ``fixture``: the :class:`kfcal.fixture.FixturePrior` the run started from (recorded as
+    ``extra.prior``: file, sha256, groups, sigmas)."""
+    theta0, sigma0, fixed = prior(model)  # weakly observable: against the default prior, whatever the run's
+    if fixture is not None:
+        extra = {**(extra or {}), "prior": fixture.record()}
     values = params.from_si(theta)
     sig = np.sqrt(np.maximum(np.diag(cov), 0))
     weak = [n for n, s, s0, f in zip(params.NAMES, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]
@@ -155,6 +162,8 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                         "the result holds the data up to there")
     if any(p.get("kind") == "not_converged" for p in passes):
         warnings.append("NOT TO BE TRUSTED: relinearisation did not converge")
+    if fixture is not None:
+        warnings.append(f"prior of {', '.join(fixture.groups)} from {fixture.path} (sha256 {fixture.sha256[:12]}...)")
     if weak:
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
     s = prep.seq

@@ -11,6 +11,7 @@ solution is the Cramer-Rao bound of the log under the model.
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
 
 from kfcal.models import params
@@ -27,9 +28,15 @@ ARC = params.ARCSEC
 
 
 class BatchProblem:
-    def __init__(self, prep, theta0, sigma0, fixed):
+    def __init__(self, prep, theta0, sigma0, fixed, prior_cov=None):
         self.prep, self.theta0, self.sigma0, self.fixed = prep, theta0, sigma0, fixed
         self.free = np.flatnonzero(~fixed)
+        # the prior's whitening (display units): diag(1/sigma0), or L^-1 of a full prior covariance L L^T
+        if prior_cov is None:
+            self.prior_white = np.diag(1.0 / sigma0[self.free])
+        else:
+            L = np.linalg.cholesky(np.asarray(prior_cov)[np.ix_(self.free, self.free)])
+            self.prior_white = solve_triangular(L, np.eye(len(self.free)), lower=True)
         self.P = len(prep.seq.positions)
         self.nf = len(self.free)
         self.n = self.nf + 3 * self.P
@@ -55,8 +62,8 @@ class BatchProblem:
         rows_r, rows_J = [], []
         # prior on free parameters
         J = np.zeros((nf, self.n))
-        J[np.arange(nf), np.arange(nf)] = 1.0 / self.sigma0[self.free]
-        rows_r.append((params.from_si(th - self.theta0)[self.free]) / self.sigma0[self.free])
+        J[:, :nf] = self.prior_white
+        rows_r.append(self.prior_white @ params.from_si(th - self.theta0)[self.free])
         rows_J.append(J)
         # placement prior
         J = np.zeros((3 * P, self.n))
@@ -107,9 +114,11 @@ class BatchProblem:
         return np.concatenate(rows_r), np.vstack(rows_J)
 
 
-def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None):
-    """Least-squares solution. Returns (theta SI, covariance display (36x36), info dict)."""
-    prob = BatchProblem(prep, theta0, sigma0, fixed)
+def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None, prior_cov=None):
+    """Least-squares solution. Returns (theta SI, covariance display (36x36), info dict).
+
+    ``prior_cov``: the parameters' prior covariance (display units) where it is not diagonal."""
+    prob = BatchProblem(prep, theta0, sigma0, fixed, prior_cov)
     cache = {}
 
     def both(u):

@@ -65,12 +65,14 @@ def _calibrate(a) -> int:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
 
-    opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions)
+    opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions, prior=_fixture(a))
     try:
         if a.follow:
             from .follow import DEFAULT_TARGETS, EarlyStop, FollowSettings, follow
 
             seq = load_sequence(a.sequence)
+            if opts.prior is not None:
+                opts.prior.check_site(seq.site)
             es = None
             if a.early_stop:
                 targets = {**DEFAULT_TARGETS, **seq.early_stop, **_targets(a.target)}
@@ -96,7 +98,8 @@ def _calibrate(a) -> int:
                 warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
                             f"({info['stop_reason']})")
             res = make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, a.model, "filter", warn,
-                              {"follow": info}, complete=done_all or info["stop_reason"] == "early_stop")
+                              {"follow": info}, complete=done_all or info["stop_reason"] == "early_stop",
+                              fixture=opts.prior)
         else:
             log = read_log(a.log, strict=a.strict, digest=digest)
             seq = load_sequence(a.sequence)
@@ -125,6 +128,134 @@ def _calibrate(a) -> int:
         print(f"kfcal: interrupted; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
         return 130 if STOP.is_set() else 0
     return 0
+
+
+def _fixture(a):
+    """The fixture certificate of ``--prior RESULT.json --prior-groups G,...`` (None without --prior)."""
+    if a.prior is None:
+        if a.prior_groups is not None:
+            raise KfcalError("--prior-groups needs --prior RESULT.json")
+        return None
+    from .fixture import FIXTURE_GROUPS, load_fixture_prior
+
+    return load_fixture_prior(a.prior, a.prior_groups or ",".join(FIXTURE_GROUPS), a.model)
+
+
+def _add_prior_options(p) -> None:
+    p.add_argument("--prior", metavar="RESULT.json",
+                   help="start the fixture's groups from a previous calibration (its estimates and covariance)")
+    p.add_argument("--prior-groups", metavar="G,...",
+                   help="with --prior: the groups taken from it (default faces,slab)")
+
+
+def _plan(a) -> int:
+    """Predicted 1-sigma of a sequence with no log; with --optimize the shortest sequence to the targets."""
+    import json
+
+    from kfcal.sequences.seqfile import load_sequence
+    from kfcal.sequences.writer import atomic_open
+
+    from . import design
+    from .follow import DEFAULT_TARGETS
+
+    if not a.optimize:
+        for flag, v in (("-o", a.output), ("--beam", a.beam), ("--max-positions", a.max_positions)):
+            if v is not None:
+                raise KfcalError(f"{flag} is an option of --optimize")
+    seq = load_sequence(a.sequence)
+    fixture = _fixture(a)
+    if fixture is not None:
+        fixture.check_site(seq.site)
+    targets = {**DEFAULT_TARGETS, **seq.early_stop, **_targets(a.target)}
+    noise, levels = design.design_noise(seq.noise, {"gyro_arw_deg_rth": a.gyro_arw, "accel_vrw_ug_rthz": a.accel_vrw,
+                                                    "placement_arcsec": a.placement})
+    given = {"rate_hz": a.rate, "static_s": a.static_s, "turn_s": a.turn_s, "tumble_s": a.tumble_s}
+    timing = design.Timing(**{k: v for k, v in given.items() if v is not None})
+    for flag, v, low in (("--beam", a.beam, 1), ("--max-positions", a.max_positions, 2)):
+        if v is not None and v < low:
+            raise KfcalError(f"{flag} must be at least {low}, got {v}")
+    d = design.Design(seq.site, noise, timing, a.model, fixture)
+    print("noise: " + ", ".join(f"{k} {v['value']:g} ({v['source']})" for k, v in levels.items()))
+    if a.optimize:
+        opt = design.optimize(d, seq.positions[0], targets, beam=a.beam or design.DEFAULT_BEAM,
+                              max_positions=a.max_positions or design.MAX_POSITIONS)
+        pred = opt.prediction
+    else:
+        pred = d.predict(seq.positions)
+    out = pred.to_json(targets)
+    print(f"{'parameter':10s} {'1-sigma':>11s} {'unit':7s}")
+    for n, v in out["parameters"].items():
+        print(f"{n:10s} {v['sigma']:11.4g} {v['unit']:7s}" + ("  (weakly observable)" if n in pred.weak else ""))
+    print(f"{'group':20s} {'largest 1-sigma':>15s} {'target':>8s}")
+    for k, g in out["groups"].items():
+        sm = "fixed" if g["sigma_max"] is None else f"{g['sigma_max']:.4g}"
+        tg = "-" if g["target"] is None else f"{g['target']:g}"
+        print(f"{k:20s} {sm:>15s} {tg:>8s} {g['unit']:7s} {'met' if g['met'] else 'NOT MET'}")
+    reach = out["reaches_targets"]
+    print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s; "
+          + (f"the targets are reached after {reach['positions']} positions ({reach['t_s']:.0f} s)" if reach
+             else "the targets are not reached"))
+    out.update({"noise": levels, "timing": vars(timing), "model": a.model, "targets": targets,
+                "prior": None if fixture is None else fixture.record()})
+    if a.optimize:
+        out["optimized"] = {"start": list(seq.positions[0]), "beam": a.beam or design.DEFAULT_BEAM,
+                            "sequences_searched": opt.searched, "presets": opt.presets}
+        for name, pr in opt.presets.items():
+            k = pr["reaches_targets_after"]
+            if k is None:
+                print(f"{name}: does not reach the targets in its {pr['positions']} positions "
+                      f"({pr['duration_s']:.0f} s); this one needs {len(pred.positions)}")
+            else:
+                print(f"{name}: reaches them after {k} of its {pr['positions']} positions ({pr['t_s']:.0f} s): "
+                      f"this saves {k - len(pred.positions)} positions and {pr['t_s'] - pred.duration_s:.0f} s")
+        if a.output:
+            text = design.optimized_sequence(seq, opt).to_toml()
+            with atomic_open(a.output) as f:
+                f.write(f"# kfcal plan --optimize from {a.sequence}: {len(pred.positions)} positions, "
+                        f"{pred.duration_s:.0f} s at {timing.static_s:g} s rests\n" + text)
+            print(f"wrote {a.output}")
+    if a.json:
+        with atomic_open(a.json) as f:
+            f.write(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+def _numbers(text: str, flag: str) -> list:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise KfcalError(f"{flag} wants numbers separated by commas, got {text!r}") from None
+
+
+def _study(a) -> int:
+    """A Monte Carlo study on Dask: tolerance (face errors) or scheme (schemes against time spent)."""
+    from . import study
+
+    st = study.StudySettings(runs=a.runs, rate_hz=a.rate, static_s=a.static_s, seed=a.seed,
+                             gyro_arw_deg_rth=a.gyro_arw, accel_vrw_ug_rthz=a.accel_vrw, scheduler=a.scheduler,
+                             workers=a.workers, targets=_targets(getattr(a, "target", None)))
+    if a.kind == "tolerance":
+        res = study.tolerance(_numbers(a.face_arcsec, "--face-arcsec"), a.scheme, st)
+    else:
+        faces = _numbers(a.face_arcsec, "--face-arcsec")
+        if len(faces) != 1:
+            raise KfcalError("study scheme: --face-arcsec takes one size (the cubes' face error RMS)")
+        res = study.scheme_study([x.strip() for x in a.schemes.split(",") if x.strip()], faces[0], st)
+    paths = study.write(res, a.output)
+    keys = list(study.GROUP_NAMES)
+    print(f"{res['kind']} study on {res['cluster']} cluster {res['scheduler']} ({res['workers']} workers)")
+    first = ["model", "face_arcsec"] if res["kind"] == "tolerance" else ["scheme", "duration_s"]
+    print(" ".join(f"{h:>12s}" for h in first + ["runs", "rms_z"] + keys))
+    for r in res["rows"]:
+        cells = [str(r[h]) if isinstance(r[h], str) else f"{r[h]:g}" for h in first] + [str(r["runs"])]
+        cells += [f"{r['rms_z']:.3g}"] + [f"{r['rms_error'][k]:.3g}" for k in keys] if "rms_error" in r else ["-"]
+        print(" ".join(f"{c:>12s}" for c in cells))
+    print("RMS errors in " + ", ".join(f"{k} {u}" for k, u in res["units"].items()))
+    for f in res["failed"]:
+        print(f"kfcal: run {f['index']} failed (seed {f['seed']}, {f['label']}, face errors {f['face_arcsec']} "
+              f"arcsec): {f['error']}", file=sys.stderr)
+    print("wrote " + ", ".join(map(str, paths)))
+    return 1 if res["failed"] else 0
 
 
 def _import_viewer():
@@ -285,7 +416,51 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--rerun-connect", metavar="URL", help="stream to a running Rerun viewer")
     c.add_argument("--rerun-save", metavar="FILE.rrd", help="write a Rerun recording (no viewer)")
     c.add_argument("--rerun-serve", action="store_true", help="serve the web viewer on localhost")
+    _add_prior_options(c)
     c.set_defaults(func=_calibrate)
+    pl = sub.add_parser("plan", help="predicted 1-sigma of a sequence with no log; --optimize: the shortest one")
+    pl.add_argument("sequence", help="TOML sequence file")
+    pl.add_argument("--rate", type=float, help="sample rate of the log, Hz (default 200)")
+    pl.add_argument("--static-s", type=float, help="duration of each rest, s (default 30)")
+    pl.add_argument("--turn-s", type=float, help="duration of a turn about the vertical, s (default 4)")
+    pl.add_argument("--tumble-s", type=float, help="duration of a tumble onto another face, s (default 8)")
+    pl.add_argument("--gyro-arw", type=float, help="deg/sqrt(h) (default: the sequence file's [noise], else 0.001)")
+    pl.add_argument("--accel-vrw", type=float, help="ug/sqrt(Hz) (default: the sequence file's [noise], else 10)")
+    pl.add_argument("--placement", type=float, help="placement repeatability, arcsec (default: [noise], else 0)")
+    pl.add_argument("--model", default="hexahedron", choices=["hexahedron", "traditional"])
+    pl.add_argument("--target", action="append", metavar="GROUP=VALUE",
+                    help="target 1 sigma of a group (default: the early-stop targets)")
+    pl.add_argument("--json", metavar="OUT", help="write the prediction as JSON")
+    pl.add_argument("--optimize", action="store_true",
+                    help="the sequence of operator moves with the fewest positions that reaches the targets")
+    pl.add_argument("-o", "--output", metavar="NEW.toml", help="with --optimize: write it as a sequence file")
+    pl.add_argument("--beam", type=int, help="with --optimize: sequences kept at each length (default 32)")
+    pl.add_argument("--max-positions", type=int, help="with --optimize: give up beyond this many (default 120)")
+    _add_prior_options(pl)
+    pl.set_defaults(func=_plan)
+    sy = sub.add_parser("study", help="Monte Carlo studies on Dask (tolerance of the cube, schemes)")
+    ssub = sy.add_subparsers(dest="kind", required=True)
+    for kind, text in (("tolerance", "the traditional against the hexahedron model as the face errors grow"),
+                       ("scheme", "schemes: predicted sigma and Monte Carlo error against time spent")):
+        k = ssub.add_parser(kind, help=text)
+        if kind == "tolerance":
+            k.add_argument("--face-arcsec", default="10,30,100,300", help="face error RMS sizes, arcsec")
+            k.add_argument("--scheme", default="48-rotation", help="a preset or a sequence file")
+        else:
+            k.add_argument("--schemes", default="24-position,48-rotation,optimized",
+                           help="presets, sequence files, or 'optimized' (plan --optimize at the same settings)")
+            k.add_argument("--face-arcsec", default="100", help="the cubes' face error RMS, arcsec")
+            k.add_argument("--target", action="append", metavar="GROUP=VALUE", help="targets of 'optimized'")
+        k.add_argument("--runs", type=int, default=10, help="runs per face size (tolerance) or per scheme")
+        k.add_argument("--rate", type=float, default=100.0, help="sample rate of the simulated logs, Hz")
+        k.add_argument("--static-s", type=float, default=10.0, help="duration of each rest, s")
+        k.add_argument("--gyro-arw", type=float, help="deg/sqrt(h) (default: the simulator's, 0.001)")
+        k.add_argument("--accel-vrw", type=float, help="ug/sqrt(Hz) (default: the simulator's, 10)")
+        k.add_argument("--seed", type=int, default=1, help="the study's seed (each run's seed follows from it)")
+        k.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, tcp://HOST:PORT")
+        k.add_argument("--workers", type=int, help="workers of the local cluster (default: the cores)")
+        k.add_argument("-o", "--output", required=True, metavar="DIR", help="study.json, study.csv, study.png")
+        k.set_defaults(func=_study)
     sub.add_parser("bench", help="the benchmark (kfcal bench --help)", add_help=False)
     v = sub.add_parser("view", help="reopen a recording (.rrd) or a result's recording in the Rerun viewer")
     v.add_argument("path")

@@ -83,7 +83,9 @@ class FastEngine:
     composes_moves = True  # propagate() takes a move's move_sums, which run_plan may compute ahead
 
     def __init__(self, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
-                 theta_lin: np.ndarray | None = None):
+                 theta_lin: np.ndarray | None = None, prior_cov: np.ndarray | None = None):
+        """``prior_cov``: the parameters' prior covariance (display units) where it is not diagonal
+        (a fixture certificate, :mod:`kfcal.fixture`); else ``prior_sigma`` (display units)."""
         self.linearized = theta_lin is not None
         self.theta_nom = (theta_lin if self.linearized else theta_prior).astype(float).copy()
         self.x = np.zeros(state.N)
@@ -93,6 +95,11 @@ class FastEngine:
             self.theta_nom[fixed] = theta_prior[fixed]
             self.x[state.PAR][fixed] = 0.0
         self.P = np.diag(np.concatenate([[ANCHOR_SIGMA_ARCSEC] * 3, s]) ** 2)
+        if prior_cov is not None:
+            Pp = np.array(prior_cov, dtype=float)
+            Pp[fixed, :] = 0.0
+            Pp[:, fixed] = 0.0
+            self.P[state.PAR, state.PAR] = 0.5 * (Pp + Pp.T)
         self.C_nom = np.eye(3)
 
     # -- the three operations -------------------------------------------------

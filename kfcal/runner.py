@@ -16,6 +16,7 @@ from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
 from .filter import FastEngine, RunStats, run_plan
+from .fixture import apply_prior
 from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests
 
 MODELS = ("hexahedron", "traditional")
@@ -36,6 +37,7 @@ class Options:
     engine: str = "fast"  # or "reference" (filterpy, slow)
     auto_positions: bool = False  # identify positions from the data, given the first
     repair_spikes: bool = True  # replace isolated one-sample glitches (counted in the result)
+    prior: object = None  # a kfcal.fixture.FixturePrior: the fixture's groups from a previous result
 
 
 @dataclass
@@ -47,14 +49,27 @@ class Prepared:
     noise: Noise
 
 
-def prior(model: str):
-    """(theta_prior SI, prior sigma display, fixed mask) of a model variant."""
+def prior(model: str, fixture=None):
+    """(theta_prior SI, prior sigma display, fixed mask) of a model variant; with ``fixture`` (a
+    :class:`kfcal.fixture.FixturePrior`) its groups' estimates and sigmas."""
     if model not in MODELS:
         raise KfcalError(f"unknown model {model!r} (known: {', '.join(MODELS)})")
     fixed = np.zeros(params.N_PARAMS, bool)
     if model == "traditional":
         fixed[params.FACE_SLICE] = True
-    return np.zeros(params.N_PARAMS), params.PRIOR_SIGMA.copy(), fixed
+    theta0, sigma0 = np.zeros(params.N_PARAMS), params.PRIOR_SIGMA.copy()
+    if fixture is not None:
+        theta0, cov0 = apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)
+        sigma0 = np.sqrt(np.diag(cov0))
+    return theta0, sigma0, fixed
+
+
+def prior_covariance(model: str, fixture=None) -> np.ndarray | None:
+    """The prior covariance (display units) where it is not diagonal (a fixture prior), else None."""
+    if fixture is None:
+        return None
+    theta0, sigma0, fixed = prior(model)
+    return apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)[1]
 
 
 def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
@@ -97,13 +112,13 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
     return Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source)
 
 
-def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin=None):
+def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin=None, prior_cov=None):
     if kind == "fast":
-        return FastEngine(theta_prior, sigma, fixed, theta_lin)
+        return FastEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
     if kind == "reference":
         from .reference import ReferenceEngine
 
-        return ReferenceEngine(theta_prior, sigma, fixed, theta_lin)
+        return ReferenceEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
     raise KfcalError(f"unknown engine {kind!r}")
 
 
@@ -135,7 +150,8 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.theta0, self.sigma0, self.fixed = prior(opts.model)
+        self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior)
+        self.cov0 = prior_covariance(opts.model, opts.prior)  # None: diagonal
         # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
         # traditional model runs ungated (its innovation statistics then say how badly it fits).
         self.gating = opts.model != "traditional"
@@ -149,7 +165,8 @@ class OnlineFilter:
         self.eng = self._engine()
 
     def _engine(self):
-        return make_engine(self.opts.engine, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin)
+        return make_engine(self.opts.engine, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin,
+                           prior_cov=self.cov0)
 
     def drift(self) -> float:
         e = self.eng
@@ -219,7 +236,7 @@ class OnlineFilter:
             from .batch import solve_batch
 
             prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
-            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed)
+            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, prior_cov=self.cov0)
             self.passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
             self._replay()
             d = self.drift()

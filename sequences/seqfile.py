@@ -54,6 +54,8 @@ class Sequence:
             lines.append("positions = [" + ", ".join(f"[{a}, {b}]" for a, b in self.positions) + "]")
         if self.noise:
             lines += ["", "[noise]"] + [f"{k} = {v!r}" for k, v in self.noise.items()]
+        if self.early_stop:
+            lines += ["", "[early_stop]"] + [f"{k} = {float(v)!r}" for k, v in self.early_stop.items()]
         return "\n".join(lines) + "\n"
 
 

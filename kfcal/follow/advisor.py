@@ -1,14 +1,9 @@
 """The next-position advisor: which position still to do adds most information to the open states."""
 from __future__ import annotations
 
-import numpy as np
-
 from kfcal.models import params
-from kfcal.models.contact import position_attitude
-from kfcal.models.earth import omega_ie_n
 from kfcal.sequences.seqfile import Sequence
 
-from ..measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
 from ..runner import OnlineFilter
 
 
@@ -18,15 +13,14 @@ def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s
     The expected gain of a rest at q: the sum over the open states of
     log(sigma before / sigma after) from the current covariance (the rest's
     accelerometer and gyro means for ``rest_s`` and its contact geometry; the
-    turn that leads there is not counted).  Returns [(gain, index, position)].
+    turn that leads there is not counted), computed by the design's engine
+    (:func:`kfcal.design.rest_gain`).  Returns [(gain, index, position)], best first.
     """
-    eng, noise = of.eng, of.noise
-    site = seq.site
+    from ..design import rest_gain  # design imports the early-stop rule of this package
+
     idx = [3 + params.INDEX[n] for n in open_states]
     if not idx:
         return []
-    g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    w_ie = omega_ie_n(site.latitude_rad)
     out = []
     seen = set()
     for j in range(done, len(seq.positions)):
@@ -34,20 +28,5 @@ def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s
         if q in seen:
             continue
         seen.add(q)
-        C = position_attitude(eng.theta, site.heading_rad, *q)
-        P = eng.P.copy()
-        P[:3, :] = 0.0
-        P[:, :3] = 0.0
-        P[:3, :3] = np.eye(3) * 1e12  # a fresh attitude: the contact fixes it
-        for m in (ContactMeasurement(C, eng.theta, site.heading_rad, *q, max(noise.placement_arcsec, 0.01)),
-                  RestMeasurement(StaticMeasurement("accel", g_n, C, eng.theta, np.zeros(3),
-                                                    np.diag(noise.accel_psd) / rest_s),
-                                  StaticMeasurement("gyro", w_ie, C, eng.theta, np.zeros(3),
-                                                    np.diag(noise.gyro_psd) / rest_s))):
-            H = m.H(np.zeros(39))
-            S = H @ P @ H.T + m.R
-            K = np.linalg.solve(S, H @ P).T
-            P = P - K @ H @ P
-        before, after = np.diag(eng.P)[idx], np.maximum(np.diag(P)[idx], 1e-300)
-        out.append((float(0.5 * np.sum(np.log(before / after))), j, q))
+        out.append((rest_gain(of.eng, seq.site, of.noise, q, rest_s, idx), j, q))
     return sorted(out, reverse=True)
