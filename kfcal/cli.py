@@ -192,9 +192,13 @@ def _plan(a) -> int:
         tg = "-" if g["target"] is None else f"{g['target']:g}"
         print(f"{k:20s} {sm:>15s} {tg:>8s} {g['unit']:7s} {'met' if g['met'] else 'NOT MET'}")
     reach = out["reaches_targets"]
-    print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s; "
-          + (f"the targets are reached after {reach['positions']} positions ({reach['t_s']:.0f} s)" if reach
-             else "the targets are not reached"))
+    if a.optimize:
+        print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s (designed "
+              f"{design.TARGET_MARGIN:.0%} below the targets)")
+    else:
+        print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s; "
+              + (f"the targets are reached after {reach['positions']} positions ({reach['t_s']:.0f} s)" if reach
+                 else "the targets are not reached"))
     out.update({"noise": levels, "timing": vars(timing), "model": a.model, "targets": targets,
                 "prior": None if fixture is None else fixture.record()})
     if a.optimize:
