@@ -129,8 +129,10 @@ class RunsBar:
         self.stream.flush()
 
 
-def execute(specs: list, scheduler: str | None = None, workers: int | None = None, stream=sys.stderr):
-    """Run ``specs`` on Dask. Returns (results sorted by index, failures, cluster info)."""
+def execute(specs: list, scheduler: str | None = None, workers: int | None = None, stream=sys.stderr,
+            timeout_s: float = CONNECT_TIMEOUT_S):
+    """Run ``specs`` on Dask: on the scheduler at ``scheduler``, else on a local cluster of ``workers``
+    processes (default: the cores).  Returns (results sorted by index, failures, cluster info)."""
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:
@@ -138,11 +140,13 @@ def execute(specs: list, scheduler: str | None = None, workers: int | None = Non
     cluster = None
     if scheduler is None:
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
+        # this machine only: every server on the loopback, no dashboard (its HTTP server on a free port)
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         client = Client(cluster)
     else:
         try:
-            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+            client = Client(scheduler, timeout=timeout_s)
         except (OSError, TimeoutError, ValueError) as e:
             raise KfcalError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({e})") from None
     try:
@@ -209,9 +213,9 @@ class StudySettings:
             raise KfcalError("--workers sizes the local cluster; an existing one (--scheduler) has its own workers")
         if self.workers is not None and self.workers < 1:
             raise KfcalError(f"--workers must be at least 1, got {self.workers}")
-        for k in ("rate_hz", "static_s"):
-            if not getattr(self, k) > 0:
-                raise KfcalError(f"{k} must be > 0")
+        from .design import Timing
+
+        Timing(rate_hz=self.rate_hz, static_s=self.static_s).check()  # rests the detector finds
 
     def sim(self) -> tuple:
         d = {"rate_hz": self.rate_hz, "static_s": self.static_s}
