@@ -13,7 +13,8 @@ and reports the median of ``--repeat`` runs after a warm-up:
 Then (unless --no-headline) the speed issue's log: 1 kHz, 48 rotations with
 30 s rests (1.9 M samples), end to end beside the filterpy loop; and the
 peak memory of ``--follow`` over logs of 1 M and 4 M samples (longer rests,
-the same moves).  Then (unless --no-latency) the follow latency.
+the same moves).  Then (unless --no-latency) the follow latency; then (unless --no-study) the
+runs per second of a small Monte Carlo study on one and two Dask workers, and plan --optimize's time.
 """
 from __future__ import annotations
 
@@ -167,6 +168,46 @@ log.close()
             "start_up_max_ms": float(max(lat_start) * 1e3) if lat_start else None}
 
 
+STUDY_BENCH = {"scheme": "24-position", "rate_hz": 50.0, "static_s": 8.0, "runs": 8, "faces": [100.0]}
+
+
+def _study_rows(repeat: int) -> list:
+    """Runs per second of a small tolerance study (each run: a simulated log, the hexahedron model by the
+    filter, the traditional by the batch solver) on a local Dask cluster of one and of two workers (the
+    runs' wall time, after the cluster's start and warm-up), and plan --optimize's time at two settings."""
+    import io
+
+    from kfcal.sequences.seqfile import Site
+
+    from . import design, study
+
+    b = STUDY_BENCH
+    setting = f"{b['scheme']}, {b['rate_hz']:g} Hz, {b['static_s']:g} s rests"
+    rows = []
+    for workers in (1, 2):
+        rates = []
+        for _ in range(repeat):
+            st = study.StudySettings(runs=b["runs"], rate_hz=b["rate_hz"], static_s=b["static_s"], workers=workers)
+            res = study.tolerance(b["faces"], b["scheme"], st, stream=io.StringIO())
+            rates.append(b["runs"] / res["runs_s"])
+        rows.append({"what": "study", "workers": workers, "runs": b["runs"], "setting": setting, "repeat": repeat,
+                     "runs_per_s": statistics.median(rates)})
+    site = Site(45.75, 9.80665)
+    noise, _ = design.design_noise({})
+    for rate, static in ((200.0, 30.0), (50.0, 10.0)):
+        times = []
+        for k in range(repeat + 1):  # the first loads the kernels
+            d = design.Design(site, noise, design.Timing(rate_hz=rate, static_s=static))
+            t = time.perf_counter()
+            opt = design.optimize(d, (1, 2))
+            if k:
+                times.append(time.perf_counter() - t)
+        rows.append({"what": "plan_optimize", "setting": f"{rate:g} Hz, {static:g} s rests, default targets",
+                     "median_s": statistics.median(times), "positions": len(opt.prediction.positions),
+                     "searched": opt.searched})
+    return rows
+
+
 def _case(what: str, d: Path, repeat: int) -> dict:
     from .api import calibrate
     from .runner import Options, prepare, run_filter
@@ -233,11 +274,17 @@ def main(argv=None) -> int:
     ap.add_argument("--no-latency", dest="latency", action="store_false", help="skip the follow-latency case")
     ap.add_argument("--no-headline", dest="headline", action="store_false",
                     help="skip the 1.9 M-sample 1 kHz log and the follow-memory cases")
+    ap.add_argument("--no-study", dest="study", action="store_false",
+                    help="skip the study scaling (Dask, one and two workers) and plan --optimize cases")
+    ap.add_argument("--study-case", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--case", nargs=2, metavar=("WHAT", "DIR"), help=argparse.SUPPRESS)
     ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.case:
         print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat)))
+        return 0
+    if a.study_case:
+        print(json.dumps(_study_rows(a.repeat)))
         return 0
     if a.make:
         print(_make_log(float(a.make[0]), float(a.make[1]), Path(a.make[2])))
@@ -283,6 +330,20 @@ def main(argv=None) -> int:
                       f"start-up (first {SPIKE_STAT_SAMPLES} samples) max {r['start_up_max_ms']:.0f} ms")
             else:
                 print("follow latency failed:", p.stderr.strip().splitlines()[-1:])
+    if a.study:
+        p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--study-case", "--repeat", str(a.repeat)],
+                           capture_output=True, text=True, env=env)
+        if p.returncode == 0:
+            for r in json.loads(p.stdout.strip().splitlines()[-1]):
+                rows.append(r)
+                if r["what"] == "study":
+                    print(f"study (tolerance, {r['runs']} runs: {r['setting']}) on {r['workers']} worker(s): "
+                          f"{r['runs_per_s']:.2f} runs/s (median of {r['repeat']})", flush=True)
+                else:
+                    print(f"plan --optimize ({r['setting']}): {r['median_s']:.2f} s, {r['positions']} positions, "
+                          f"{r['searched']} sequences evaluated", flush=True)
+        else:
+            print("study cases failed:", p.stderr.strip().splitlines()[-1:])
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0

@@ -156,6 +156,7 @@ def execute(specs: list, scheduler: str | None = None, workers: int | None = Non
             raise KfcalError(f"the Dask scheduler {info['scheduler']} has no worker")
         client.run(_warm)
         bar = RunsBar(len(specs), stream)
+        t0 = time.monotonic()
         futures = client.map(run_one, specs, pure=False)
         spec_of = {f.key: s for f, s in zip(futures, specs)}
         results, failures = [], []
@@ -168,6 +169,7 @@ def execute(specs: list, scheduler: str | None = None, workers: int | None = Non
                                  "error": f"{type(f.exception()).__name__}: {f.exception()}"})
             bar.step(f.status == "finished")
             f.release()
+        info["runs_s"] = time.monotonic() - t0  # the runs alone: after the cluster's start and warm-up
     finally:
         client.close()
         if cluster is not None:
@@ -258,7 +260,7 @@ def tolerance(face_arcsec: list, scheme: str, st: StudySettings, stream=sys.stde
                 row.update(summarize(runs, model))
             rows.append(row)
     return {"kind": "tolerance", "scheduler": info["scheduler"], "cluster": info["cluster"],
-            "workers": info["workers"], "scheme": scheme, "positions": len(seq.positions),
+            "workers": info["workers"], "runs_s": info["runs_s"], "scheme": scheme, "positions": len(seq.positions),
             "settings": _settings(st), "groups": GROUP_NAMES, "units": _units(), "rows": rows,
             "failed": failures, "runs": results}
 
@@ -300,6 +302,7 @@ def scheme_study(schemes: list, face_arcsec: float, st: StudySettings, stream=sy
             row.update(summarize(runs, "hexahedron"))
         rows.append(row)
     return {"kind": "scheme", "scheduler": info["scheduler"], "cluster": info["cluster"], "workers": info["workers"],
+            "runs_s": info["runs_s"],
             "face_arcsec": float(face_arcsec), "settings": _settings(st), "groups": GROUP_NAMES, "units": _units(),
             "rows": rows, "failed": failures, "runs": results}
 

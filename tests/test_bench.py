@@ -7,7 +7,7 @@ from conftest import run_cli
 def test_bench_runs_and_reports_each_case(tmp_path):
     out = tmp_path / "bench.json"
     p = run_cli("bench", "--rates", "200", "--sizes", "3e4", "--what", "filter", "end_to_end", "filterpy",
-                "--repeat", "1", "--no-latency", "--no-headline", "--json", out)
+                "--repeat", "1", "--no-latency", "--no-headline", "--no-study", "--json", out)
     rows = json.loads(out.read_text())
     assert [r["what"] for r in rows] == ["filter", "end_to_end", "filterpy"], p.stdout
     filt, e2e, fp = rows
