@@ -2,6 +2,8 @@
 the advisor on the design's engine, and the fixture certificate (calibrate/plan --prior)."""
 import hashlib
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -175,6 +177,10 @@ def fixture_runs(tmp_path_factory):
     run_cli("calibrate", *args, "-o", d / "alone.json")
     run_cli("calibrate", *args, "-o", d / "prior.json", "--prior", d / "cert.json", "--prior-groups", "faces,slab")
     run_cli("calibrate", *args, "-o", d / "batch.json", "--prior", d / "cert.json", "--method", "batch")
+    p = subprocess.run([sys.executable, "-m", "kfcal", "calibrate", "-", "--sequence", d / "u2" / "sequence.toml",
+                        "-o", d / "follow.json", "--follow", "--idle-timeout", "1", "--quiet", "--prior", d / "cert.json"],
+                       input=(d / "u2" / "log.csv").read_bytes(), capture_output=True, timeout=120)
+    assert p.returncode == 0, p.stderr
     return d
 
 
@@ -202,6 +208,10 @@ def test_fixture_certificate(fixture_runs):
     assert np.all(np.abs(pri.values - bat.values) / bat.sigma < 0.1)
     assert np.all(np.abs(pri.sigma / bat.sigma - 1) < 0.25)
     assert any("prior of faces, slab" in w for w in pri.warnings)
+    fol = load_result(d / "follow.json")  # a followed log starts from the same certificate
+    assert fol.extra["prior"] == rec
+    assert np.all(np.abs(fol.values - pri.values) / pri.sigma < 0.01)
+    np.testing.assert_allclose(fol.sigma, pri.sigma, rtol=1e-3)
 
 
 def test_plan_with_the_certificate_needs_fewer_positions(fixture_runs, tmp_path):
