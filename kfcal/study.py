@@ -41,7 +41,7 @@ DEFAULT_SITE = Site(45.75, 9.80665)  # the simulator's and the demo's
 # Gauss-Newton relinearisation then falls back to the batch solver's damped solution, when it gets
 # there (with face errors of 100 arcsec and more and sensor errors drawn from the prior it may diverge
 # before, ending in a non positive definite covariance); the batch solver (Levenberg-Marquardt) gives
-# that solution directly (the same numbers where the filter converges: 5 significant digits).
+# that solution directly (where the filter converges, the same errors within 0.1 %).
 METHOD_OF = {"hexahedron": "filter", "traditional": "batch"}
 CONNECT_TIMEOUT_S = 10  # waiting for an existing scheduler to answer
 
