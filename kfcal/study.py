@@ -270,6 +270,8 @@ def scheme_study(schemes: list, face_arcsec: float, st: StudySettings, stream=sy
     from . import design
 
     st.check()
+    if st.targets and "optimized" not in schemes:
+        raise KfcalError("--target sets the targets of the 'optimized' scheme: add it to --schemes")
     timing = design.Timing(rate_hz=st.rate_hz, static_s=st.static_s)
     seqs = []
     for name in schemes:

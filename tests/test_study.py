@@ -156,6 +156,9 @@ def test_study_errors(tmp_path):
                       (["--static-s", "2"], "too short")):
         p = run_cli("study", "tolerance", *args, "-o", tmp_path, check=False)
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
+    p = run_cli("study", "scheme", "--schemes", "24-position", "--target", "gyro_bias=0.01", "-o", tmp_path,
+                check=False)
+    assert p.returncode == 2 and "add it to --schemes" in p.stderr
     with pytest.raises(KfcalError, match="cannot reach the Dask scheduler"):
         study.execute([], scheduler="tcp://127.0.0.1:9", timeout_s=2)
 
