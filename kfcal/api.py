@@ -18,7 +18,7 @@ from . import state
 from .outcome import make_result
 from .progress import show_position, viewer_hooks
 from .result import CalibrationResult
-from .runner import Options, prepare, prior, run_filter
+from .runner import Options, prepare, prior, prior_covariance, run_filter
 
 # The paper's Table 1 "calibration value" column, with face errors of
 # 45-210 arcsec and a slab tilt of about 30 arcsec (shared test vectors).
@@ -75,6 +75,8 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     opts.auto_positions = opts.auto_positions or auto_positions
     prep = prepare(log if isinstance(log, ImuLog) else str(log),
                    sequence if isinstance(sequence, Sequence) else str(sequence), opts)
+    if opts.prior is not None:
+        opts.prior.check_site(prep.seq.site)
     if viewer is not None:
         for i in range(len(prep.intervals)):
             show_position(viewer, prep.seq, prep.intervals, i)
@@ -86,7 +88,9 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     if method == "batch":
         from .batch import solve_batch
 
-        theta0, sigma0, fixed = prior(model)
-        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers)
-        return make_result(prep, theta, cov, stats, [info], model, method, batch=info)
-    return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, model, method)
+        theta0, sigma0, fixed = prior(model, opts.prior)
+        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
+                                       prior_cov=prior_covariance(model, opts.prior))
+        return make_result(prep, theta, cov, stats, [info], model, method, batch=info, fixture=opts.prior)
+    return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, model, method,
+                       fixture=opts.prior)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.optimize import OptimizeResult, least_squares
 
 from kfcal.models import params
@@ -31,11 +32,18 @@ ARC = params.ARCSEC
 class BatchProblem:
     """``outliers`` (:class:`kfcal.filter.Outliers`): the filter's decisions, taken here too: its rest
     blocks are left out, and a position whose contact is an outlier has no placement prior (its
-    attitude is then free, as the filter's is without that contact)."""
+    attitude is then free, as the filter's is without that contact).  ``prior_cov``: the parameters'
+    prior covariance (display units) where it is not diagonal."""
 
-    def __init__(self, prep, theta0, sigma0, fixed, outliers=None):
+    def __init__(self, prep, theta0, sigma0, fixed, outliers=None, prior_cov=None):
         self.prep, self.theta0, self.sigma0, self.fixed = prep, theta0, sigma0, fixed
         self.free = np.flatnonzero(~fixed)
+        # the prior's whitening (display units): diag(1/sigma0), or L^-1 of a full prior covariance L L^T
+        if prior_cov is None:
+            self.prior_white = np.diag(1.0 / sigma0[self.free])
+        else:
+            L = np.linalg.cholesky(np.asarray(prior_cov)[np.ix_(self.free, self.free)])
+            self.prior_white = solve_triangular(L, np.eye(len(self.free)), lower=True)
         self.P = len(prep.seq.positions)
         self.nf = len(self.free)
         self.n = self.nf + 3 * self.P
@@ -92,8 +100,8 @@ class BatchProblem:
         rows_r, rows_J = [], []
         # prior on free parameters
         J = np.zeros((nf, self.n))
-        J[np.arange(nf), np.arange(nf)] = 1.0 / self.sigma0[self.free]
-        rows_r.append((params.from_si(th - self.theta0)[self.free]) / self.sigma0[self.free])
+        J[:, :nf] = self.prior_white
+        rows_r.append(self.prior_white @ params.from_si(th - self.theta0)[self.free])
         rows_J.append(J)
         # placement prior, at the positions whose contact is not an outlier
         k = np.flatnonzero(np.repeat(self.placed, 3))
@@ -145,11 +153,12 @@ class BatchProblem:
         return np.concatenate(rows_r), np.vstack(rows_J)
 
 
-def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None):
+def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, prior_cov=None):
     """Least-squares solution. Returns (theta SI, covariance display (36x36), info dict).
 
-    ``u0_theta``: where to start (SI); ``outliers``: the updates to leave out (see BatchProblem)."""
-    sol = batch_solution(prep, theta0, sigma0, fixed, u0_theta, outliers)
+    ``u0_theta``: where to start (SI); ``outliers``: the updates to leave out, ``prior_cov``: a full
+    prior covariance (see BatchProblem)."""
+    sol = batch_solution(prep, theta0, sigma0, fixed, u0_theta, outliers, prior_cov=prior_cov)
     return sol.theta, sol.cov, sol.info
 
 
@@ -164,14 +173,14 @@ class BatchSolution:
     problem: BatchProblem
 
 
-def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, steps: int | None = None
-                   ) -> BatchSolution:
+def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, steps: int | None = None,
+                   prior_cov=None) -> BatchSolution:
     """:func:`solve_batch` with the residuals and Jacobian at the solution (for the outlier tests).
 
     ``steps``: take that many Gauss-Newton steps from ``u0_theta`` instead of iterating to the solver's
     tolerance (from the filter's converged estimate, one step gives the placements and the residuals
     to second order, at a fraction of the cost)."""
-    prob = BatchProblem(prep, theta0, sigma0, fixed, outliers)
+    prob = BatchProblem(prep, theta0, sigma0, fixed, outliers, prior_cov)
     cache = {}
 
     def both(u):

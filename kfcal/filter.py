@@ -80,9 +80,10 @@ class FastEngine:
     composes_moves = True  # propagate() takes a move's move_sums, which run_plan may compute ahead
 
     def __init__(self, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
-                 theta_lin: np.ndarray):
+                 theta_lin: np.ndarray, prior_cov: np.ndarray | None = None):
         """theta_prior, theta_lin: SI parameter vectors; prior_sigma: display units; fixed: held at the
-        prior (e.g. the faces of the traditional model)."""
+        prior (e.g. the faces of the traditional model); ``prior_cov``: the parameters' prior covariance
+        (display units) where it is not diagonal (a fixture certificate, :mod:`kfcal.fixture`)."""
         self.theta_nom = np.array(theta_lin, dtype=float)
         self.x = np.zeros(state.N)
         self.x[state.PAR] = (theta_prior - self.theta_nom) / params.SCALE
@@ -91,6 +92,11 @@ class FastEngine:
             self.theta_nom[fixed] = theta_prior[fixed]
             self.x[state.PAR][fixed] = 0.0
         self.P = np.diag(np.concatenate([[ANCHOR_SIGMA_ARCSEC] * 3, s]) ** 2)
+        if prior_cov is not None:
+            Pp = np.array(prior_cov, dtype=float)
+            Pp[fixed, :] = 0.0
+            Pp[:, fixed] = 0.0
+            self.P[state.PAR, state.PAR] = 0.5 * (Pp + Pp.T)
         self.C_nom = np.eye(3)
 
     # -- the three operations -------------------------------------------------

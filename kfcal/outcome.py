@@ -12,11 +12,13 @@ from .result import CalibrationResult
 from .runner import WEAK_RATIO, prior
 
 def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
-                complete: bool = True, batch: dict | None = None) -> CalibrationResult:
+                complete: bool = True, batch: dict | None = None, fixture=None) -> CalibrationResult:
     """The result file of a run: estimates (SI ``theta``), covariance (display units), and what a reader
     needs to trust them.  ``stats``: the filter's (innovations, outlier decisions); ``batch``: the batch
-    solver's info, whose residuals then judge the result."""
-    theta0, sigma0, fixed = prior(model)
+    solver's info, whose residuals then judge the result; ``fixture``: the
+    :class:`kfcal.fixture.FixturePrior` the run started from (recorded as ``prior``: file, sha256,
+    groups, sigmas)."""
+    theta0, sigma0, fixed = prior(model)  # weakly observable: against the default prior, whatever the run's
     values = params.from_si(theta)
     sig = np.sqrt(np.maximum(np.diag(cov), 0))
     weak = [n for n, s, s0, f in zip(params.NAMES, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]
@@ -41,6 +43,8 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         ip = passes[-1]
         warnings.append(f"INCOMPLETE: interrupted at t={ip['t_reached']:.1f} s of {prep.log.t[-1]:.1f} s; "
                         "the result holds the data up to there")
+    if fixture is not None:
+        warnings.append(f"prior of {', '.join(fixture.groups)} from {fixture.path} (sha256 {fixture.sha256[:12]}...)")
     if weak:
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
     s = prep.seq
@@ -62,4 +66,5 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         rejected=rejected, innovations=innov, weak=weak, linearization=list(passes), complete=complete,
         health={"trusted": not problems, "problems": problems}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],
+        prior=None if fixture is None else fixture.record(),
         warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}))

@@ -63,8 +63,9 @@ def _deleted_nis(sol, rows: slice) -> float | None:
     return float(np.sum(r * r / w))
 
 
-def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set) -> Outliers:
-    """The outliers of a run (see the module doc), about the estimate ``theta_hat`` (SI)."""
+def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, prior_cov=None) -> Outliers:
+    """The outliers of a run (see the module doc), about the estimate ``theta_hat`` (SI); ``prior_cov``: a
+    full prior covariance (a fixture certificate), else ``sigma0``."""
     out = within_rests(events, prep.noise, prep.log.dt)
     gates = {"rest": chi2.isf(GATE_PROBABILITY, 6), "contact": chi2.isf(GATE_PROBABILITY, 3)}
     bad_rests: set = set()
@@ -73,7 +74,8 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set) -
         keep = [e for e in events if not (e[0] == "static" and (e[1].i0 in out.blocks or e[1].position in bad_rests))]
         merged = merge_rests(keep, rejected_contacts=out.contacts)
         sub = type(prep)(prep.log, prep.seq, prep.intervals, Plan(events=merged), prep.noise)
-        sol = batch_solution(sub, theta0, sigma0, fixed, u0, Outliers(contacts=set(out.contacts)), steps=1)
+        sol = batch_solution(sub, theta0, sigma0, fixed, u0, Outliers(contacts=set(out.contacts)), steps=1,
+                             prior_cov=prior_cov)
         u0 = sol.theta
         worst = None  # (nis / gate, kind, position, nis, t, dof)
         for kind, what, rows in sol.problem.groups():

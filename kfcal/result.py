@@ -17,7 +17,7 @@ from kfcal.sequences.writer import atomic_open
 from kfcal.models.errors import KfcalError
 
 FORMAT = "kfcal-result"
-VERSION = 2  # 2: health, outliers, residuals; noise sources per quantity
+VERSION = 2  # 2: health, outliers, residuals, prior; noise sources per quantity
 READABLE = (1, 2)  # versions this kfcal reads (a version-1 file has no health: it loads as not assessed)
 
 
@@ -43,6 +43,7 @@ class CalibrationResult:
     health: dict = field(default_factory=dict)  # {"trusted": bool, "problems": [{"check", "message", ...}]}
     outliers: list = field(default_factory=list)  # updates left out: {"kind", "position", "t", "nis", "dof", "gate"}
     residuals: dict | None = None  # the batch solver's residuals per kind (a batch result)
+    prior: dict | None = None  # the fixture certificate it started from (file, sha256, groups)
 
     @property
     def trusted(self) -> bool:
@@ -91,6 +92,8 @@ class CalibrationResult:
         }
         if self.residuals is not None:
             d["residuals"] = self.residuals
+        if self.prior is not None:
+            d["prior"] = self.prior
         if self.extra:
             d["extra"] = self.extra
         return d
@@ -120,7 +123,7 @@ class CalibrationResult:
                        d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
                        d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
                        d.get("kfcal_version", ""), d.get("extra", {}), d.get("health", {}), d.get("outliers", []),
-                       d.get("residuals"))
+                       d.get("residuals"), d.get("prior"))
         except (KeyError, TypeError, ValueError) as e:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
 

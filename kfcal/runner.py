@@ -17,6 +17,7 @@ from kfcal.sequences.static import StaticConfig, detect_static
 from kfcal.models.errors import KfcalError
 from . import chi2
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
+from .fixture import apply_prior
 from .plan import (Noise, Plan, build_plan, estimate_noise, events_from_data, events_to_data, merge_rests,
                    noise_from_data, noise_to_data)
 
@@ -38,6 +39,7 @@ class Options:
     engine: str = "fast"  # or "reference" (filterpy, slow)
     auto_positions: bool = False  # identify positions from the data, given the first
     repair_spikes: bool = True  # replace isolated one-sample glitches (counted in the result)
+    prior: object = None  # a kfcal.fixture.FixturePrior: the fixture's groups from a previous result
 
 
 @dataclass
@@ -49,14 +51,27 @@ class Prepared:
     noise: Noise
 
 
-def prior(model: str):
-    """(theta_prior SI, prior sigma display, fixed mask) of a model variant."""
+def prior(model: str, fixture=None):
+    """(theta_prior SI, prior sigma display, fixed mask) of a model variant; with ``fixture`` (a
+    :class:`kfcal.fixture.FixturePrior`) its groups' estimates and sigmas."""
     if model not in MODELS:
         raise KfcalError(f"unknown model {model!r} (known: {', '.join(MODELS)})")
     fixed = np.zeros(params.N_PARAMS, bool)
     if model == "traditional":
         fixed[params.FACE_SLICE] = True
-    return np.zeros(params.N_PARAMS), params.PRIOR_SIGMA.copy(), fixed
+    theta0, sigma0 = np.zeros(params.N_PARAMS), params.PRIOR_SIGMA.copy()
+    if fixture is not None:
+        theta0, cov0 = apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)
+        sigma0 = np.sqrt(np.diag(cov0))
+    return theta0, sigma0, fixed
+
+
+def prior_covariance(model: str, fixture=None) -> np.ndarray | None:
+    """The prior covariance (display units) where it is not diagonal (a fixture prior), else None."""
+    if fixture is None:
+        return None
+    theta0, sigma0, fixed = prior(model)
+    return apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)[1]
 
 
 def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
@@ -98,13 +113,13 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
     return out
 
 
-def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin):
+def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin, prior_cov=None):
     if kind == "fast":
-        return FastEngine(theta_prior, sigma, fixed, theta_lin)
+        return FastEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
     if kind == "reference":
         from .reference import ReferenceEngine
 
-        return ReferenceEngine(theta_prior, sigma, fixed, theta_lin)
+        return ReferenceEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
     raise KfcalError(f"unknown engine {kind!r}")
 
 
@@ -136,7 +151,8 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.theta0, self.sigma0, self.fixed = prior(opts.model)
+        self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior)
+        self.cov0 = prior_covariance(opts.model, opts.prior)  # None: diagonal
         # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
         # traditional model runs ungated (its innovation statistics then say how badly it fits).
         # Contacts are gated live only when the placement repeatability is given: otherwise it is
@@ -172,7 +188,8 @@ class OnlineFilter:
         self._merged_cache = ([], 0)
 
     def _engine(self):
-        return make_engine(self.opts.engine, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin)
+        return make_engine(self.opts.engine, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin,
+                           prior_cov=self.cov0)
 
     def drift(self) -> float:
         e = self.eng
@@ -241,7 +258,8 @@ class OnlineFilter:
             from .batch import solve_batch
 
             prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
-            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers)
+            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
+                                         prior_cov=self.cov0)
             self.passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
             self._replay()
             d = self.drift()
@@ -271,7 +289,7 @@ class OnlineFilter:
 
         anchors = {e[1] for e in self.events if e[0] == "anchor"}
         prep = Prepared(self.log, self.seq, None, None, self.noise)
-        new = decide(self.events, prep, self.theta0, self.sigma0, self.fixed, self.eng.theta, anchors)
+        new = decide(self.events, prep, self.theta0, self.sigma0, self.fixed, self.eng.theta, anchors, self.cov0)
         changed = not new.same_decisions(self.stats.outliers)
         self.stats.outliers = new
         if changed:

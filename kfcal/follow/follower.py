@@ -331,7 +331,7 @@ class Follower:
                         f"({info['stop_reason']})")
         return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, opts.model,
                            "filter", warn, {"follow": info},
-                           complete=done_all or info["stop_reason"] == "early_stop")
+                           complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior)
 
     def _follow(self):
         """The loop: poll, detect, filter, until a stop. Returns (Prepared of the data used, info)."""
