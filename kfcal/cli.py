@@ -317,11 +317,19 @@ def _view(a) -> int:
         path = Path(rec)
     if not path.exists():
         raise KfcalError("no such file", path=str(path))
-    exe = shutil.which("rerun")
+    beside = Path(sys.executable).with_name("rerun")  # the venv's, when its bin folder is not on PATH
+    exe = shutil.which("rerun") or (str(beside) if beside.exists() else None)
     if exe is None:
         raise KfcalError("the rerun viewer is not installed: pip install 'kfcal[viz]'")
-    cmd = [exe, "--serve-web", "--bind", "127.0.0.1", str(path)] if a.web else [exe, str(path)]
-    return subprocess.call(cmd)
+    if not a.web:
+        if a.web_port or a.grpc_port:
+            raise KfcalError("--web-port and --grpc-port apply to --web")
+        return subprocess.call([exe, str(path)])
+    a.web_port, a.grpc_port = a.web_port or 9090, a.grpc_port or 9876
+    print(f"serving {path} to a browser: http://127.0.0.1:{a.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A"
+          f"{a.grpc_port}%2Fproxy (Ctrl-C ends it)", flush=True)
+    return subprocess.call([exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(a.web_port),
+                            "--port", str(a.grpc_port), str(path)])
 
 
 def _show(a) -> int:
@@ -518,6 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("view", help="reopen a recording (.rrd) or a result's recording in the Rerun viewer")
     v.add_argument("path")
     v.add_argument("--web", action="store_true", help="serve it to a browser instead of spawning the viewer")
+    v.add_argument("--web-port", type=int, help="with --web: the web viewer's HTTP port (9090)")
+    v.add_argument("--grpc-port", type=int, help="with --web: the recording's gRPC port (9876)")
     v.set_defaults(func=_view)
     sh = sub.add_parser("show", help="print a result as a table")
     sh.add_argument("result")

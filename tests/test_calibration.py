@@ -40,10 +40,12 @@ def _check_against_truth_and_batch(d, batch=True):
         run_cli("calibrate", d / "log.csv", "--sequence", d / "sequence.toml", "-o", d / "batch.json",
                 "--method", "batch")
         rb = load_result(d / "batch.json")
+        # the README's figures: the filter is the batch solution to 0.005 sigma, its sigmas the bound's
+        # to 0.02 % (a pass about a fixed point is one Gauss-Newton step of the whole log)
         ratio = res.sigma / rb.sigma
-        assert np.all(np.abs(ratio - 1) < 0.25), dict(zip(params.NAMES, np.round(ratio, 3)))
+        assert np.all(np.abs(ratio - 1) < 2e-4), dict(zip(params.NAMES, np.round(ratio - 1, 6)))
         agree = np.abs(res.values - rb.values) / rb.sigma
-        assert agree.max() < 0.1, dict(zip(params.NAMES, np.round(agree, 3)))
+        assert agree.max() < 0.005, dict(zip(params.NAMES, np.round(agree, 4)))
     return res
 
 

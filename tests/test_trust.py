@@ -308,3 +308,55 @@ def test_checkpoints_are_data_and_refuse_another_log_or_sequence(tmp_path, sim):
         p = _cal(sim, tmp_path / "x.json", "--follow", "--idle-timeout", "0.5", "--resume", kw.pop("ck", ck), **kw,
                  check=False)
         assert p.returncode == 2 and why in p.stderr and "Traceback" not in p.stderr, (why, p.stderr)
+
+
+# -- 8. paths users will hit -------------------------------------------------------------------
+
+def test_placement_given_in_the_sequence_file_is_used(tmp_path):
+    """[noise] placement_arcsec: taken as given (not estimated), contacts gated live against it, and the
+    estimates consistent with the truth of a cube placed with that repeatability."""
+    d = tmp_path / "placed"
+    run_cli("simulate", d, "--placement", "3", "--rate", "100", "--static", "10", "--seed", "6")
+    s = d / "given.toml"
+    s.write_text((d / "sequence.toml").read_text() + "\n[noise]\nplacement_arcsec = 3.0\n")
+    _cal(d, d / "r.json", seq=s)
+    res = load_result(d / "r.json")
+    assert res.noise["placement_arcsec"] == 3.0 and res.noise["source"]["placement"] == "given"
+    assert not any(p.get("kind") == "placement" for p in res.linearization)
+    assert 2.0 < res.innovations["contact"]["mean_nis"] < 4.0 and res.trusted, res.health
+    z = (res.values - load_truth(d / "truth.json")) / res.sigma
+    assert np.abs(z).max() < 3, dict(zip(params.NAMES, np.round(z, 2)))
+
+
+def test_the_batch_linearisation_fallback_lands_on_the_batch_solution():
+    """When relinearising is not allowed to converge (no final passes), the run falls back to the batch
+    solver's solution as its linearisation point, and one pass about it stays there."""
+    from kfcal.api import simulate
+    from kfcal.batch import solve_batch
+    from kfcal.runner import Options, prepare, prior, run_filter
+    from kfcal.sequences.simulate import SimConfig
+
+    log, seq, _ = simulate(None, scheme="24-position", config=SimConfig(rate_hz=50, static_s=8, seed=4))
+    opts = Options(max_passes=0, relinearize_sigma=1e9)  # one pass about the prior: thousands of sigma off
+    prep = prepare(log, seq, opts)
+    eng, stats, passes = run_filter(prep, opts)
+    kinds = [p["kind"] for p in passes]
+    assert "batch_linearization_point" in kinds and kinds[-1] == "converged", kinds
+    theta0, sigma0, fixed = prior("hexahedron")
+    theta_b, cov_b, _ = solve_batch(prep, theta0, sigma0, fixed, outliers=stats.outliers)
+    sb = np.sqrt(np.diag(cov_b))
+    assert np.abs(params.from_si(eng.theta - theta_b) / sb).max() < 0.02
+    np.testing.assert_allclose(eng.sigma, sb, rtol=0.02)
+
+
+def test_report_compare_makes_the_readme_table():
+    """python -m kfcal.report compare: 36 rows, the traditional model's face estimates at zero (its
+    error is minus the truth) and at least ten times the hexahedron model's on the aliased parameters."""
+    p = subprocess.run([__import__("sys").executable, "-m", "kfcal.report", "compare"], capture_output=True,
+                       text=True, timeout=600, check=True)
+    rows = [r.split("|")[1:-1] for r in p.stdout.splitlines() if r.startswith("| ") and not r.startswith("| parameter")]
+    assert [r[0].strip() for r in rows] == list(params.NAMES)
+    for name, unit, truth, eh, sh, et, ratio in rows:
+        if params.GROUP_OF[name.strip()] == "faces":
+            assert float(et) == pytest.approx(-float(truth), rel=1e-3) and float(ratio) >= 10
+    assert "Traditional model's mean NIS" in p.stdout
