@@ -24,19 +24,19 @@ def sequence_digest(seq) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def save_checkpoint(path: str, log_id: dict, seq, state: dict) -> None:
-    """Write ``state`` (plain data) with the identity of the log (``log_id``) and sequence, atomically
-    (an interrupted write leaves the previous checkpoint)."""
+def save_checkpoint(path: str, log_id: dict, seq, state: dict, prior_sha256: str | None = None) -> None:
+    """Write ``state`` (plain data) with the identity of the log (``log_id``), the sequence and the
+    fixture prior (its file's SHA-256, or None) atomically (an interrupted write leaves the previous)."""
     doc = {"format": FORMAT, "version": CHECKPOINT_VERSION, "kfcal_version": __version__, "log": log_id,
-           "sequence_sha256": sequence_digest(seq), "state": state}
+           "sequence_sha256": sequence_digest(seq), "prior_sha256": prior_sha256, "state": state}
     text = json.dumps(doc, allow_nan=False)
     with atomic_open(path) as f:
         f.write(text)
 
 
-def load_checkpoint(path: str, seq) -> dict:
-    """The checkpoint's document, checked: its format, version, kfcal version and sequence (the log is
-    checked by the caller once it has read the log's first bytes again)."""
+def load_checkpoint(path: str, seq, prior_sha256: str | None = None) -> dict:
+    """The checkpoint's document, checked: its format, version, kfcal version, sequence and prior (the
+    log is checked by the caller once it has read the log's first bytes again)."""
     try:
         with open(path, "rb") as f:
             doc = json.loads(f.read().decode("utf-8"))
@@ -53,6 +53,8 @@ def load_checkpoint(path: str, seq) -> dict:
                          "again from the start", path=path)
     if doc.get("sequence_sha256") != sequence_digest(seq):
         raise KfcalError("a checkpoint of another sequence file (its site, positions or noise differ)", path=path)
+    if doc.get("prior_sha256") != prior_sha256:
+        raise KfcalError("a checkpoint of a run with another --prior (or with none): give the same", path=path)
     return doc
 
 

@@ -109,7 +109,8 @@ class Follower:
         self.cfg: StaticConfig = opts.static
         self.emit = on_event or (lambda d: None)
         _warm_up()
-        ckpt = load_checkpoint(fs.resume, seq) if fs.resume else None
+        self.prior_sha = None if opts.prior is None else opts.prior.sha256
+        ckpt = load_checkpoint(fs.resume, seq, self.prior_sha) if fs.resume else None
         if ckpt is not None and path == "-":
             raise KfcalError("--resume needs the log file, not standard input")
         self.gl = GrowingLog(path, ckpt["log"]["consumed"] if ckpt is not None else 0, complete=fs.complete,
@@ -167,7 +168,8 @@ class Follower:
             "spikes": self.spikes, "reanchored": self.reanchored, "search": self.search,
             "rest_rate": arr(self.rest_rate), "lim": None if self.lim is None else [arr(x) for x in self.lim],
             "repaired": self.repaired, "nb": self.nb,
-            "intervals": [[iv.i0, iv.i1, iv.t0, iv.t1] for iv in self.intervals], "filter": self.of.to_data()})
+            "intervals": [[iv.i0, iv.i1, iv.t0, iv.t1] for iv in self.intervals], "filter": self.of.to_data()},
+            self.prior_sha)
 
     # -- a rest: its start, its blocks while it goes on, its end ----------------------------------
     def _start_rest(self, iv) -> bool:
