@@ -207,15 +207,49 @@ class OnlineFilter:
         return merged
 
     def _replay(self):
+        """The data so far again, about theta_lin, with the decisions taken (merged rests, no gates)."""
         self.eng = self._engine()
-        self.stats = run_plan(self.eng, Plan(events=list(self._merged())), self.log, self.seq, self.noise,
-                              stats=_replay_stats(self.stats), gates=())
+        try:
+            self.stats = run_plan(self.eng, Plan(events=list(self._merged())), self.log, self.seq, self.noise,
+                                  stats=_replay_stats(self.stats), gates=())
+        except np.linalg.LinAlgError:
+            self._recover()
+
+    def _recover(self):
+        """The covariance lost its positive definiteness: a model far from its data (the traditional
+        model on a cube with large face errors), linearised where the early positions pulled it, far
+        off.  Take the damped batch solution of the data so far as the linearisation point and run them
+        again about it; if that fails too, the model cannot be fitted (an error, not a traceback)."""
+        from .batch import solve_batch
+
+        if getattr(self, "_recovering", False):
+            raise KfcalError(f"the {self.opts.model} model cannot be fitted to this log: the filter's covariance "
+                             "lost its positive definiteness even about the batch solution")
+        self._recovering = True
+        try:
+            prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
+            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
+                                         prior_cov=self.cov0)
+            self.passes.append({"after_event": len(self.events) - 1, "kind": "batch_linearization_point",
+                                "why": "the covariance lost its positive definiteness"})
+            self._merged_cache = ([], 0)
+            self._replay()
+        except np.linalg.LinAlgError:
+            raise KfcalError(f"the {self.opts.model} model cannot be fitted to this log (the batch solver fails "
+                             "too)") from None
+        finally:
+            self._recovering = False
 
     def add(self, new_events: list, position_done: bool = True) -> bool:
         """Run events of a position (its move, anchor or contact, rest blocks); with ``position_done``
         (its last events) the relinearisation check follows."""
-        st = run_plan(self.eng, Plan(events=new_events), self.log, self.seq, self.noise, self.on_update,
-                      stats=self.stats, gates=self.gates, should_stop=STOP.is_set)
+        try:
+            st = run_plan(self.eng, Plan(events=new_events), self.log, self.seq, self.noise, self.on_update,
+                          stats=self.stats, gates=self.gates, should_stop=STOP.is_set)
+        except np.linalg.LinAlgError:  # the events are in the data so far: _recover runs them
+            self.events += new_events
+            self._recover()
+            st = self.stats
         self.stats = st
         if st.stopped_at is not None:
             self.events += new_events[:st.stopped_at]

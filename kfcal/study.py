@@ -90,7 +90,7 @@ def run_one(spec: RunSpec) -> dict:
     for model in spec.models:
         res = calibrate(log, seq, model=model, method=METHOD_OF[model])
         out[model] = {"error": (res.values - truth).tolist(), "sigma": res.sigma.tolist(),
-                      "trusted": not any("NOT TO BE TRUSTED" in w for w in res.warnings)}
+                      "trusted": res.trusted}
     return out
 
 

@@ -360,3 +360,22 @@ def test_report_compare_makes_the_readme_table():
         if params.GROUP_OF[name.strip()] == "faces":
             assert float(et) == pytest.approx(-float(truth), rel=1e-3) and float(ratio) >= 10
     assert "Traditional model's mean NIS" in p.stdout
+
+
+def test_the_traditional_model_on_a_rough_cube_ends_in_a_result_not_a_traceback():
+    """300 arcsec face errors and sensor errors drawn from the prior: the ideal-cube model's relinearisation
+    runs away early and the covariance loses its positive definiteness; the run recovers about the batch
+    solution, says so, and the result is flagged."""
+    from kfcal.api import calibrate
+    from kfcal.sequences.schemes import preset_positions
+    from kfcal.sequences.seqfile import Sequence, Site
+    from kfcal.sequences.simulate import SimConfig, simulate_log
+    from kfcal.study import draw_truth, run_seed
+
+    seed = run_seed(7, 0)
+    truth = draw_truth(seed, 300.0)
+    seq = Sequence(Site(45.75, 9.80665), preset_positions("48-rotation"), "48-rotation")
+    log, _ = simulate_log(params.to_si(truth), seq, SimConfig(rate_hz=50, static_s=8, seed=seed))
+    res = calibrate(log, seq, model="traditional")
+    assert any(p.get("why", "").startswith("the covariance lost") for p in res.linearization), res.linearization
+    assert not res.trusted
