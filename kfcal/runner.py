@@ -220,25 +220,28 @@ class OnlineFilter:
         model on a cube with large face errors), linearised where the early positions pulled it, far
         off.  Take the damped batch solution of the data so far as the linearisation point and run them
         again about it; if that fails too, the model cannot be fitted (an error, not a traceback)."""
-        from .batch import solve_batch
-
         if getattr(self, "_recovering", False):
             raise KfcalError(f"the {self.opts.model} model cannot be fitted to this log: the filter's covariance "
                              "lost its positive definiteness even about the batch solution")
         self._recovering = True
         try:
-            prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
-            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
-                                         prior_cov=self.cov0)
-            self.passes.append({"after_event": len(self.events) - 1, "kind": "batch_linearization_point",
-                                "why": "the covariance lost its positive definiteness"})
-            self._merged_cache = ([], 0)
-            self._replay()
+            self._linearise_at_batch({"why": "the covariance lost its positive definiteness"})
         except np.linalg.LinAlgError:
             raise KfcalError(f"the {self.opts.model} model cannot be fitted to this log (the batch solver fails "
                              "too)") from None
         finally:
             self._recovering = False
+
+    def _linearise_at_batch(self, note: dict) -> None:
+        """theta_lin at the batch solver's (damped) solution of the data so far, and the data run again."""
+        from .batch import solve_batch
+
+        prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
+        self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
+                                     prior_cov=self.cov0)
+        self.passes.append({"after_event": len(self.events) - 1, "kind": "batch_linearization_point", **note})
+        self._merged_cache = ([], 0)
+        self._replay()
 
     def add(self, new_events: list, position_done: bool = True) -> bool:
         """Run events of a position (its move, anchor or contact, rest blocks); with ``position_done``
@@ -287,15 +290,9 @@ class OnlineFilter:
         d = self.drift()
         if d > opts.converged_sigma and not self.interrupted:
             # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
-            # (large residuals, e.g. the traditional model on a real cube): take the damped batch
-            # solution as the linearisation point; one pass about it stays there.
-            from .batch import solve_batch
-
-            prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
-            self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
-                                         prior_cov=self.cov0)
-            self.passes.append({"kind": "batch_linearization_point", "moved_sigma": d})
-            self._replay()
+            # (large residuals, e.g. the traditional model on a real cube): one pass about the damped
+            # batch solution stays there
+            self._linearise_at_batch({"why": "relinearisation did not converge", "moved_sigma": d})
             d = self.drift()
         self.passes.append({"kind": "converged" if d <= opts.converged_sigma else "not_converged", "moved_sigma": d})
         if self.interrupted:
