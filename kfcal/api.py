@@ -76,7 +76,16 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
         for i in range(len(prep.intervals)):
             show_position(viewer, prep.seq, prep.intervals, i)
     on_update, on_note = viewer_hooks(viewer)
-    eng, stats, passes = run_filter(prep, opts, on_update, on_note)
+    on_position = None
+    if viewer is not None and getattr(viewer, "guided", hasattr(viewer, "guidance")):
+        # the guidance as a followed run would have shown it, at each position's end
+        from .follow.guidance import Guide
+
+        guide = Guide(prep.seq)
+
+        def on_position(of, p):
+            viewer.guidance(guide.position_done(of, p, prep.intervals))
+    eng, stats, passes = run_filter(prep, opts, on_update, on_note, on_position)
     if viewer is not None:
         viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")

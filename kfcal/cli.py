@@ -35,7 +35,8 @@ def _calibrate(a) -> int:
     from kfcal.sequences.seqfile import load_sequence
 
     from .api import calibrate
-    from .progress import Progress, Tee, json_emitter
+    from .follow.earlystop import EarlyStop
+    from .progress import Progress, StatusLine, Tee, json_emitter
     from .runner import STOP, Options
 
     def stop(signum, frame):  # end at the next event and keep what the run has
@@ -56,14 +57,16 @@ def _calibrate(a) -> int:
         emit({"event": "start", "log": a.log})
     viewer = None
 
-    def make_viewer():
+    def make_viewer(rule):
+        """The viewer, its sigma / target series against ``rule``'s targets."""
         if not want_viewer:
             return None
         try:
             from kfcal.viz.rerun_stream import RerunStream
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
-        return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
+        return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve,
+                           targets=rule.state_targets())
 
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions)
     try:
@@ -73,18 +76,24 @@ def _calibrate(a) -> int:
             seq = load_sequence(a.sequence)
             es = EarlyStop.for_sequence(seq, _targets(a.target)) if a.early_stop else None
             fs = FollowSettings(idle_s=a.idle_timeout, early_stop=es, checkpoint=a.checkpoint, resume=a.resume)
-            viewer = make_viewer()
-            res = Follower(a.log, seq, opts, fs, viewer, on_event=emit or (None if quiet else _print_event)).run()
+            viewer = make_viewer(es or EarlyStop.for_sequence(seq))
+            status = None if emit or quiet else StatusLine(sys.stdout)
+            try:
+                res = Follower(a.log, seq, opts, fs, viewer,
+                               on_event=emit or (None if quiet else _event_printer(status))).run()
+            finally:
+                if status is not None:
+                    status.close()
         else:
             log = read_log(a.log, strict=a.strict, digest=digest)
             seq = load_sequence(a.sequence)
-            viewer = make_viewer()
+            viewer = make_viewer(EarlyStop.for_sequence(seq))
             prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \
                 Progress(len(log), len(seq.positions))
             v = Tee(viewer, prog) if (viewer or prog) else None
             res = calibrate(log, seq, model=a.model, method=a.method, viewer=v, options=opts)
     finally:
-        if viewer is not None:
+        if viewer is not None and not (a.rerun_serve and _interactive()):
             viewer.close()
     if a.rerun_save:
         res.extra["recording"] = str(Path(a.rerun_save).resolve())
@@ -99,10 +108,16 @@ def _calibrate(a) -> int:
         say("note: " + w)
     if emit:
         emit({"event": "done", "result": str(a.output), "complete": res.complete, "warnings": res.warnings})
+    rc = 0
     if not res.complete:
         print(f"kfcal: interrupted; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
-        return 130 if STOP.is_set() else 0
-    return 0
+        rc = 130 if STOP.is_set() else 0
+    if viewer is not None and a.rerun_serve and _interactive():
+        # the served viewer lives as long as this process: keep it for the user until Ctrl-C
+        print(f"the web viewer keeps serving this run at {viewer.url}; Ctrl-C to end", flush=True)
+        STOP.wait()
+        viewer.close()
+    return rc
 
 
 def _import_viewer():
@@ -127,14 +142,27 @@ def _targets(items) -> dict:
     return out
 
 
-def _print_event(d: dict) -> None:
-    if d["event"] == "position":
-        print(f"position {d['index']} ({d['face_on_slab']}, {d['face_on_block']}) at "
-              f"{d['t_start']:.1f}-{d['t_end']:.1f} s", flush=True)
-    elif d["event"] == "advice":
-        print(f"  next: position {d['index']} {tuple(d['next'])} ({len(d['open'])} states open)", flush=True)
-    elif d["event"] == "early_stop":
-        print(f"early stop after {d['positions']} positions at t={d['t']:.1f} s", flush=True)
+def _interactive() -> bool:
+    return sys.stdin.isatty() and sys.stdout.isatty()
+
+
+def _event_printer(status):
+    """A followed run's events on the terminal: lines, and the guidance as ``status`` (a
+    :class:`kfcal.progress.StatusLine`: one line rewritten in place on a terminal, plain lines at each
+    rest's start and end elsewhere)."""
+
+    def show(d: dict) -> None:
+        if d["event"] == "guidance":
+            status.show(d["text"], lasting=not d["refresh"])
+        elif d["event"] == "position":
+            status.print(f"position {d['index']} ({d['face_on_slab']}, {d['face_on_block']}) at "
+                         f"{d['t_start']:.1f}-{d['t_end']:.1f} s")
+        elif d["event"] == "advice":
+            status.print(f"  advisor: position {d['index']} {tuple(d['next'])} is the most informative still "
+                         f"to do ({len(d['open'])} states open)")
+        elif d["event"] == "early_stop":
+            status.print(f"early stop after {d['positions']} positions at t={d['t']:.1f} s")
+    return show
 
 
 def _view(a) -> int:
@@ -155,7 +183,16 @@ def _view(a) -> int:
     if exe is None:
         raise KfcalError("the rerun viewer is not installed: pip install 'kfcal[viz]'")
     cmd = [exe, "--serve-web", "--bind", "127.0.0.1", str(path)] if a.web else [exe, str(path)]
-    return subprocess.call(cmd)
+    if a.tab is None:
+        return subprocess.call(cmd)
+    import tempfile
+
+    from kfcal.viz.blueprint import blueprint
+
+    with tempfile.TemporaryDirectory(prefix="kfcal-view-") as d:  # the layout, opened on that tab
+        rbl = Path(d) / "layout.rbl"
+        blueprint(active=a.tab).save("kfcal", rbl)
+        return subprocess.call(cmd + [str(rbl)])
 
 
 def _show(a) -> int:
@@ -268,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("view", help="reopen a recording (.rrd) or a result's recording in the Rerun viewer")
     v.add_argument("path")
     v.add_argument("--web", action="store_true", help="serve it to a browser instead of spawning the viewer")
+    v.add_argument("--tab", choices=["Operator", "Convergence", "Estimates", "Health"],
+                   help="open on this tab (default: the recording's layout, on Operator)")
     v.set_defaults(func=_view)
     sh = sub.add_parser("show", help="print a result as a table")
     sh.add_argument("result")

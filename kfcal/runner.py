@@ -282,12 +282,15 @@ def split_by_position(events: list) -> list[list]:
     return groups
 
 
-def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None):
-    """The filter over a prepared log (see :class:`OnlineFilter`). Returns (engine, stats, passes)."""
+def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None, on_position=None):
+    """The filter over a prepared log (see :class:`OnlineFilter`). Returns (engine, stats, passes).
+    ``on_position(of, p)`` is called after each position p (0-based) with the filter."""
     of = OnlineFilter(prep.log, prep.seq, prep.noise, opts, on_update, on_note)
-    for group in split_by_position(prep.plan.events):
+    for p, group in enumerate(split_by_position(prep.plan.events)):
         if not of.add(group):
             break
+        if on_position is not None:
+            on_position(of, p)
     out = of.finish()
     prep.noise = of.noise  # the placement repeatability may have been estimated
     return out

@@ -107,7 +107,7 @@ def test_early_stop_48_rotation(tmp_path):
     res = load_result(d / "r.json")
     info = res.extra["follow"]
     assert info["stop_reason"] == "early_stop" and info["positions_done"] < 54
-    assert "next:" in p.stdout  # the advisor spoke after each position
+    assert "advisor:" in p.stdout  # the advisor spoke after each position
     truth = load_truth(d / "truth.json")
     z = (res.values - truth) / res.sigma
     assert np.abs(z).max() < 3, dict(zip(params.NAMES, np.round(z, 2)))

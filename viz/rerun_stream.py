@@ -1,50 +1,69 @@
-"""Live convergence in Rerun: each state's estimate with a +-3 sigma band, innovations, positions, the cube.
+"""Live convergence in Rerun: each state's estimate with a +-3 sigma band, how far it is from its
+target, the operator's guidance, innovations, positions, the cube.
 
 Imported only when a ``--rerun*`` option is given (rerun-sdk is optional).
 Streams are buffered and sent in blocks with ``send_columns`` (one call per
-entity per block), never one call per state per sample.
+entity per block of 256 updates, or of FLUSH_S seconds when updates come
+slowly, as when following a log), never one call per state per sample.
 
 Entities (units are the conventions'):
 - ``states/<group>/<name>``: Scalars [estimate, +3 sigma, -3 sigma];
-- ``innovations/<kind>``: Scalars [NIS / dof, gate / dof];
+- ``sigma_over_target/<group>/<name>``: Scalars log10(1 sigma / early-stop target), the 35 targeted
+  states; ``sigma_over_target/at_target``: the line at 0 (sigma = target);
+- ``estimates/<group>/<name>``: Scalars [change since the last position's end, +3 sigma, -3 sigma];
+- ``guidance``: TextDocument (markdown), rewritten at every position and while resting;
+- ``innovations/<kind>``: Scalars [NIS / dof, gate / dof]; ``innovations/rejected``: points on the
+  gate at the rest blocks it rejected;
 - ``motion``: Scalars 1 at rest, 0 moving; ``positions`` TextLog labels;
-- ``world/cube``: the cube in its attitude on the slab, faces numbered;
-- ``events``: TextLog (position matched, outlier rejected, relinearised, done).
+- ``world/cube``: the cube in its attitude on the slab, faces numbered; ``world/next``: ghosted, in the
+  next position;
+- ``events``: TextLog (position matched, outlier rejected, relinearised, advice, done).
 Timelines: ``imu_time`` (the log's own time, a duration) and ``position``.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from kfcal.models import params
-from kfcal.models.cube import NOMINAL_NORMALS
+from kfcal.models.cube import NOMINAL_NORMALS, contact_C_b_s
+from kfcal.models.slab import C_s_n
 
-TIME = "imu_time"
+from .blueprint import AT_TARGET, TIME, blueprint
+
 SEQ = "position"
 COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
           [227, 119, 194], [127, 127, 127], [188, 189, 34]]
+GHOST_OFFSET = [1.6, 0.0, 0.0]  # where the next position's cube is drawn, beside the cube (cube edges: 1)
+FLUSH_S = 0.5  # buffered updates are sent after this long at the latest (wall time, s): live plots keep up
+_NOMINAL = np.zeros(params.N_PARAMS)  # the cube is drawn ideal (its errors are arcseconds)
 
 
 def state_entity(name: str) -> str:
     return f"states/{params.GROUP_OF[name]}/{name}"
 
 
-def blueprint() -> rrb.Blueprint:
-    hide = rrb.PlotLegend(visible=False)  # 9 to 27 series a panel: names show on hover
-    whole = rrb.VisibleTimeRange(TIME, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
-    axis = rrb.TimeAxis(view_range=rrb.TimeRange(rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.infinite()))
-    views = [rrb.TimeSeriesView(origin=f"states/{g.key}", name=f"{g.title} [{g.unit}], ±3σ", plot_legend=hide,
-                                time_ranges=whole, axis_x=axis)
-             for g in params.GROUPS]
-    views += [rrb.TimeSeriesView(origin="innovations", name="normalised innovations NIS/dof, and the gate",
-                                 plot_legend=rrb.PlotLegend(corner="LeftTop"), time_ranges=whole, axis_x=axis),
-              rrb.TimeSeriesView(origin="motion", name="at rest (1) / moving (0)", plot_legend=hide,
-                                 time_ranges=whole, axis_x=axis),
-              rrb.Spatial3DView(origin="world", name="cube on the slab (faces numbered)"),
-              rrb.TextLogView(origin="events", name="events")]
-    return rrb.Blueprint(rrb.Grid(*views), rrb.TimePanel(timeline=TIME, state="collapsed"), collapse_panels=True)
+def ratio_entity(name: str) -> str:
+    return f"sigma_over_target/{params.GROUP_OF[name]}/{name}"
+
+
+def estimate_entity(name: str) -> str:
+    return f"estimates/{params.GROUP_OF[name]}/{name}"
+
+
+def _shades(base, n):
+    """n colours around a group's hue, dark to light: groups told apart by hue, their members by shade."""
+    import colorsys
+
+    h, _, v = colorsys.rgb_to_hsv(*(np.asarray(base) / 255.0))
+    out = []
+    for k in range(n):
+        f = k / max(1, n - 1) - 0.5  # -0.5 .. 0.5
+        rgb = colorsys.hsv_to_rgb((h + 0.08 * f) % 1.0, 0.85 - 0.5 * f, min(1.0, 0.75 * v + 0.6 * f + 0.15))
+        out.append([int(round(255 * c)) for c in rgb])
+    return out
 
 
 def _ns(t_s):
@@ -52,11 +71,28 @@ def _ns(t_s):
 
 
 class RerunStream:
-    """Buffers filter updates and sends them in blocks."""
+    """Buffers filter updates and sends them in blocks.
+
+    ``targets``: each parameter's early-stop target (1 sigma, display units;
+    NaN: not targeted), for the sigma / target series; by default the
+    default targets (:data:`kfcal.follow.earlystop.DEFAULT_TARGETS`).
+    ``serve``: a gRPC server and the web viewer on localhost (``grpc_port``,
+    ``web_port``); :attr:`url` is the address to open.
+    """
+
+    guided = True  # it shows the operator's guidance (kfcal.progress.NullViewer)
 
     def __init__(self, save: str | None = None, spawn: bool = False, connect: str | None = None,
-                 serve: bool = False, block: int = 256):
+                 serve: bool = False, block: int = 256, targets: np.ndarray | None = None,
+                 web_port: int | None = None, grpc_port: int | None = None):
+        if targets is None:
+            from kfcal.follow.earlystop import EarlyStop
+
+            targets = EarlyStop().state_targets()
+        self.targets = np.asarray(targets, dtype=float)
+        self.targeted = np.flatnonzero(~np.isnan(self.targets))
         self.rec = rr.RecordingStream("kfcal")
+        self.url = None
         bp = blueprint()
         if save:
             self.rec.save(save, default_blueprint=bp)
@@ -65,12 +101,20 @@ class RerunStream:
         elif connect:
             self.rec.connect_grpc(connect, default_blueprint=bp)
         elif serve:
-            url = self.rec.serve_grpc(default_blueprint=bp)
-            rr.serve_web_viewer(connect_to=url, open_browser=False)
-            print(f"Rerun web viewer serving {url}")
+            from urllib.parse import quote
+
+            grpc = self.rec.serve_grpc(grpc_port=grpc_port, default_blueprint=bp)
+            rr.serve_web_viewer(web_port=web_port, connect_to=grpc, open_browser=False)
+            self.url = f"http://127.0.0.1:{web_port or 9090}/?url={quote(grpc, safe='')}"
+            print(f"Rerun web viewer: {self.url}", flush=True)
         self.block = block
-        self.rows: list = []  # (t, position, values, sigmas)
+        self.rows: list = []  # (t, position, values, sigmas, values - reference)
         self.nis: dict = {}  # kind -> list of (t, position, nis/dof, gate/dof)
+        self.rejected: list = []  # (t, position, gate/dof) of the rest blocks the gate rejected
+        self.ref = (None, np.zeros(params.N_PARAMS), np.zeros(params.N_PARAMS))  # (position, reference, last values)
+        self.span = None  # True once the line at target has its first point
+        self.motion: set = set()  # (position, 1 | 0) logged on the motion timeline
+        self.flushed = time.monotonic()
         self._static_labels()
 
     def _static_labels(self):
@@ -78,21 +122,38 @@ class RerunStream:
             c = COLORS[i % len(COLORS)]
             self.rec.log(state_entity(n), rr.SeriesLines(names=[f"{n} [{u}]", f"{n} +3σ", f"{n} -3σ"],
                                                          colors=[c, c, c], widths=[2.0, 0.8, 0.8]), static=True)
+            self.rec.log(estimate_entity(n), rr.SeriesLines(
+                names=[f"{n}: change since the last position [{u}]", f"{n} +3σ", f"{n} -3σ"],
+                colors=[c, c, c], widths=[2.0, 0.8, 0.8]), static=True)
+        for gi, g in enumerate(params.GROUPS):
+            names = [n for n in g.names if not np.isnan(self.targets[params.INDEX[n]])]
+            for n, c in zip(names, _shades(COLORS[gi], len(names))):
+                self.rec.log(ratio_entity(n), rr.SeriesLines(names=[f"{n} log10(σ/target)"], colors=[c],
+                                                             widths=[1.5]), static=True)
+        self.rec.log(AT_TARGET, rr.SeriesLines(names=["at target (σ = target)"], colors=[[110, 110, 110]],
+                                               widths=[2.5]), static=True)
         self.rec.log("motion", rr.SeriesLines(names=["at rest"], colors=[[90, 90, 90]],
                                               interpolation_mode="StepAfter"), static=True)
         for part, c in (("accel", [31, 119, 180]), ("gyro", [214, 39, 40]), ("contact", [44, 160, 44])):
             self.rec.log(f"innovations/{part}", rr.SeriesLines(names=[f"{part} NIS/dof", f"{part} gate/dof"],
                                                                colors=[c, [120, 120, 120]], widths=[1.5, 0.8]),
                          static=True)
-        self.rec.log("world/slab", rr.Boxes3D(centers=[[0, 0, -0.55]], half_sizes=[[2.0, 2.0, 0.05]],
+        self.rec.log("innovations/rejected", rr.SeriesPoints(names=["rest block rejected by the gate"],
+                                                             colors=[[255, 60, 60]], markers=["Cross"],
+                                                             marker_sizes=[6.0]), static=True)
+        self.rec.log("world/slab", rr.Boxes3D(centers=[[0.8, -0.2, -0.55]], half_sizes=[[1.9, 1.2, 0.05]],
                                               colors=[[160, 160, 160]]), static=True)
-        self.rec.log("world/block", rr.Boxes3D(centers=[[0, -0.75, 0]], half_sizes=[[0.8, 0.1, 0.5]],
+        self.rec.log("world/block", rr.Boxes3D(centers=[[0.8, -0.75, 0]], half_sizes=[[1.6, 0.1, 0.5]],
                                                colors=[[120, 90, 60]]), static=True)
+        labels = [str(f) for f in range(1, 7)]
         self.rec.log("world/cube/body", rr.Boxes3D(half_sizes=[[0.5, 0.5, 0.5]], colors=[[70, 130, 180]],
                                                    fill_mode="solid"), static=True)
-        self.rec.log("world/cube/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=[str(f) for f in range(1, 7)],
-                                                     radii=0.04, colors=[[250, 250, 250]], show_labels=True),
-                     static=True)
+        self.rec.log("world/cube/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=labels, radii=0.04,
+                                                     colors=[[250, 250, 250]], show_labels=True), static=True)
+        self.rec.log("world/next/body", rr.Boxes3D(half_sizes=[[0.5, 0.5, 0.5]], colors=[[235, 140, 0]],
+                                                   fill_mode="MajorWireframe", radii=0.015), static=True)
+        self.rec.log("world/next/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=labels, radii=0.04,
+                                                     colors=[[235, 140, 0]], show_labels=True), static=True)
 
     # -- what the runner calls ------------------------------------------------------
     def set_time(self, t: float, position: int):
@@ -103,55 +164,98 @@ class RerunStream:
         self.set_time(t, position)
         self.rec.log("events", rr.TextLog(text, level=level))
 
+    def _motion(self, t: float, index: int, value: int):
+        if (index, value) not in self.motion:
+            self.motion.add((index, value))
+            self.set_time(t, index)
+            self.rec.log("motion", rr.Scalars(float(value)))
+
+    def _cube(self, path: str, C_b_s, translation=None):
+        self.rec.log(path, rr.Transform3D(mat3x3=C_b_s, translation=translation))
+
     def position(self, t0: float, t1: float, index: int, face_on_slab: int, face_on_block: int, C_b_n,
                  heading_rad: float = 0.0):
         """A rest: the motion timeline, its label and the cube's attitude (in slab axes)."""
-        self.set_time(t0, index)
+        self._motion(t0, index, 1)
         label = f"position {index + 1}: face {face_on_slab} on slab, face {face_on_block} on block"
-        self.rec.log("motion", rr.Scalars(1.0))
         self.rec.log("positions", rr.TextLog(label))
-        from kfcal.models.rotations import rot_z
-
-        C_b_s = rot_z(heading_rad).T @ np.asarray(C_b_n)  # show the cube in slab axes
-        self.rec.log("world/cube", rr.Transform3D(mat3x3=C_b_s))
+        self._cube("world/cube", C_s_n(_NOMINAL, heading_rad).T @ np.asarray(C_b_n))  # in slab axes
         self.rec.log("events", rr.TextLog(f"matched {label}"))
-        self.set_time(t1, index)
-        self.rec.log("motion", rr.Scalars(0.0))
+        self._motion(t1, index, 0)
+
+    def guidance(self, g):
+        """The operator's guidance (:class:`kfcal.follow.guidance.Guidance`): the document, the cube now
+        and, ghosted, in the next position; the rest's start on the motion timeline."""
+        p = g.index - 1
+        if g.phase == "resting":
+            self._motion(g.t - g.rest_s, p, 1)
+        self.set_time(g.t, p)
+        self.rec.log("guidance", rr.TextDocument(g.markdown(), media_type=rr.MediaType.MARKDOWN))
+        if g.refresh:
+            return
+        self._cube("world/cube", contact_C_b_s(_NOMINAL, *g.faces))  # an ideal cube, in slab axes
+        if g.next_faces is not None and g.phase != "done":
+            self._cube("world/next", contact_C_b_s(_NOMINAL, *g.next_faces), translation=GHOST_OFFSET)
+        else:
+            self.rec.log("world/next", rr.Transform3D(translation=[0.0, 0.0, -100.0]))  # nothing next: away
 
     def update(self, t: float, position: int, values: np.ndarray, sigmas: np.ndarray, kind: str,
                nis: dict, gate: float | None, accepted: bool):
-        self.rows.append((t, position, np.array(values), np.array(sigmas)))
+        self._row(t, position, values, sigmas)
         for part, v in nis.items():
             # the gate is on the 6-dof rest update; shown per 3-dof part as gate/6 for scale
             self.nis.setdefault(part, []).append((t, position, v / 3.0, (gate or np.nan) / 6.0))
         if not accepted:
+            self.rejected.append((t, position, (gate or np.nan) / 6.0))
             self.event(t, position, f"{kind} block at t={t:.1f} s rejected by the gate (NIS {sum(nis.values()):.1f})",
                        "WARN")
-        if len(self.rows) >= self.block:
+        if len(self.rows) >= self.block or time.monotonic() - self.flushed >= FLUSH_S:
             self.flush()
 
+    def _row(self, t, position, values, sigmas):
+        values = np.array(values, dtype=float)
+        pos, ref, last = self.ref
+        if position != pos:  # a new position: its changes are counted from the last one's end
+            ref = last
+        self.ref = (position, ref, values)
+        self.rows.append((t, position, values, np.array(sigmas, dtype=float), values - ref))
+
+    def _send(self, entity, t, pos, values):
+        idx = [rr.TimeColumn(TIME, duration=_ns(t)), rr.TimeColumn(SEQ, sequence=np.asarray(pos, dtype=int))]
+        self.rec.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+
     def flush(self):
+        self.flushed = time.monotonic()
         if self.rows:
             t = np.array([r[0] for r in self.rows])
             pos = np.array([r[1] for r in self.rows])
-            vals = np.array([r[2] for r in self.rows])
-            sig = np.array([r[3] for r in self.rows])
-            idx = [rr.TimeColumn(TIME, duration=_ns(t)), rr.TimeColumn(SEQ, sequence=pos)]
+            vals, sig, rel = (np.array([r[k] for r in self.rows]) for k in (2, 3, 4))
             for i, n in enumerate(params.NAMES):
-                band = np.column_stack([vals[:, i], vals[:, i] + 3 * sig[:, i], vals[:, i] - 3 * sig[:, i]])
-                self.rec.send_columns(state_entity(n), indexes=idx, columns=rr.Scalars.columns(scalars=band))
+                band = np.column_stack([vals[:, i] + 3 * sig[:, i] * k for k in (0, 1, -1)])
+                self._send(state_entity(n), t, pos, band)
+                self._send(estimate_entity(n), t, pos, np.column_stack([rel[:, i] + 3 * sig[:, i] * k
+                                                                        for k in (0, 1, -1)]))
+            with np.errstate(divide="ignore"):
+                ratio = np.log10(sig[:, self.targeted] / self.targets[self.targeted])
+            for j, i in enumerate(self.targeted):
+                self._send(ratio_entity(params.NAMES[i]), t, pos, ratio[:, j])
+            ends = [0, len(t) - 1] if self.span is None else [len(t) - 1]  # the line at 0 spans the data
+            self.span = True
+            self._send(AT_TARGET, t[ends], pos[ends], np.zeros(len(ends)))
             self.rows = []
         for part, rows in self.nis.items():
             if rows:
                 a = np.array(rows, dtype=float)
-                idx = [rr.TimeColumn(TIME, duration=_ns(a[:, 0])), rr.TimeColumn(SEQ, sequence=a[:, 1].astype(int))]
-                self.rec.send_columns(f"innovations/{part}", indexes=idx,
-                                      columns=rr.Scalars.columns(scalars=a[:, 2:4]))
+                self._send(f"innovations/{part}", a[:, 0], a[:, 1].astype(int), a[:, 2:4])
                 self.nis[part] = []
+        if self.rejected:
+            a = np.array(self.rejected, dtype=float)
+            self._send("innovations/rejected", a[:, 0], a[:, 1].astype(int), a[:, 2])
+            self.rejected = []
 
     def final(self, t: float, position: int, values, sigmas, text: str):
         """The result after relinearisation, as the last row of every state."""
-        self.rows.append((t, position, np.array(values), np.array(sigmas)))
+        self._row(t, position, values, sigmas)
         self.flush()
         self.event(t, position, text)
         self.rec.flush()
@@ -170,7 +274,7 @@ def read_states(path: str) -> dict:
     for ch in RrdReader(path).stream():
         rb = ch.to_record_batch()
         cols = rb.schema.names
-        e = out.setdefault(ch.entity_path, {"time_ns": [], "scalars": [], "names": None, "text": []})
+        e = out.setdefault(ch.entity_path, {"time_ns": [], "scalars": [], "names": None, "text": [], "documents": []})
         if "SeriesLines:names" in cols:
             e["names"] = rb.column("SeriesLines:names").to_pylist()[0]
         if "Scalars:scalars" in cols and TIME in cols:
@@ -178,6 +282,8 @@ def read_states(path: str) -> dict:
             e["scalars"] += rb.column("Scalars:scalars").to_pylist()
         if "TextLog:text" in cols:
             e["text"] += [x[0] for x in rb.column("TextLog:text").to_pylist()]
+        if "TextDocument:text" in cols:
+            e["documents"] += [x[0] for x in rb.column("TextDocument:text").to_pylist()]
     for e in out.values():
         if e["time_ns"]:
             order = np.argsort(e["time_ns"], kind="stable")

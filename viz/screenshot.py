@@ -1,35 +1,144 @@
-"""Remake the README's screenshot: serve a recording to the web viewer, photograph it headless.
+"""Remake the README's screenshots of the viewer, in headless Chromium, from the real command line:
 
-    python -m kfcal.viz.screenshot demo/rec.rrd viz/viewer.png
+    python -m kfcal.viz.screenshot [OUT_DIR]          # OUT_DIR: viz (the README's)
 
-Needs Debian's chromium (apt-get install chromium) and npm's playwright-core
-(npm install playwright-core, in this folder or on NODE_PATH).
+1. Operator tab, live: the demo log (``kfcal simulate``) is written into a
+   file gradually while ``kfcal calibrate --follow --early-stop
+   --rerun-serve`` follows it; the writer holds in the middle of position
+   PAUSE_POSITION's rest, and the served web viewer is photographed there
+   (OUT_DIR/operator.png); then the log is completed and the run stops early.
+2. Convergence tab, replayed: the same log followed with ``--rerun-save``,
+   reopened with ``kfcal view --web REC --tab Convergence`` and photographed
+   at its end (OUT_DIR/convergence.png).  The Estimates and Health tabs are
+   photographed too, into the work folder (for a look, not the README).
+
+Needs Debian's chromium (``apt-get install chromium``) and npm's
+playwright-core (``npm install playwright-core`` in a folder on NODE_PATH),
+and the viewer's default ports (web 9090, gRPC 9876) free.
 """
 from __future__ import annotations
 
+import json
 import os
-import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
+PAUSE_POSITION = 18  # 1-based: face 2 on the slab, and the next move is a tumble onto face 3
+PAUSE_INTO_REST_S = 15.0  # how far into that rest the writer holds, s
+WEB_PORT, GRPC_PORT = 9090, 9876  # the web viewer's and gRPC server's defaults (rerun's)
+VIEW = (1600, 1000)  # browser viewport, px
+SETTLE_MS = 20000  # after the viewer exists: time for the data and the first frames, ms
 
-def main(rrd: str, out: str, web_port: int = 9090, grpc_port: int = 9877, wait_ms: int = 25000) -> int:
-    exe = shutil.which("rerun")
-    server = subprocess.Popen([exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-                               "--port", str(grpc_port), rrd], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              start_new_session=True)
+
+def _cli(*args, **kw):
+    return [sys.executable, "-m", "kfcal", *map(str, args)]
+
+
+def _free(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def photograph(url: str, out: Path, settle_ms: int = SETTLE_MS) -> None:
+    """The page at ``url`` (a Rerun web viewer) in headless Chromium, to ``out`` (PNG)."""
+    url += "&persist=false&renderer=webgl"  # no stored layout; WebGPU on the software adapter crashes
+    js = Path(__file__).with_name("screenshot.js")
+    rc = subprocess.call(["node", str(js), url, str(out), str(settle_ms), str(VIEW[0]), str(VIEW[1])])
+    if rc:
+        raise SystemExit(f"screenshot of {url} failed (exit {rc}): is playwright-core on NODE_PATH?")
+
+
+def _stop(p: subprocess.Popen):
+    """End a process this script started (in its own session), by its group."""
+    if p.poll() is None:
+        os.killpg(p.pid, signal.SIGTERM)
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+
+
+def live_operator(work: Path, out: Path) -> None:
+    log, seq = work / "log.csv", work / "sequence.toml"
+    iv = json.loads((work / "truth.json").read_text())["static_intervals_s"][PAUSE_POSITION - 1]
+    t_pause = iv[0] + PAUSE_INTO_REST_S
+    data = log.read_bytes()
+    cut = data.index(b"\n") + 1  # the header, then whole lines up to t_pause
+    while cut < len(data) and float(data[cut:data.index(b",", cut)]) < t_pause:
+        cut = data.index(b"\n", cut) + 1
+    live = work / "live.csv"
+    live.write_bytes(b"")
+    p = subprocess.Popen(_cli("calibrate", live, "--sequence", seq, "-o", work / "live.json", "--follow",
+                              "--early-stop", "--idle-timeout", "300", "--rerun-serve"),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    seen = {"url": None, "paused": threading.Event(), "lines": []}
+
+    def read():
+        for line in p.stdout:
+            seen["lines"].append(line)
+            if line.startswith("Rerun web viewer: "):
+                seen["url"] = line.split(": ", 1)[1].strip()
+            if line.startswith(f"pos {PAUSE_POSITION}/") and "resting" in line:
+                seen["paused"].set()
+
+    threading.Thread(target=read, daemon=True).start()
     try:
-        time.sleep(4)
-        url = (f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
-               "&persist=false&renderer=webgl")
-        js = Path(__file__).with_name("screenshot.js")
-        return subprocess.call(["node", str(js), url, out, str(wait_ms)], env={**os.environ})
+        with open(live, "ab") as f:
+            step = 1 << 20
+            for k in range(0, cut, step):  # a logger writing a few MB a second
+                f.write(data[k:min(k + step, cut)])
+                f.flush()
+                time.sleep(0.05)
+            if not seen["paused"].wait(timeout=120):
+                raise SystemExit("the follower did not reach the pause:\n" + "".join(seen["lines"][-20:]))
+            time.sleep(3.0)  # a refresh or two of the rest's guidance
+            photograph(seen["url"], out)
+            f.write(data[cut:])
+        p.wait(timeout=300)
+        if p.returncode:
+            raise SystemExit("the followed run failed:\n" + "".join(seen["lines"][-20:]))
     finally:
-        os.killpg(server.pid, signal.SIGTERM)
+        _stop(p)
+
+
+def replay_tabs(work: Path, out: Path) -> None:
+    rec = work / "rec.rrd"
+    subprocess.run(_cli("calibrate", work / "log.csv", "--sequence", work / "sequence.toml", "-o", work / "r.json",
+                        "--follow", "--early-stop", "--idle-timeout", "1", "--quiet", "--rerun-save", rec), check=True)
+    url = (f"http://127.0.0.1:{WEB_PORT}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{GRPC_PORT}%2Fproxy")
+    for tab, dest in (("Convergence", out), ("Estimates", work / "estimates.png"), ("Health", work / "health.png")):
+        v = subprocess.Popen(_cli("view", "--web", rec, "--tab", tab), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, start_new_session=True)
+        try:
+            time.sleep(4)
+            photograph(url, dest)
+        finally:
+            _stop(v)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    out = Path(argv[0] if argv else "viz")
+    busy = [p for p in (WEB_PORT, GRPC_PORT) if not _free(p)]
+    if busy:
+        raise SystemExit(f"ports {busy} are in use: the viewer needs them")
+    with tempfile.TemporaryDirectory(prefix="kfcal-shots-") as d:
+        work = Path(d)
+        subprocess.run(_cli("simulate", work), check=True, stdout=subprocess.DEVNULL)
+        live_operator(work, out / "operator.png")
+        replay_tabs(work, out / "convergence.png")
+        for name in ("estimates.png", "health.png"):  # kept beside the README's for a look
+            (work / name).replace(Path(tempfile.gettempdir()) / f"kfcal-{name}")
+    print(f"wrote {out / 'operator.png'}, {out / 'convergence.png'} "
+          f"(and the Estimates and Health tabs in {tempfile.gettempdir()}/kfcal-*.png)")
+    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(*sys.argv[1:3]))
+    sys.exit(main())

@@ -1,21 +1,90 @@
-"""The next-position advisor: which position still to do adds most information to the open states."""
+"""The next-position advisor and the covariance predictions of the operator's guidance.
+
+All of them project the filter's current covariance through the same model
+updates the filter runs (a move's attitude transition, the contact, a
+rest's accelerometer and gyro means), with no data: what the next positions
+would give, not what they gave.
+"""
 from __future__ import annotations
 
 import numpy as np
 
+from kfcal.models import params
 from kfcal.models.contact import position_attitude
 from kfcal.models.earth import omega_ie_n
+from kfcal.models.rotations import log_so3
 from kfcal.sequences.seqfile import Sequence
 
 from ..measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
 from .. import state
-from ..filter import PLACEMENT_FLOOR_ARCSEC
+from ..filter import _GYRO_DISPLAY, PLACEMENT_FLOOR_ARCSEC, _transition
+from ..plan import Noise
 from ..runner import OnlineFilter
 
 
 # The attitude before a position's contact, arcsec^2: the advisor looks at what the rest and contact
 # add to the parameters, so the attitude starts unknown (a million arcsec: far wider than any contact).
 FRESH_ATTITUDE_VAR = 1e12
+MOVE_STEPS = 64  # gyro increments of a predicted move (a constant-rate rotation: G and Q converge by far)
+# Rest lengths the guidance compares, s: from 5 s (above the detector's shortest rest, 3 s and its two
+# 0.5 s trims) to 5 min (longer than any procedure's rest on a cube)
+REST_GRID_S = (5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 90.0, 120.0, 180.0, 300.0)
+
+
+def _update(P: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The covariance after a measurement of Jacobian H and noise R."""
+    S = H @ P @ H.T + R
+    K = np.linalg.solve(S, H @ P).T
+    P = P - K @ H @ P
+    return 0.5 * (P + P.T)
+
+
+def _HR(m):
+    return m.H(np.zeros(state.N)), m.R
+
+
+def _contact(theta, noise: Noise, seq: Sequence, q):
+    """(H, R) of position q's contact, linearised at theta."""
+    site = seq.site
+    C = position_attitude(theta, site.heading_rad, *q)
+    return _HR(ContactMeasurement(C, theta, site.heading_rad, *q, max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)))
+
+
+def _rest(theta, noise: Noise, seq: Sequence, q, rest_s: float = 1.0):
+    """(H, R) of a rest of ``rest_s`` seconds at q: its accelerometer and gyro means (white noise / rest_s)."""
+    site = seq.site
+    C = position_attitude(theta, site.heading_rad, *q)
+    g_n = np.array([0.0, 0.0, site.gravity_mps2])
+    return _HR(RestMeasurement(
+        StaticMeasurement("accel", g_n, C, theta, np.zeros(3), np.diag(noise.accel_psd) / rest_s),
+        StaticMeasurement("gyro", omega_ie_n(site.latitude_rad), C, theta, np.zeros(3),
+                          np.diag(noise.gyro_psd) / rest_s)))
+
+
+def _move(theta, noise: Noise, seq: Sequence, q_from, q_to, move_s: float):
+    """(A, G, Q) of the move from q_from to q_to in the filter's state units (as
+    :meth:`FastEngine.propagate` applies them): a constant-rate rotation about the axis of the nominal
+    relative attitude, in ``move_s`` seconds."""
+    from kfcal.models.attitude import compose, move_sums
+
+    site = seq.site
+    C0 = position_attitude(theta, site.heading_rad, *q_from)
+    C1 = position_attitude(theta, site.heading_rad, *q_to)
+    dt = move_s / MOVE_STEPS
+    dtheta = np.tile(log_so3(C0.T @ C1) / MOVE_STEPS, (MOVE_STEPS, 1))  # body-frame increments, rad
+    _, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.gyro_psd), MOVE_STEPS, dt, C0,
+                         omega_ie_n(site.latitude_rad))
+    return A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2
+
+
+def _propagate(P, move) -> np.ndarray:
+    P = P.copy()
+    _transition(np.zeros(state.N), P, *move, state.GYRO.start)
+    return P
+
+
+def _sigma(P) -> np.ndarray:
+    return np.sqrt(np.maximum(np.diag(P)[state.PAR], 0.0))
 
 
 def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s: float = 30.0) -> list:
@@ -27,12 +96,9 @@ def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s
     turn that leads there is not counted).  Returns [(gain, index, position)].
     """
     eng, noise = of.eng, of.noise
-    site = seq.site
     idx = [state.INDEX[n] for n in open_states]
     if not idx:
         return []
-    g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    w_ie = omega_ie_n(site.latitude_rad)
     out = []
     seen = set()
     for j in range(done, len(seq.positions)):
@@ -40,20 +106,85 @@ def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s
         if q in seen:
             continue
         seen.add(q)
-        C = position_attitude(eng.theta, site.heading_rad, *q)
         P = eng.P.copy()
         P[state.ATT, :] = 0.0
         P[:, state.ATT] = 0.0
         P[state.ATT, state.ATT] = np.eye(3) * FRESH_ATTITUDE_VAR  # a fresh attitude: the contact fixes it
-        for m in (ContactMeasurement(C, eng.theta, site.heading_rad, *q, max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)),
-                  RestMeasurement(StaticMeasurement("accel", g_n, C, eng.theta, np.zeros(3),
-                                                    np.diag(noise.accel_psd) / rest_s),
-                                  StaticMeasurement("gyro", w_ie, C, eng.theta, np.zeros(3),
-                                                    np.diag(noise.gyro_psd) / rest_s))):
-            H = m.H(np.zeros(state.N))
-            S = H @ P @ H.T + m.R
-            K = np.linalg.solve(S, H @ P).T
-            P = P - K @ H @ P
+        P = _update(_update(P, *_contact(eng.theta, noise, seq, q)), *_rest(eng.theta, noise, seq, q, rest_s))
         before, after = np.diag(eng.P)[idx], np.maximum(np.diag(P)[idx], 1e-300)
         out.append((float(0.5 * np.sum(np.log(before / after))), j, q))
     return sorted(out, reverse=True)
+
+
+
+class Ahead:
+    """The positions still to do, from the filter's state now: their moves', contacts' and rests' model
+    updates, linearised once at the current estimate (they do not depend on the rests' lengths).
+
+    ``done``: positions finished (0-based index of the next one); ``resting``: position ``done`` has
+    begun its rest (its contact is in the covariance, none of its rest); ``move_s``: each move's
+    duration, s.  :meth:`run` projects the covariance through them for a given rest length.
+    """
+
+    def __init__(self, eng, noise: Noise, seq: Sequence, done: int, move_s: float, resting: bool = False):
+        theta = eng.theta
+        self.P0, self.seq, self.done, self.move_s = eng.P, seq, done, move_s
+        self.steps = []  # per position j >= done: (move (A, G, Q) and contact (H, R), or None; rest (H, R) of 1 s)
+        for j in range(done, len(seq.positions)):
+            q = tuple(seq.positions[j])
+            arrive = None
+            if j > 0 and not (resting and j == done):
+                arrive = (_move(theta, noise, seq, seq.positions[j - 1], q, move_s), _contact(theta, noise, seq, q))
+            self.steps.append((q, arrive, _rest(theta, noise, seq, q)))
+
+    def project(self, rest_s: float):
+        """The positions still to do with rests of ``rest_s`` s: yields (position, its time from now, s,
+        the parameters' sigmas after it, display units) for each in turn."""
+        P, t = self.P0, 0.0
+        for q, arrive, (H, R1) in self.steps:
+            if arrive is not None:
+                P = _update(_propagate(P, arrive[0]), *arrive[1])
+                t += self.move_s
+            P = _update(P, H, R1 / rest_s)
+            t += rest_s
+            yield q, t, _sigma(P)
+
+    def run(self, rule, history: list, fixed: np.ndarray, rest_s: float) -> dict:
+        """When ``rule`` would be met with rests of ``rest_s`` s; ``history``: the sigmas (display units)
+        after each finished position.  Returns {"positions": positions to finish until then (counting
+        the current one), or None if not within the sequence; "seconds": log time until then (or to the
+        sequence's end) from now (from the rest's start when resting); "at": the 1-based position that
+        meets it, or None; "excess": the sum over the states still open then of log(sigma / target)}."""
+        hist, t, st = list(history), 0.0, None
+        faces = {self.seq.positions[i][0] for i in range(self.done)}
+        for k, (q, t, sigma) in enumerate(self.project(rest_s)):
+            hist.append(sigma)
+            faces.add(q[0])
+            st = rule.status(hist, fixed, faces)
+            if st["stop"]:
+                return {"positions": k + 1, "seconds": t, "at": self.done + k + 1, "excess": 0.0}
+        tgt = rule.state_targets()
+        idx = [params.INDEX[n] for n in (st["open"] if st else [])]
+        excess = float(np.sum(np.log(hist[-1][idx] / tgt[idx]))) if idx else 0.0
+        return {"positions": None, "seconds": t, "at": None, "excess": excess}
+
+
+def predict_stop(eng, noise: Noise, seq: Sequence, rule, history: list, fixed: np.ndarray, done: int,
+                 rest_s: float, move_s: float, resting: bool = False) -> dict:
+    """When the early-stop ``rule`` would be met if the sequence went on at this pace (rests of
+    ``rest_s`` s, moves of ``move_s`` s), from the filter's state ``eng`` after ``done`` positions
+    (see :class:`Ahead` and :meth:`Ahead.run`)."""
+    return Ahead(eng, noise, seq, done, move_s, resting).run(rule, history, fixed, rest_s)
+
+
+def best_rest(ahead: Ahead, rule, history: list, fixed: np.ndarray, grid=REST_GRID_S) -> tuple[float, dict]:
+    """The rest length (one for every position still to do, from ``grid``, s) that reaches the early
+    stop soonest in log time; if none reaches it within the sequence, the one that leaves the open
+    states nearest their targets at its end (ties: the shortest).  Returns (rest s, its prediction)."""
+    runs = [(T, ahead.run(rule, history, fixed, T)) for T in grid]
+    reach = [(r["seconds"], T, r) for T, r in runs if r["positions"] is not None]
+    if reach:
+        _, T, r = min(reach, key=lambda x: (x[0], x[1]))
+    else:
+        T, r = min(runs, key=lambda x: (round(x[1]["excess"], 6), x[0]))
+    return T, r

@@ -34,6 +34,9 @@ from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_
 from .advisor import advise
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
 from .earlystop import EarlyStop
+from .guidance import Guide
+
+GUIDANCE_PERIOD_S = 2.0  # the guidance is rewritten at most this often while a rest goes on (log time, s)
 
 
 def _warm_up():
@@ -114,6 +117,10 @@ class Follower:
         self.noise_done: dict = {}  # position -> noise_terms of its rest, whose samples were given back
         self.held = {"max": 0, "before": 0}  # samples held in memory: the most, and before the last release
         self.live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample
+        # the operator's guidance, against the early-stop rule in force (the default targets without one)
+        self.guide = Guide(seq, fs.early_stop, stops=fs.early_stop is not None)
+        self.advice = None  # the advisor's best (index, position) after the last position
+        self.shown_t = -np.inf  # log time of the last guidance shown
         if state is not None:
             self._resume(state)
 
@@ -162,7 +169,10 @@ class Follower:
             self.reanchored.append(p)
         self.of.log = log
         self.live["p"], self.live["next"] = p, iv.i0
-        return self.of.add([e for e in ev if e[0] != "static"], position_done=False)
+        ok = self.of.add([e for e in ev if e[0] != "static"], position_done=False)
+        if ok:
+            self._show(self.guide.rest_started(self.of, p, self.intervals, iv.t1))
+        return ok
 
     def _rest_blocks(self, iv, final: bool) -> bool:
         """Blocks of the current rest not yet used: the complete ones while it goes on, all at its end."""
@@ -180,7 +190,16 @@ class Follower:
         ok = self.of.add(blocks, position_done=final)
         if blocks:
             self.latencies.append(time.monotonic() - tic)
+        if ok and not final and iv.t1 - self.shown_t >= GUIDANCE_PERIOD_S:  # the rest so far, as the log grows
+            self._show(self.guide.resting(iv.t1))
         return ok
+
+    def _show(self, g):
+        """The guidance to the viewer and as an event (the CLI prints it)."""
+        self.shown_t = g.t
+        if self.viewer is not None:
+            self.viewer.guidance(g)
+        self.emit(g.to_event())
 
     def _forget_rest(self, p):
         """A finished rest: keep what the rest of the run needs of it (its blocks are in the filter's
@@ -212,6 +231,7 @@ class Follower:
         self.early = early = self.fs.early_stop.status(of.sigma_history, of.fixed,
                                                        {seq.positions[i][0] for i in range(n)})
         adv = advise(of, seq, n, early["open"]) if not early["stop"] else []
+        self.advice = (adv[0][1] + 1, adv[0][2]) if adv else None
         if adv:
             g, j, q = adv[0]
             self.emit({"event": "advice", "next": list(q), "index": j + 1, "gain": g, "open": early["open"]})
@@ -258,7 +278,9 @@ class Follower:
             self.search = end_raw + 1
             if not self._end_rest(iv):
                 return "interrupted"
-            if self.fs.early_stop is not None and self._early_stop_and_advice(iv):
+            stop = self.fs.early_stop is not None and self._early_stop_and_advice(iv)
+            self._show(self.guide.position_done(self.of, len(self.intervals) - 1, self.intervals, self.advice))
+            if stop:
                 return "early_stop"
             if self.fs.checkpoint:
                 self._checkpoint()
