@@ -83,17 +83,17 @@ def test_followed_early_stop_recording_guidance_and_sigma_over_target(tmp_path):
     seq = load_sequence(d / "sequence.toml")
     for k in range(1, n + 1):
         mine = [x for x in docs if x.startswith(f"## Position {k} of {total}:")]
-        assert any("**At rest:" in x for x in mine) and any("**Rest ended**" in x or "# Done" in x for x in mine), k
+        assert any("### At rest:" in x for x in mine) and any("### Rest ended" in x or "# Done" in x for x in mine), k
         if k < n:  # the next move in words, as the terminal printed it
             a, b = seq.positions[k - 1], seq.positions[k]
-            assert any(f"**Next, position {k + 1}:** {describe_move(a, b)}" in x for x in mine), k
+            assert any(f"### Next, position {k + 1}: {describe_move(a, b)}" in x for x in mine), k
             printed = [ln for ln in out.splitlines() if ln.startswith(f"pos {k}/{total} ") and " done " in ln]
             assert len(printed) == 1 and f"next {k + 1}: {describe_move(a, b, short=True)}" in printed[0], k
     assert docs[-1].startswith(f"## Position {n} of {total}") and "Done: the early-stop rule is met" in docs[-1]
     assert out.splitlines()[-1].startswith("note:") and any(
         ln.startswith(f"pos {n}/{total} ") and "early-stop rule met: stop tumbling" in ln for ln in out.splitlines())
     # the predicted early stop, once the log has shown a rest and a move, is the position the run stopped at
-    ends = [x for x in docs if "**Rest ended**" in x]
+    ends = [x for x in docs if "### Rest ended" in x]
     predicted = [int(m.group(1)) for x in ends for m in [re.search(r"predicted after position (\d+)", x)] if m]
     assert len(predicted) == n - 1 and all(abs(q - n) <= 1 for q in predicted[1:]), predicted
     # the cube now and, ghosted, in the next position

@@ -187,7 +187,8 @@ class RerunStream:
         """The operator's guidance (:class:`kfcal.follow.guidance.Guidance`): the document, the cube now
         and, ghosted, in the next position; the rest's start on the motion timeline."""
         p = g.index - 1
-        if g.phase == "resting":
+        if g.phase == "resting":  # a followed log: the plots as current as the document
+            self.flush()
             self._motion(g.t - g.rest_s, p, 1)
         self.set_time(g.t, p)
         self.rec.log("guidance", rr.TextDocument(g.markdown(), media_type=rr.MediaType.MARKDOWN))

@@ -130,12 +130,19 @@ class Ahead:
         theta = eng.theta
         self.P0, self.seq, self.done, self.move_s = eng.P, seq, done, move_s
         self.steps = []  # per position j >= done: (move (A, G, Q) and contact (H, R), or None; rest (H, R) of 1 s)
+        moves, contacts, rests = {}, {}, {}  # a sequence comes back to the same positions and moves
         for j in range(done, len(seq.positions)):
-            q = tuple(seq.positions[j])
+            p, q = tuple(seq.positions[j - 1]), tuple(seq.positions[j])
             arrive = None
             if j > 0 and not (resting and j == done):
-                arrive = (_move(theta, noise, seq, seq.positions[j - 1], q, move_s), _contact(theta, noise, seq, q))
-            self.steps.append((q, arrive, _rest(theta, noise, seq, q)))
+                if (p, q) not in moves:
+                    moves[p, q] = _move(theta, noise, seq, p, q, move_s)
+                if q not in contacts:
+                    contacts[q] = _contact(theta, noise, seq, q)
+                arrive = (moves[p, q], contacts[q])
+            if q not in rests:
+                rests[q] = _rest(theta, noise, seq, q)
+            self.steps.append((q, arrive, rests[q]))
 
     def project(self, rest_s: float):
         """The positions still to do with rests of ``rest_s`` s: yields (position, its time from now, s,
@@ -149,15 +156,18 @@ class Ahead:
             t += rest_s
             yield q, t, _sigma(P)
 
-    def run(self, rule, history: list, fixed: np.ndarray, rest_s: float) -> dict:
+    def run(self, rule, history: list, fixed: np.ndarray, rest_s: float, give_up_s: float = np.inf) -> dict | None:
         """When ``rule`` would be met with rests of ``rest_s`` s; ``history``: the sigmas (display units)
         after each finished position.  Returns {"positions": positions to finish until then (counting
         the current one), or None if not within the sequence; "seconds": log time until then (or to the
         sequence's end) from now (from the rest's start when resting); "at": the 1-based position that
-        meets it, or None; "excess": the sum over the states still open then of log(sigma / target)}."""
+        meets it, or None; "excess": the sum over the states still open then of log(sigma / target)};
+        None once more than ``give_up_s`` would pass first."""
         hist, t, st = list(history), 0.0, None
         faces = {self.seq.positions[i][0] for i in range(self.done)}
         for k, (q, t, sigma) in enumerate(self.project(rest_s)):
+            if t > give_up_s:
+                return None
             hist.append(sigma)
             faces.add(q[0])
             st = rule.status(hist, fixed, faces)
@@ -181,10 +191,12 @@ def best_rest(ahead: Ahead, rule, history: list, fixed: np.ndarray, grid=REST_GR
     """The rest length (one for every position still to do, from ``grid``, s) that reaches the early
     stop soonest in log time; if none reaches it within the sequence, the one that leaves the open
     states nearest their targets at its end (ties: the shortest).  Returns (rest s, its prediction)."""
-    runs = [(T, ahead.run(rule, history, fixed, T)) for T in grid]
-    reach = [(r["seconds"], T, r) for T, r in runs if r["positions"] is not None]
-    if reach:
-        _, T, r = min(reach, key=lambda x: (x[0], x[1]))
-    else:
-        T, r = min(runs, key=lambda x: (round(x[1]["excess"], 6), x[0]))
-    return T, r
+    best, runs = None, []
+    for T in sorted(grid):  # a run that would take longer than the best so far is cut short
+        r = ahead.run(rule, history, fixed, T, give_up_s=best[1]["seconds"] if best else np.inf)
+        if r is None:
+            continue
+        runs.append((T, r))
+        if r["positions"] is not None and (best is None or r["seconds"] < best[1]["seconds"]):
+            best = (T, r)
+    return best or min(runs, key=lambda x: (round(x[1]["excess"], 6), x[0]))

@@ -138,7 +138,7 @@ class Guidance:
         """The viewer's document."""
         a, b = self.faces
         out = [f"## Position {self.index} of {self.total}: face {a} on the slab, face {b} against the block", ""]
-        need = f" of the **{_dur(self.rest_needed_s)}** it needs" if self.rest_needed_s is not None else ""
+        need = f" of the {_dur(self.rest_needed_s)} it needs" if self.rest_needed_s is not None else ""
         if self.phase == "done":
             why = ("the early-stop rule is met" if self.stop == "early_stop" else "the sequence is complete")
             out += [f"# Done: {why}. Stop tumbling.", ""]
@@ -146,16 +146,17 @@ class Guidance:
                 out += [f"Settled short of their targets (weakly observable from this scheme): "
                         f"{', '.join(self.settled_short)}.", ""]
             return "\n".join(out)
+        # the two lines the person at the cube reads from a distance, as headings
         if self.phase == "resting":
-            out += [f"**At rest: {_dur(self.rest_s)}**{need}." + (" **Enough: move on when ready.**"
+            out += [f"### At rest: {_dur(self.rest_s)}{need}." + (" Enough: move on when ready."
                                                                   if self.rested_enough else ""), ""]
         else:
-            out += [f"**Rest ended** after {_dur(self.rest_s)}" +
+            out += [f"### Rest ended after {_dur(self.rest_s)}" +
                     (f" (it needed {_dur(self.rest_needed_s)})." if self.rest_needed_s is not None else "."), ""]
         if self.next_index is not None:
-            then = (f"; rest there at least **{_dur(self.next_rest_needed_s)}**"
+            then = (f"; rest there at least {_dur(self.next_rest_needed_s)}"
                     if self.phase == "moving" and self.next_rest_needed_s is not None else "")
-            out += [f"**Next, position {self.next_index}:** {self.next_move}{then}.", ""]
+            out += [f"### Next, position {self.next_index}: {self.next_move}{then}.", ""]
         named = ", ".join(f"{n} {_ratio(r)}×" for n, r in list(self.ratios.items())[:SHOWN_OPEN])
         more = len(self.open) - SHOWN_OPEN
         out += [f"**Still open: {len(self.open)} of {self.targeted}** targeted states (σ / target)"
