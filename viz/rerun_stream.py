@@ -3,8 +3,9 @@ target, the operator's guidance, innovations, positions, the cube.
 
 Imported only when a ``--rerun*`` option is given (rerun-sdk is optional).
 Streams are buffered and sent in blocks with ``send_columns`` (one call per
-entity per block of 256 updates, or of FLUSH_S seconds when updates come
-slowly, as when following a log), never one call per state per sample.
+entity per block of 256 updates; what waits longer than FLUSH_S, as when
+following a log, is sent by a timer thread), never one call per state per
+sample.
 
 Entities (units are the conventions'):
 - ``states/<group>/<name>``: Scalars [estimate, +3 sigma, -3 sigma];
@@ -22,6 +23,7 @@ Timelines: ``imu_time`` (the log's own time, a duration) and ``position``.
 """
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -37,7 +39,7 @@ SEQ = "position"
 COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
           [227, 119, 194], [127, 127, 127], [188, 189, 34]]
 GHOST_OFFSET = [1.6, 0.0, 0.0]  # where the next position's cube is drawn, beside the cube (cube edges: 1)
-FLUSH_S = 0.5  # buffered updates are sent after this long at the latest (wall time, s): live plots keep up
+FLUSH_S = 1.0  # buffered updates are sent after this long at the latest (wall time, s): live plots keep up
 _NOMINAL = np.zeros(params.N_PARAMS)  # the cube is drawn ideal (its errors are arcseconds)
 
 
@@ -115,7 +117,18 @@ class RerunStream:
         self.span = None  # True once the line at target has its first point
         self.motion: set = set()  # (position, 1 | 0) logged on the motion timeline
         self.flushed = time.monotonic()
+        self.lock = threading.RLock()  # the buffers, between the caller and the timer
+        self.closing = threading.Event()
         self._static_labels()
+        threading.Thread(target=self._timer, name="kfcal-rerun-flush", daemon=True).start()
+
+    def _timer(self):
+        """Send what has waited FLUSH_S (a followed log's updates come a few a minute, in bursts)."""
+        while not self.closing.wait(FLUSH_S / 2):
+            with self.lock:
+                if (self.rows or self.rejected or any(self.nis.values())) and \
+                        time.monotonic() - self.flushed >= FLUSH_S:
+                    self.flush()
 
     def _static_labels(self):
         for i, (n, u) in enumerate(zip(params.NAMES, params.UNITS)):
@@ -187,8 +200,7 @@ class RerunStream:
         """The operator's guidance (:class:`kfcal.follow.guidance.Guidance`): the document, the cube now
         and, ghosted, in the next position; the rest's start on the motion timeline."""
         p = g.index - 1
-        if g.phase == "resting":  # a followed log: the plots as current as the document
-            self.flush()
+        if g.phase == "resting":
             self._motion(g.t - g.rest_s, p, 1)
         self.set_time(g.t, p)
         self.rec.log("guidance", rr.TextDocument(g.markdown(), media_type=rr.MediaType.MARKDOWN))
@@ -202,16 +214,18 @@ class RerunStream:
 
     def update(self, t: float, position: int, values: np.ndarray, sigmas: np.ndarray, kind: str,
                nis: dict, gate: float | None, accepted: bool):
-        self._row(t, position, values, sigmas)
-        for part, v in nis.items():
-            # the gate is on the 6-dof rest update; shown per 3-dof part as gate/6 for scale
-            self.nis.setdefault(part, []).append((t, position, v / 3.0, (gate or np.nan) / 6.0))
+        with self.lock:
+            self._row(t, position, values, sigmas)
+            for part, v in nis.items():
+                # the gate is on the 6-dof rest update; shown per 3-dof part as gate/6 for scale
+                self.nis.setdefault(part, []).append((t, position, v / 3.0, (gate or np.nan) / 6.0))
+            if not accepted:
+                self.rejected.append((t, position, (gate or np.nan) / 6.0))
+            if len(self.rows) >= self.block:
+                self.flush()
         if not accepted:
-            self.rejected.append((t, position, (gate or np.nan) / 6.0))
             self.event(t, position, f"{kind} block at t={t:.1f} s rejected by the gate (NIS {sum(nis.values()):.1f})",
                        "WARN")
-        if len(self.rows) >= self.block or time.monotonic() - self.flushed >= FLUSH_S:
-            self.flush()
 
     def _row(self, t, position, values, sigmas):
         values = np.array(values, dtype=float)
@@ -226,6 +240,10 @@ class RerunStream:
         self.rec.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=values))
 
     def flush(self):
+        with self.lock:
+            self._flush()
+
+    def _flush(self):
         self.flushed = time.monotonic()
         if self.rows:
             t = np.array([r[0] for r in self.rows])
@@ -256,12 +274,14 @@ class RerunStream:
 
     def final(self, t: float, position: int, values, sigmas, text: str):
         """The result after relinearisation, as the last row of every state."""
-        self._row(t, position, values, sigmas)
-        self.flush()
+        with self.lock:
+            self._row(t, position, values, sigmas)
+            self.flush()
         self.event(t, position, text)
         self.rec.flush()
 
     def close(self):
+        self.closing.set()
         self.flush()
         self.rec.flush()
         self.rec.disconnect()

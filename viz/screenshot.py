@@ -33,7 +33,9 @@ PAUSE_POSITION = 18  # 1-based: face 2 on the slab, and the next move is a tumbl
 PAUSE_INTO_REST_S = 15.0  # how far into that rest the writer holds, s
 WEB_PORT, GRPC_PORT = 9090, 9876  # the web viewer's and gRPC server's defaults (rerun's)
 VIEW = (1600, 1000)  # browser viewport, px
-SETTLE_MS = 20000  # after the viewer exists: time for the data and the first frames, ms
+SETTLE_MS = 40000  # after the viewer exists: time for a recording to load and the first frames, ms
+# after the pause of a live run: the software-rendered viewer ingests a burst of many small chunks slowly
+LIVE_SETTLE_MS = 45000
 
 
 def _cli(*args, **kw):
@@ -45,13 +47,23 @@ def _free(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) != 0
 
 
-def photograph(url: str, out: Path, settle_ms: int = SETTLE_MS) -> None:
-    """The page at ``url`` (a Rerun web viewer) in headless Chromium, to ``out`` (PNG)."""
+def photograph(url: str, out: Path, settle_ms: int = SETTLE_MS, go: Path | None = None) -> subprocess.Popen:
+    """Start photographing the page at ``url`` (a Rerun web viewer) in headless Chromium, to ``out``
+    (PNG): ``settle_ms`` after the viewer exists, or after the file ``go`` appears.  Returns the process
+    (wait for it with :func:`_done`)."""
     url += "&persist=false&renderer=webgl"  # no stored layout; WebGPU on the software adapter crashes
     js = Path(__file__).with_name("screenshot.js")
-    rc = subprocess.call(["node", str(js), url, str(out), str(settle_ms), str(VIEW[0]), str(VIEW[1])])
+    return subprocess.Popen(["node", str(js), url, str(out), str(settle_ms), str(VIEW[0]), str(VIEW[1]),
+                             *([str(go)] if go else [])], start_new_session=True)
+
+
+def _done(shot: subprocess.Popen, what: str, timeout: float = 300) -> None:
+    try:
+        rc = shot.wait(timeout=timeout)
+    finally:
+        _stop(shot)
     if rc:
-        raise SystemExit(f"screenshot of {url} failed (exit {rc}): is playwright-core on NODE_PATH?")
+        raise SystemExit(f"the screenshot of {what} failed (exit {rc}): is playwright-core on NODE_PATH?")
 
 
 def _stop(p: subprocess.Popen):
@@ -88,22 +100,34 @@ def live_operator(work: Path, out: Path) -> None:
                 seen["paused"].set()
 
     threading.Thread(target=read, daemon=True).start()
+    go = work / "go"
+    shot = None
     try:
+        deadline = time.monotonic() + 60
+        while seen["url"] is None and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.1)
+        if seen["url"] is None:
+            raise SystemExit("the follower did not serve the viewer:\n" + "".join(seen["lines"][-20:]))
+        # the viewer follows the run from its start; the picture once it has caught up with the burst of data
+        shot = photograph(seen["url"], out, settle_ms=LIVE_SETTLE_MS, go=go)
+        time.sleep(15)  # the page and the viewer loading
         with open(live, "ab") as f:
-            step = 1 << 20
+            step = 1 << 18
             for k in range(0, cut, step):  # a logger writing a few MB a second
                 f.write(data[k:min(k + step, cut)])
                 f.flush()
                 time.sleep(0.05)
             if not seen["paused"].wait(timeout=120):
                 raise SystemExit("the follower did not reach the pause:\n" + "".join(seen["lines"][-20:]))
-            time.sleep(3.0)  # a refresh or two of the rest's guidance
-            photograph(seen["url"], out)
+            go.touch()
+            _done(shot, "the live run")
             f.write(data[cut:])
         p.wait(timeout=300)
         if p.returncode:
             raise SystemExit("the followed run failed:\n" + "".join(seen["lines"][-20:]))
     finally:
+        if shot is not None:
+            _stop(shot)
         _stop(p)
 
 
@@ -117,7 +141,7 @@ def replay_tabs(work: Path, out: Path) -> None:
                              stderr=subprocess.DEVNULL, start_new_session=True)
         try:
             time.sleep(4)
-            photograph(url, dest)
+            _done(photograph(url, dest), f"the {tab} tab")
         finally:
             _stop(v)
 
