@@ -41,6 +41,7 @@ COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 10
 GHOST_OFFSET = [1.6, 0.0, 0.0]  # where the next position's cube is drawn, beside the cube (cube edges: 1)
 FLUSH_S = 1.0  # buffered updates are sent after this long at the latest (wall time, s): live plots keep up
 _NOMINAL = np.zeros(params.N_PARAMS)  # the cube is drawn ideal (its errors are arcseconds)
+_FACE_LABELS = [str(f) for f in range(1, 7)]
 
 
 def state_entity(name: str) -> str:
@@ -158,15 +159,10 @@ class RerunStream:
                                               colors=[[160, 160, 160]]), static=True)
         self.rec.log("world/block", rr.Boxes3D(centers=[[0.8, -0.75, 0]], half_sizes=[[1.6, 0.1, 0.5]],
                                                colors=[[120, 90, 60]]), static=True)
-        labels = [str(f) for f in range(1, 7)]
         self.rec.log("world/cube/body", rr.Boxes3D(half_sizes=[[0.5, 0.5, 0.5]], colors=[[70, 130, 180]],
                                                    fill_mode="solid"), static=True)
-        self.rec.log("world/cube/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=labels, radii=0.04,
+        self.rec.log("world/cube/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=_FACE_LABELS, radii=0.04,
                                                      colors=[[250, 250, 250]], show_labels=True), static=True)
-        self.rec.log("world/next/body", rr.Boxes3D(half_sizes=[[0.5, 0.5, 0.5]], colors=[[235, 140, 0]],
-                                                   fill_mode="MajorWireframe", radii=0.015), static=True)
-        self.rec.log("world/next/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=labels, radii=0.04,
-                                                     colors=[[235, 140, 0]], show_labels=True), static=True)
 
     # -- what the runner calls ------------------------------------------------------
     def set_time(self, t: float, position: int):
@@ -207,10 +203,14 @@ class RerunStream:
         if g.refresh:
             return
         self._cube("world/cube", contact_C_b_s(_NOMINAL, *g.faces))  # an ideal cube, in slab axes
-        if g.next_faces is not None and g.phase != "done":
+        if g.next_faces is not None and g.phase != "done":  # the ghost, logged with its pose (cleared at the end)
             self._cube("world/next", contact_C_b_s(_NOMINAL, *g.next_faces), translation=GHOST_OFFSET)
+            self.rec.log("world/next/body", rr.Boxes3D(half_sizes=[[0.5, 0.5, 0.5]], colors=[[235, 140, 0]],
+                                                       fill_mode="MajorWireframe", radii=0.015))
+            self.rec.log("world/next/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=_FACE_LABELS, radii=0.04,
+                                                         colors=[[235, 140, 0]], show_labels=True))
         else:
-            self.rec.log("world/next", rr.Transform3D(translation=[0.0, 0.0, -100.0]))  # nothing next: away
+            self.rec.log("world/next", rr.Clear(recursive=True))  # nothing next
 
     def update(self, t: float, position: int, values: np.ndarray, sigmas: np.ndarray, kind: str,
                nis: dict, gate: float | None, accepted: bool):

@@ -197,7 +197,7 @@ class Follower:
     def _show(self, g):
         """The guidance to the viewer and as an event (the CLI prints it)."""
         self.shown_t = g.t
-        if self.viewer is not None:
+        if getattr(self.viewer, "guidance", None) is not None:  # a viewer of the interface before guidance: none
             self.viewer.guidance(g)
         self.emit(g.to_event())
 

@@ -141,7 +141,10 @@ class Guidance:
         need = f" of the {_dur(self.rest_needed_s)} it needs" if self.rest_needed_s is not None else ""
         if self.phase == "done":
             why = ("the early-stop rule is met" if self.stop == "early_stop" else "the sequence is complete")
-            out += [f"# Done: {why}. Stop tumbling.", ""]
+            out += [f"# Done: {why}. Stop tumbling.", "",
+                    f"{self.targeted - len(self.open) - len(self.settled_short)} of {self.targeted} targeted states "
+                    f"at their targets after {self.index} of {self.total} positions, at t = {self.t:.0f} s of the log.",
+                    ""]
             if self.settled_short:
                 out += [f"Settled short of their targets (weakly observable from this scheme): "
                         f"{', '.join(self.settled_short)}.", ""]
