@@ -85,6 +85,10 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
               auto_positions: bool = False) -> CalibrationResult:
     """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`.
 
+    ``log``: a path (kfcal's CSV, or the format of the sequence's [log] table), or an
+    :class:`~kfcal.sequences.imulog.ImuLog` (e.g. ``ImuLog.from_arrays(t, gyro, accel, gyro_unit=...,
+    accel_unit=...)`` for a user with their own reader).
+
     ``viewer``: an optional stream (e.g. :class:`kfcal.viz.rerun_stream.RerunStream`) told of positions,
     updates and events as the filter runs.
     """
@@ -159,19 +163,27 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
     s = prep.seq
     log_ = prep.log
+    if log_.time_base.get("warning"):
+        warnings.append("time base: " + log_.time_base["warning"])
+    log_info = {"path": log_.path, "sha256": log_.digest, "samples": len(log_), "rate_hz": log_.rate_hz,
+                "form": log_.form, "format": log_.log_format or "built-in header", "time_base": log_.time_base}
+    trange = log_.temperature_range()
+    if trange is not None:
+        log_info["temperature_degC"] = trange
     return CalibrationResult(
         values=values, covariance=cov, model=model, method=method, scheme=s.scheme,
         site={"latitude_deg": s.site.latitude_deg, "gravity_mps2": s.site.gravity_mps2,
               "height_m": s.site.height_m, "slab_heading_deg": s.site.slab_heading_deg},
         positions=[
-            {"index": i + 1, "face_on_slab": a, "face_on_block": b, "t_start": iv.t0, "t_end": iv.t1}
+            {"index": i + 1, "face_on_slab": a, "face_on_block": b, "t_start": iv.t0, "t_end": iv.t1,
+             **({"temperature_degC": log_.temperature_of(iv.i0, iv.i1)} if trange is not None else {})}
             for i, ((a, b), iv) in enumerate(zip(s.positions, prep.intervals))],
-        log={"path": log_.path, "sha256": log_.digest, "samples": len(log_), "rate_hz": log_.rate_hz,
-             "form": log_.form},
+        log=log_info,
         noise={"source": prep.noise.source if prep.noise.source != "placement estimated" else
                "estimated from the rests; placement repeatability from the contact innovations",
                "gyro_arw_deg_rth": (np.sqrt(prep.noise.gyro_psd) * 180 / np.pi * 60).tolist(),
                "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
-               "placement_arcsec": prep.noise.placement_arcsec},
+               "placement_arcsec": prep.noise.placement_arcsec,
+               **({"estimate": prep.noise.detail} if prep.noise.detail else {})},
         rejected=rejected, innovations=innov, weak=weak, linearization=passes, complete=complete,
         warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}))

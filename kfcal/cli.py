@@ -32,7 +32,7 @@ def _calibrate(a) -> int:
 
     digest = None if a.follow else file_digest(a.log)  # hashed beside the imports
     from kfcal.sequences.reader import read_log
-    from kfcal.sequences.seqfile import load_sequence
+    from kfcal.sequences.seqfile import load_sequence, with_log_format
 
     from .api import calibrate, make_result
     from .progress import Progress, Tee, json_emitter
@@ -66,11 +66,13 @@ def _calibrate(a) -> int:
         return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve)
 
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions)
+    if a.log != "-" and not Path(a.log).exists():  # the log's error first, whatever else is wrong
+        raise KfcalError("no such file", path=a.log)
+    seq = with_log_format(load_sequence(a.sequence), a.log_format, a.sequence)
     try:
         if a.follow:
             from .follow import DEFAULT_TARGETS, EarlyStop, FollowSettings, follow
 
-            seq = load_sequence(a.sequence)
             es = None
             if a.early_stop:
                 targets = {**DEFAULT_TARGETS, **seq.early_stop, **_targets(a.target)}
@@ -98,8 +100,7 @@ def _calibrate(a) -> int:
             res = make_result(prep, eng.theta, eng.P[3:, 3:].copy(), stats, passes, a.model, "filter", warn,
                               {"follow": info}, complete=done_all or info["stop_reason"] == "early_stop")
         else:
-            log = read_log(a.log, strict=a.strict, digest=digest)
-            seq = load_sequence(a.sequence)
+            log = read_log(a.log, strict=a.strict, digest=digest, fmt=seq.log_format)
             viewer = make_viewer()
             prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \
                 Progress(len(log), len(seq.positions))
@@ -117,6 +118,8 @@ def _calibrate(a) -> int:
         f"method {res.method} -> {a.output}")
     if rej:
         say("handled: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
+    for line in _log_report(res.log):
+        say(line)
     for w in res.warnings:
         say("note: " + w)
     if emit:
@@ -125,6 +128,31 @@ def _calibrate(a) -> int:
         print(f"kfcal: interrupted; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
         return 130 if STOP.is_set() else 0
     return 0
+
+
+def _log_report(info: dict) -> list[str]:
+    """What kfcal found about the log's clock and temperature (README, "Your own log")."""
+    out = []
+    tb = info.get("time_base") or {}
+    if tb:
+        if tb.get("time_column") is False:
+            out.append(f"clock: {tb['rate_hz']:g} Hz given by rate_hz (no time column)")
+        else:
+            how = "fitted to the stamps" if tb["source"] == "fit" else f"given ({tb['source']})"
+            parts = [f"{tb['rate_hz']:.9g} Hz {how}"]
+            if tb["source"] == "given" and tb.get("rate_hz_fit"):
+                parts.append(f"the stamps fit {tb['rate_hz_fit']:.9g} Hz")
+            if tb.get("clock_resolution_s"):
+                parts.append(f"clock resolution {tb['clock_resolution_s'] * 1e3:.6g} ms")
+            if tb.get("jitter_rms_s") is not None:
+                parts.append(f"stamps {tb['jitter_rms_s'] * 1e3:.3g} ms rms about the fit")
+            if tb.get("equal_stamps"):
+                parts.append(f"{tb['equal_stamps']} equal consecutive stamps accepted (coarse clock)")
+            out.append("clock: " + ", ".join(parts))
+    tr = info.get("temperature_degC")
+    if tr:
+        out.append(f"temperature: {tr['min']:.2f} to {tr['max']:.2f} degC (mean {tr['mean']:.2f})")
+    return out
 
 
 def _import_viewer():
@@ -206,11 +234,14 @@ def _show(a) -> int:
         print(line)
     for k, v in res.innovations.items():
         print(f"innovations {k}: {v['count']} updates, mean NIS {v['mean_nis']:.2f} (expected {v['dof']})")
+    for line in _log_report(res.log):
+        print(line)
     return 0
 
 
 def _apply(a) -> int:
     from kfcal.models.sensors import inverse
+    from kfcal.sequences.formats import load_log_format
     from kfcal.sequences.imulog import ImuLog
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.writer import write_log
@@ -218,7 +249,8 @@ def _apply(a) -> int:
     from .result import load_result
 
     res = load_result(a.result)
-    log = read_log(a.log, strict=a.strict)
+    fmt = load_log_format(a.log_format) if a.log_format else None
+    log = read_log(a.log, strict=a.strict, fmt=fmt)
     th = res.theta
     out = ImuLog(log.t, log.dt, inverse(th, "gyro", log.dtheta, log.dt), inverse(th, "accel", log.dvel, log.dt),
                  log.form)
@@ -267,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--model", default="hexahedron", choices=["hexahedron", "traditional"])
     c.add_argument("--method", default="filter", choices=["filter", "batch"])
     c.add_argument("--strict", action="store_true", help="a truncated last line is an error")
+    c.add_argument("--log-format", metavar="FILE",
+                   help="a TOML file with the [log] table of LOG's format (one per IMU model; README, "
+                        "\"Your own log\"); not with a [log] table in the sequence file")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.add_argument("--json-events", action="store_true", help="machine-readable events on standard output")
     c.add_argument("--follow", action="store_true",
@@ -300,6 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("log")
     ap.add_argument("-o", "--output", required=True)
     ap.add_argument("--strict", action="store_true")
+    ap.add_argument("--log-format", metavar="FILE", help="a TOML file with the [log] table of LOG's format")
     ap.set_defaults(func=_apply)
     return p
 

@@ -61,7 +61,7 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
     if not isinstance(seq, Sequence):
         seq = load_sequence(seq)
     if not isinstance(log, ImuLog):
-        log = read_log(log)
+        log = read_log(log, fmt=seq.log_format)
     if opts.repair_spikes:
         n = repair_spikes(log)
         if n:
@@ -85,7 +85,7 @@ def block_length(log, opts: Options) -> float:
 def noise_for(log, intervals, seq, terms=None) -> Noise:
     """The noise levels: the sequence file's where it gives them, else estimated from the rests
     (``terms``: see :func:`kfcal.plan.estimate_noise`)."""
-    gyro_psd, accel_psd = estimate_noise(log, intervals, terms=terms)
+    gyro_psd, accel_psd, detail = estimate_noise(log, intervals, terms=terms)
     source = "estimated from the rests"
     nz = seq.noise
     if "gyro_arw_deg_rth" in nz:
@@ -94,7 +94,7 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
     if "accel_vrw_ug_rthz" in nz:
         accel_psd = np.full(3, (nz["accel_vrw_ug_rthz"] * params.UG) ** 2)
         source = "given"
-    return Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source)
+    return Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0), source, detail)
 
 
 def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin=None):

@@ -1,5 +1,5 @@
 """A log that is still being written (a file, or standard input): complete lines are parsed and cleaned
-as they arrive, a thread reading the bytes."""
+as they arrive, a thread reading the bytes.  Any format a [log] table describes, as for a whole file."""
 from __future__ import annotations
 
 import hashlib
@@ -13,18 +13,25 @@ import numpy as np
 from kfcal.models.errors import KfcalError
 
 from .clean import RowCleaner
-from .csvfast import BAD_COUNT, OK, parse_rows
-from .imulog import HEADERS, ImuLog, SampleBuffer
+from .csvfast import OK, parse_rows
+from .formats import LogFormat
+from .imulog import ImuLog, SampleBuffer
+from .reader import read_preamble, row_error, synthesize_time
+from .spikes import SPIKE_STAT_SAMPLES, output_quanta
 
 READ_PIECE = 1 << 18  # bytes read at a time
 POLL_CHUNKS = 4  # pieces queued and taken at a time (1 MB): what the loop holds beyond its rests and moves
 
 
 class GrowingLog:
-    """A CSV log being written: complete lines are parsed as they arrive (a thread reads the bytes)."""
+    """A log being written: complete lines are parsed as they arrive (a thread reads the bytes).
 
-    def __init__(self, path: str, resume_bytes: int = 0):
-        """``resume_bytes``: take the file's first bytes at once (a resumed run), then follow from there."""
+    The sample interval is preliminary (its first rows) while the log grows, so that the filter can
+    start; :meth:`finish` fits the time base over all of it and rescales the samples still held."""
+
+    def __init__(self, path: str, resume_bytes: int = 0, fmt: LogFormat | None = None):
+        """``resume_bytes``: take the file's first bytes at once (a resumed run), then follow from there;
+        ``fmt``: the log's format (None: kfcal's CSV, told by its header)."""
         self.path = path
         # bounded: a log that is already long (or written faster than it is calibrated) waits in its
         # file, not in memory
@@ -32,11 +39,14 @@ class GrowingLog:
         self.eof = False  # standard input closed
         self.buf = b""
         self.consumed = 0  # bytes of complete lines taken
-        self.lines = 0  # lines taken, header included
+        self.lines = 0  # lines taken, preamble included
         self.sha = hashlib.sha256()
+        self.fmt = fmt
+        self.layout = None
         self.form = None
+        self.rows = 0  # data rows parsed (the sample count of a log without a time column)
         self.cleaner: RowCleaner | None = None
-        self.samples = SampleBuffer(1 << 16)
+        self.samples: SampleBuffer | None = None
         if path == "-":
             src = sys.stdin.buffer
         else:
@@ -86,46 +96,65 @@ class GrowingLog:
             self.buf = data
             return 0
         body, self.buf = data[:last + 1], data[last + 1:]
+        if self.layout is None:  # the preamble may come in pieces: wait for all of it
+            pre = read_preamble(body, self.fmt, self.path, final=False)
+            if pre is None:
+                self.buf = body + self.buf
+                return 0
+            self.fmt, self.layout, off, self.lines = pre
+            lay = self.layout
+            self.form = self.fmt.form
+            self.cleaner = RowCleaner(self.path, lay.rate_mask, 0.01, self.fmt.rate_hz, lay.has_time, lay.width)
+            self.samples = SampleBuffer(1 << 16, lay.width)
+            self.sha.update(body[:off])
+            self.consumed += off
+            body = body[off:]
         self.sha.update(body)
         self.consumed += len(body)
-        if self.form is None:
-            nl = body.find(b"\n")
-            header = body[:nl].decode("utf-8", "replace").strip().lstrip("\ufeff")
-            cols = tuple(c.strip() for c in header.split(","))
-            self.form = next((f for f, h in HEADERS.items() if cols == h), None)
-            if self.form is None:
-                raise KfcalError(f"unknown columns {header!r}", path=self.path, line=1)
-            self.cleaner = RowCleaner(self.path, self.form)
-            self.lines = 1
-            body = body[nl + 1:]
         return self._take(body)
 
     def _take(self, body: bytes) -> int:
-        rows, status, line, cell, _ = parse_rows(body, 7)
+        lay = self.layout
+        rows, status, line, cell, _ = parse_rows(body, lay)
         first = self.lines + 1
         if status != OK:
-            what = "wrong number of cells" if status == BAD_COUNT else f"non-numeric cell {cell}"
-            raise KfcalError(what, path=self.path, line=first + line - 1)
+            raise row_error(status, body, line, cell, lay, self.fmt, self.path, first)
+        if not lay.has_time and len(rows):
+            synthesize_time(rows, self.rows, 1.0 / self.fmt.rate_hz)
+        self.rows += len(rows)
         self.lines += body.count(b"\n")
         return self._add(self.cleaner.push(rows, first, final=self.eof))
 
     def flush_pending(self):
         """At the end: samples still waiting for the sample interval."""
         if self.cleaner is not None:
-            self._add(self.cleaner.push(np.empty((0, 7)), self.lines + 1, final=True))
+            self._add(self.cleaner.push(np.empty((0, self.layout.width)), self.lines + 1, final=True))
+            self._quanta(True)
 
     def _add(self, pieces) -> int:
         n0 = self.samples.n
         for tga in pieces:
             self.samples.add(*tga)
+        self._quanta(False)
         return self.samples.n - n0
+
+    def _quanta(self, final: bool):
+        """The outputs' quanta from the first samples, once there are enough (before any is given back)."""
+        c = self.cleaner
+        if c.quanta is None and (self.samples.n >= SPIKE_STAT_SAMPLES or (final and self.samples.n)):
+            c.quanta = output_quanta(*self.samples.arrays()[1:])
+
+    def finish(self) -> float:
+        """The final time base (the fit over all the log): the samples still held rescaled to it.  Returns
+        the factor the rates were multiplied by (1.0: none), for what was derived from given-back samples."""
+        rho = self.cleaner.finish()
+        self.samples.rescale(rho, self.cleaner.rate_mask)
+        return rho
 
     @property
     def n(self) -> int:
-        return self.samples.n
+        return self.samples.n if self.samples is not None else 0
 
     @property
     def log(self) -> ImuLog:
-        c = self.cleaner
-        return ImuLog(*self.samples.arrays()[:1], c.dt, *self.samples.arrays()[1:], self.form, self.path,
-                      self.sha.hexdigest(), c.faults, c.gaps)
+        return self.samples.log(self.cleaner, self.form, self.path, self.sha.hexdigest(), self.fmt.source)

@@ -1,4 +1,5 @@
-"""Reading a raw log file: chunked parsing straight into the sample array, cleaned as it comes."""
+"""Reading a raw log file: its preamble (comments, skipped rows, header), then chunked parsing straight
+into the sample array, cleaned as it comes; the time base fitted at the end."""
 from __future__ import annotations
 
 import os
@@ -12,13 +13,16 @@ from kfcal.models.errors import KfcalError
 from .clean import RowCleaner
 from .csvfast import BAD_COUNT, OK, max_rows, parse_rows
 from .filehash import file_digest
+from .formats import LogFormat, builtin_format
 from .imulog import HEADERS, ImuLog, SampleBuffer
+
 
 def _fail(msg, path, line=None):
     raise KfcalError(msg, path=path, line=line)
 
 
 READ_CHUNK = 16 << 20  # bytes parsed at a time: memory holds the samples, not the whole file
+BOM = b"\xef\xbb\xbf"
 
 
 def _last_newline(buf: np.ndarray, n: int) -> int:
@@ -33,16 +37,87 @@ def _last_newline(buf: np.ndarray, n: int) -> int:
     return -1
 
 
-def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01, digest=None) -> ImuLog:
-    """Read a CSV log of either form (told apart by the header), chunk by chunk.
+def read_preamble(data: bytes, fmt: LogFormat | None, path: str, final: bool):
+    """The lines before the data: blank lines, comment lines, ``skip_rows`` further lines, the header.
+
+    Returns None when ``data`` (the file's first bytes) does not hold them all yet (and not ``final``),
+    else (format, layout, offset of the first data byte, lines before it).  Without a format the header
+    must be one of kfcal's two (conventions, "Files")."""
+    pos = len(BOM) if data.startswith(BOM) else 0
+    line = skipped = 0
+    comment = fmt.comment if fmt is not None else None
+    skip = fmt.skip_rows if fmt is not None else 0
+    while True:
+        nl = data.find(b"\n", pos)
+        if nl < 0 and not final:
+            return None
+        end = len(data) if nl < 0 else nl + 1
+        text = data[pos:end].decode("utf-8", "replace").strip()
+        if not text:
+            if nl < 0:
+                if fmt is None or fmt.header:
+                    _fail("no header row" if fmt is None else "no header row (the file ends before it)", path,
+                          line + 1)
+                _fail("the file has no samples", path)
+            pos = end
+            line += 1
+            continue
+        line += 1
+        if comment and text.startswith(comment):
+            pos = end
+            continue
+        if skipped < skip:
+            skipped += 1
+            pos = end
+            continue
+        if fmt is None:
+            cols = tuple(c.strip() for c in text.split(","))
+            form = next((fm for fm, h in HEADERS.items() if cols == h), None)
+            if form is None:
+                if all(_is_number(c) for c in cols):
+                    _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header;"
+                          " other formats need a [log] table: README, \"Your own log\")", path, line)
+                _fail(f"unknown columns {text!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values())
+                      + "; other formats need a [log] table: README, \"Your own log\")", path, line)
+            fmt = builtin_format(form)
+            return fmt, fmt.layout(list(cols), path, line), end, line
+        if fmt.header:
+            return fmt, fmt.layout(fmt.header_cells(text), path, line), end, line
+        return fmt, fmt.layout(fmt.count_cells(text), path, line), pos, line - 1
+
+
+def row_error(status, body: bytes, line: int, cell: int, layout, fmt, path, first_line: int):
+    """The KfcalError of a parse failure at ``line`` of ``body`` (file line first_line + line - 1)."""
+    bad = body.split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
+    cells = fmt.header_cells(bad)
+    where = first_line + line - 1
+    if status == BAD_COUNT:
+        return KfcalError(f"wrong number of cells: {len(cells)} where {layout.ncells} are expected", path=path,
+                          line=where)
+    shown = cells[cell - 1].strip() if 0 < cell <= len(cells) else ""
+    return KfcalError(f"non-numeric cell {cell} {shown!r}", path=path, line=where)
+
+
+def synthesize_time(rows: np.ndarray, row0: int, dt: float) -> None:
+    """A log without a time column: the samples' times are their count over the rate (rows counted
+    before the NaN ones are dropped, so that a dropped row leaves a lost sample)."""
+    rows[:, 0] = (row0 + np.arange(1, len(rows) + 1)) * dt
+
+
+def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01, digest=None,
+             fmt: LogFormat | None = None) -> ImuLog:
+    """Read a log file, chunk by chunk: kfcal's CSV of either form (told apart by the header), or any text
+    format a [log] table describes (``fmt``).
 
     Non-finite rows and exact duplicate rows are dropped and counted; a
     truncated last line is dropped and counted unless ``strict``; time
     running backwards, unknown columns or non-numeric cells raise KfcalError
     naming the file and line.  Each chunk is parsed straight into the one
-    (N, 7) sample array and cleaned there, so peak memory is the samples
-    (seven doubles each) plus one chunk.  ``digest``: a Future of the file's
-    SHA-256 (:func:`file_digest`) when the caller started it early.
+    sample array and cleaned there, so peak memory is the samples (seven
+    doubles each, eight with temperature) plus one chunk.  The sample interval
+    is the fit of the stamps over the whole log (or the format's rate).
+    ``digest``: a Future of the file's SHA-256 (:func:`file_digest`) when the
+    caller started it early.
     """
     p = Path(path)
     spath = str(p)
@@ -62,23 +137,19 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         head = bytes(mv[:min(fill, 1 << 16)])
         if not fill or re.search(rb"\S", head) is None and size <= len(head):
             _fail("the file is empty", spath)
-        nl = head.find(b"\n")
-        header = (head if nl < 0 else head[:nl]).decode("utf-8", "replace").strip().lstrip("\ufeff")
-        cols = tuple(c.strip() for c in header.split(","))
-        form = next((fm for fm, h in HEADERS.items() if cols == h), None)
-        if form is None:
-            if all(_is_number(c) for c in cols):
-                _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header)", spath, 1)
-            _fail(f"unknown columns {header!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values())
-                  + ")", spath, 1)
-        cleaner = RowCleaner(spath, form, max_bad_fraction)
-        nl_head = max(1, head.count(b"\n") - 1)
-        rows_est = size / max(1.0, (len(head) - nl) / nl_head)
+        pre = read_preamble(bytes(mv[:fill]), fmt, spath, final=fill < len(buf))
+        if pre is None:
+            _fail(f"no complete line in the first {READ_CHUNK >> 20} MB", spath, 1)
+        fmt, layout, off, lines = pre
+        cleaner = RowCleaner(spath, layout.rate_mask, max_bad_fraction, fmt.rate_hz, layout.has_time, layout.width)
+        dt_given = 1.0 / fmt.rate_hz if fmt.rate_hz else None
+        nl_head = max(1, head.count(b"\n", off) - 1)
+        rows_est = size / max(1.0, (len(head) - off) / nl_head)
         # rows are only backed by memory when written: a generous estimate costs nothing
-        out = SampleBuffer(int(rows_est * 1.1) + max_rows(READ_CHUNK))
-        lines = 1  # lines taken so far (the header)
-        keep = fill - (nl + 1)
-        buf[:keep] = buf[nl + 1:fill].copy()
+        out = SampleBuffer(int(rows_est * 1.1) + max_rows(READ_CHUNK, layout.ncells), layout.width)
+        row0 = 0  # data rows so far (the sample count of a log without a time column)
+        keep = fill - off
+        buf[:keep] = buf[off:fill].copy()
         fill, eof = keep, False
         while True:
             if not eof and fill < len(buf):
@@ -93,19 +164,16 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
                     _fail(f"a line longer than {READ_CHUNK >> 20} MB", spath, lines + 1)
                 continue
             body = buf[:last + 1]
-            dest = out.reserve(max_rows(len(body)))
-            parsed, status, line, cell, _ = parse_rows(body, 7, dest, cleaner.parse_scale)
+            dest = out.reserve(max_rows(len(body), layout.ncells))
+            parsed, status, line, cell, _ = parse_rows(body, layout, dest, cleaner.scaled_factor(layout))
             nrows = len(parsed)
             if status != OK:
-                bad_line = body.tobytes().split(b"\n", line)[line - 1].decode("utf-8", "replace").strip()
-                if status == BAD_COUNT:
-                    _fail(f"wrong number of cells: {len(bad_line.split(','))} where 7 are expected", spath,
-                          lines + line)
-                cells = bad_line.split(",")
-                _fail(f"non-numeric cell {cell} {cells[cell - 1].strip() if cell - 1 < len(cells) else ''!r}",
-                      spath, lines + line)
+                raise row_error(status, body.tobytes(), line, cell, layout, fmt, spath, lines + 1)
             if nrows:
-                out.commit(cleaner.clean_into(dest[:nrows], lines + 1, out))
+                if not layout.has_time:
+                    synthesize_time(parsed, row0, dt_given)
+                    row0 += nrows
+                out.commit(cleaner.clean_into(parsed, lines + 1, out))
             lines += line
             keep = fill - (last + 1)
             buf[:keep] = buf[last + 1:fill].copy()
@@ -113,15 +181,15 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
             if eof and fill == 0:
                 break
         if fill and bytes(mv[:fill]).strip():  # a last line without its newline may have been cut while written
-            last_line = bytes(mv[:fill]).decode("utf-8", "replace")
-            fields = last_line.split(",")
-            if len(fields) == 7 and all(_is_number(x) for x in fields):
-                dest = out.reserve(1)
-                dest[0] = np.array([float(x) for x in fields]) * (1.0 if cleaner.parse_scale is None
-                                                                   else cleaner.parse_scale)
-                out.commit(cleaner.clean_into(dest[:1], lines + 1, out))
+            last_line = bytes(mv[:fill])
+            dest = out.reserve(1)
+            parsed, status, _, _, _ = parse_rows(last_line + b"\n", layout, dest, cleaner.scaled_factor(layout))
+            if status == OK and len(parsed) == 1:
+                if not layout.has_time:
+                    synthesize_time(parsed, row0, dt_given)
+                out.commit(cleaner.clean_into(parsed, lines + 1, out))
             elif strict:
-                _fail(f"truncated last line {last_line!r}", spath, lines + 1)
+                _fail(f"truncated last line {last_line.decode('utf-8', 'replace')!r}", spath, lines + 1)
             else:
                 cleaner.faults["truncated_last_line"] = 1
         out.commit(cleaner.clean_into(out.reserve(0)[:0], lines + 1, out, final=True))
@@ -130,11 +198,23 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         except OSError as e:
             _fail(f"cannot read: {e.strerror}", spath)
     if out.n == 0:
-        _fail("the file has a header but no samples", spath, 2)
+        _fail("the file has a header but no samples" if fmt.header else "the file has no samples", spath,
+              lines + 1)
     if out.n < 2:
         _fail("fewer than two valid samples", spath)
+    return finish_log(out, cleaner, fmt, spath, sha)
+
+
+def finish_log(out: SampleBuffer, cleaner: RowCleaner, fmt: LogFormat, path: str, sha: str) -> ImuLog:
+    """The read samples as a log: the final time base applied (rates rescaled to it), the outputs'
+    quanta found."""
+    from .spikes import output_quanta
+
+    out.rescale(cleaner.finish(), cleaner.rate_mask)
     t, g, a = out.arrays()
-    return ImuLog(t, cleaner.dt, g, a, form, spath, sha, cleaner.faults, cleaner.gaps)
+    if cleaner.quanta is None:
+        cleaner.quanta = output_quanta(g, a)
+    return out.log(cleaner, fmt.form, path, sha, fmt.source)
 
 
 def _is_number(s: str) -> bool:

@@ -10,7 +10,12 @@ from pathlib import Path
 from kfcal.models.errors import KfcalError
 from kfcal.models.earth import normal_gravity
 
+from .formats import LogFormat, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
+
+TABLES = ("site", "sequence", "noise", "early_stop", "log")  # a sequence file's tables
+SITE_KEYS = ("latitude_deg", "gravity_mps2", "height_m", "slab_heading_deg")
+SEQUENCE_KEYS = ("scheme", "positions")
 
 
 @dataclass
@@ -36,6 +41,7 @@ class Sequence:
     scheme: str = "custom"  # a preset name, or "custom" for an explicit list
     noise: dict = field(default_factory=dict)  # optional user noise levels
     early_stop: dict = field(default_factory=dict)  # optional early-stop targets per group (display units)
+    log_format: LogFormat | None = None  # the [log] table: how to read a log that is not kfcal's CSV
 
     def to_toml(self) -> str:
         s = self.site
@@ -54,6 +60,8 @@ class Sequence:
             lines.append("positions = [" + ", ".join(f"[{a}, {b}]" for a, b in self.positions) + "]")
         if self.noise:
             lines += ["", "[noise]"] + [f"{k} = {v!r}" for k, v in self.noise.items()]
+        if self.log_format is not None:
+            lines += ["", self.log_format.to_toml().rstrip("\n")]
         return "\n".join(lines) + "\n"
 
 
@@ -81,9 +89,17 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise KfcalError(f"not valid TOML: {e}", path=path) from None
+    for k, v in doc.items():
+        if k not in TABLES:
+            raise KfcalError(f"unknown table or key {k!r} (known tables: {', '.join(TABLES)})", path=path)
+        if not isinstance(v, dict):
+            raise KfcalError(f"{k} must be a table ([{k}])", path=path)
     site_t = doc.get("site")
     if not isinstance(site_t, dict):
         raise KfcalError("the [site] table is missing", path=path)
+    for k in site_t:
+        if k not in SITE_KEYS:
+            raise KfcalError(f"unknown [site] key {k!r} (known: {', '.join(SITE_KEYS)})", path=path)
     lat = _number(site_t, "latitude_deg", path)
     if not -90.0 <= lat <= 90.0:
         raise KfcalError(f"latitude_deg = {lat} is outside -90..90", path=path)
@@ -97,6 +113,9 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
     seq_t = doc.get("sequence")
     if not isinstance(seq_t, dict):
         raise KfcalError("the [sequence] table is missing", path=path)
+    for k in seq_t:
+        if k not in SEQUENCE_KEYS:
+            raise KfcalError(f"unknown [sequence] key {k!r} (known: {', '.join(SEQUENCE_KEYS)})", path=path)
     if "positions" in seq_t:
         raw = seq_t["positions"]
         if not isinstance(raw, list) or not raw:
@@ -144,7 +163,8 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         if v <= 0:
             raise KfcalError(f"[early_stop] {k} must be > 0", path=path)
         early[k] = v
-    return Sequence(site, positions, scheme, noise, early)
+    fmt = parse_log_table(doc["log"], path) if "log" in doc else None
+    return Sequence(site, positions, scheme, noise, early, fmt)
 
 
 def load_sequence(path: str | Path) -> Sequence:
@@ -156,3 +176,18 @@ def load_sequence(path: str | Path) -> Sequence:
     except (OSError, UnicodeDecodeError) as e:
         raise KfcalError(f"cannot read: {e}", path=str(p)) from None
     return parse_sequence(text, str(p))
+
+
+def with_log_format(seq: Sequence, log_format: str | None, seq_path: str) -> Sequence:
+    """The sequence with the --log-format file's [log] table (refused when the sequence file has one too:
+    one place says how a log reads)."""
+    if log_format is None:
+        return seq
+    from dataclasses import replace
+
+    from .formats import load_log_format
+
+    if seq.log_format is not None:
+        raise KfcalError(f"the log's format is given twice: by the [log] table of {seq_path} and by --log-format "
+                         f"{log_format}; keep one", path=seq_path)
+    return replace(seq, log_format=load_log_format(log_format))

@@ -1,8 +1,9 @@
 """The raw-log simulator: a tumbling log with known truth.
 
 Every error of the model (36 parameters), sensor noise (angle and velocity
-random walk, first-order Gauss-Markov bias instability), output quantization
-with carried residue, a lever arm between the accelerometers and the cube's
+random walk, first-order Gauss-Markov bias instability, a dithered laser
+gyro's white angle noise), output quantization with carried residue (pulse
+counts), a temperature reading, a lever arm between the accelerometers and the cube's
 centre, lifting and wobble during tumbles and turns, placement repeatability
 against the block, either log form, any rate.
 
@@ -45,6 +46,13 @@ class SimConfig:
     wobble_arcsec: float = 200.0  # wobble amplitude during motions
     wobble_hz: float = 1.3
     placement_arcsec: float = 0.0  # repeatability of the placement (1 sigma per axis)
+    # white angle noise on the gyro outputs (a dithered laser gyro's residual after dither stripping): the
+    # increments jump from sample to sample by sqrt(2) times this, with no random walk of their own
+    gyro_angle_noise_arcsec: float = 0.0
+    # a warm-up curve (start degC, end degC, time constant s) read by a sensor with temperature_noise_c
+    # of white noise; None: the unit reports no temperature
+    temperature_c: tuple | None = None
+    temperature_noise_c: float = 0.02
     form: str = "rates"
     seed: int = 1
 
@@ -153,7 +161,14 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     gyro_out += bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H) * dt
     acc_out = forward(theta, "accel", f_b * dt, dt) + rng.normal(0.0, vrw * np.sqrt(dt), (N, 3))
     acc_out += bias_walk(cfg.accel_bias_instability_ug * params.UG) * dt
+    if cfg.gyro_angle_noise_arcsec > 0:
+        e = rng.normal(0.0, cfg.gyro_angle_noise_arcsec * params.ARCSEC, (N + 1, 3))
+        gyro_out += np.diff(e, axis=0)
     gyro_out = _quantize(gyro_out, cfg.gyro_quantum_rad)
     acc_out = _quantize(acc_out, cfg.accel_quantum_mps)
-    log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>")
+    temp = None
+    if cfg.temperature_c is not None:
+        t_start, t_end, tau = cfg.temperature_c
+        temp = t_end + (t_start - t_end) * np.exp(-t / tau) + rng.normal(0.0, cfg.temperature_noise_c, N)
+    log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>", temperature=temp)
     return log, SimTruth(theta, cfg, intervals, eps)

@@ -10,13 +10,43 @@ SPIKE_K = 20.0  # a sample this many robust sigmas off its neighbours' fit is a 
 SPIKE_STAT_SAMPLES = 20000  # the robust sigma of the spike test comes from the log's first samples
 
 
+QUANTUM_TOL = 1e-3  # every value within 0.1 % of the quantum of a whole number of quanta
+QUANTUM_MAX_COUNT = 1e7  # a "quantum" under 1e-7 of the largest value is float rounding, not pulses
+
+
+def output_quanta(dtheta: np.ndarray, dvel: np.ndarray) -> np.ndarray:
+    """The quantum of each output channel [gyro x, y, z, accel x, y, z] (increments; 0: not quantized), from
+    the first SPIKE_STAT_SAMPLES samples: the smallest step between distinct values, when every value is a
+    whole number of it (pulse counts times their weight)."""
+    q = np.zeros(6)
+    for j, x in enumerate(list(dtheta[:SPIKE_STAT_SAMPLES].T) + list(dvel[:SPIKE_STAT_SAMPLES].T)):
+        u = np.unique(x[np.isfinite(x)])
+        if len(u) < 2:
+            continue
+        cand = float(np.diff(u).min())
+        top = float(np.abs(u).max())
+        if cand <= 0 or top / cand > QUANTUM_MAX_COUNT:
+            continue
+        k = np.rint(u / cand)  # right while cand is within 1 / (2 max k) of the quantum
+        qq = float(k @ u / (k @ k))  # the quantum refined over all values (the smallest step is the least exact)
+        if qq > 0 and np.all(np.abs(u - k * qq) < QUANTUM_TOL * qq):
+            q[j] = qq
+    return q
+
+
 def spike_limits(log: ImuLog) -> tuple[np.ndarray, np.ndarray]:
     """The spike test's limits (gyro, accel increments): SPIKE_K robust sigmas of the cubic-fit residual,
-    from the first SPIKE_STAT_SAMPLES samples (so a followed log gets the same as the whole file)."""
+    from the first SPIKE_STAT_SAMPLES samples (so a followed log gets the same as the whole file).
+
+    A channel's robust sigma is at least its quantum: a pulse log's channel that is mostly zeros (a
+    horizontal gyro seeing Earth rate as a pulse every few samples) has a median residual of zero, and
+    its isolated single pulses are the signal, not glitches."""
+    q = log.quanta if log.quanta is not None else output_quanta(log.dtheta, log.dvel)
     out = []
-    for x in (log.dtheta[:SPIKE_STAT_SAMPLES], log.dvel[:SPIKE_STAT_SAMPLES]):
+    for x, qq in ((log.dtheta[:SPIKE_STAT_SAMPLES], q[:3]), (log.dvel[:SPIKE_STAT_SAMPLES], q[3:])):
         r = x[2:-2] - (-x[:-4] + 4 * x[1:-3] + 4 * x[3:-1] - x[4:]) / 6.0
         sig = np.median(np.abs(r), axis=0) * 1.4826 if len(r) else np.zeros(3)
+        sig = np.maximum(sig, qq)
         out.append(np.where(sig > 0, sig, np.finfo(float).tiny) * SPIKE_K)
     return out[0], out[1]
 

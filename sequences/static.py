@@ -14,8 +14,11 @@ from .imulog import doubled
 @dataclass
 class StaticConfig:
     window_s: float = 0.2  # moving-average window of the detector
-    gyro_threshold_deg_s: float = 0.05  # |mean rate| above this is motion
+    # the thresholds below are floors: the unit's measured noise raises them (see rest_reference)
+    gyro_threshold_deg_s: float = 0.05  # |mean rate - resting rate| above this is motion
     accel_threshold_mps2: float = 0.2  # | |mean f| - g | above this is motion (20 mg: above any bias)
+    noise_sigmas: float = 6.0  # a window's deviation beyond this many sigmas of the measured noise is motion
+    noise_samples: int = 20000  # the noise is measured over the log's first samples (as the spike test's)
     min_static_s: float = 3.0  # shorter rests are not positions
     trim_s: float = 0.5  # cut from each end of a rest (settling); those samples still propagate
     merge_gap_s: float = 1.0  # rests this close are one if the cube did not turn between them
@@ -122,22 +125,72 @@ def resting_rate(log: ImuLog, cfg: StaticConfig | None = None) -> np.ndarray:
     return r if np.linalg.norm(r) < 0.5 * np.radians(cfg.gyro_threshold_deg_s) else np.zeros(3)
 
 
+CHI3_Q25 = 1.1011  # 25th percentile of the norm of a 3-D standard normal vector (sqrt of chi2(3)'s)
+NORMAL_ABS_Q25 = 0.3186  # 25th percentile of |N(0, 1)|
+EARTH_RATE = 7.2921151467e-5  # rad/s: the resting rate differs between positions by up to twice it
+
+
+@dataclass
+class RestReference:
+    """What the detector compares with, from the log's first samples: the resting gyro output, and the
+    thresholds (floors from StaticConfig, raised by the unit's measured noise)."""
+
+    rate: np.ndarray  # rad/s
+    gyro_threshold: float  # rad/s, on |windowed rate - rate|
+    accel_threshold: float  # m/s^2, on | |windowed f| - g |
+    gyro_noise: float  # rad/s: one sigma per axis of the windowed rate at rest (measured)
+    accel_noise: float  # m/s^2: of the windowed |f| at rest
+
+
+def window_noise(log: ImuLog, w: int, n: int) -> tuple[float, float]:
+    """The noise of the detector's windows at rest: (gyro rad/s per axis, accel m/s^2 of |f|) from the
+    differences of consecutive windows of w samples over the first n samples.  Differences cancel the
+    resting output; rests are most of a tumbling log, so the lower quartile of the differences is rest
+    noise whatever the moves (a dithered laser gyro's sample-to-sample jumps, an HRG's white noise)."""
+    k = min(n, len(log)) // w
+    if k < 8:
+        return 0.0, 0.0
+    g = log.dtheta[:k * w].reshape(k, w, 3).sum(axis=1) / (w * log.dt)
+    f = np.linalg.norm(log.dvel[:k * w].reshape(k, w, 3).sum(axis=1), axis=1) / (w * log.dt)
+    sg = float(np.percentile(np.linalg.norm(np.diff(g, axis=0), axis=1), 25)) / (np.sqrt(2) * CHI3_Q25)
+    sa = float(np.percentile(np.abs(np.diff(f)), 25)) / (np.sqrt(2) * NORMAL_ABS_Q25)
+    return sg, sa
+
+
+def rest_reference(log: ImuLog, cfg: StaticConfig | None = None) -> RestReference:
+    """The detector's reference from the log's first samples (max(noise_samples, resting_rate_s) of them:
+    causal, so that a followed log finds the same rests as the whole file)."""
+    cfg = cfg or StaticConfig()
+    w = max(1, int(round(cfg.window_s * log.rate_hz)))
+    n = max(cfg.noise_samples, int(round(cfg.resting_rate_s * log.rate_hz)))
+    sg, sa = window_noise(log, w, n)
+    k = cfg.noise_sigmas
+    return RestReference(resting_rate(log, cfg), max(np.radians(cfg.gyro_threshold_deg_s), k * sg + 2 * EARTH_RATE),
+                         max(cfg.accel_threshold_mps2, k * sa), sg, sa)
+
+
 def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
                   rest_rate: np.ndarray | None = None, start: int = 0) -> list[Interval]:
     """Static intervals (trimmed) from the gyro rate and the accelerometer norm.
 
     ``start``: look only at samples from there on (following a log: after
-    the last rest already found); ``rest_rate``: see :func:`resting_rate`.
-    The rule needs at most ``merge_gap_s`` + 1 s of data after a rest's end.
+    the last rest already found); ``rest_rate``: a :class:`RestReference`
+    (:func:`rest_reference`, computed from the log when None), or a resting
+    rate alone (rad/s; then the fixed thresholds of ``cfg``).  The rule needs
+    at most ``merge_gap_s`` + 1 s of data after a rest's end.
     """
     cfg = cfg or StaticConfig()
     fs = log.rate_hz
     if rest_rate is None:
-        rest_rate = resting_rate(log, cfg)
+        rest_rate = rest_reference(log, cfg)
+    if isinstance(rest_rate, RestReference):
+        ref, thr_g, thr_a = rest_rate.rate, rest_rate.gyro_threshold, rest_rate.accel_threshold
+    else:
+        ref, thr_g, thr_a = rest_rate, np.radians(cfg.gyro_threshold_deg_s), cfg.accel_threshold_mps2
     w = max(1, int(round(cfg.window_s * fs)))
     # the resting rate is removed so that a tactical-grade bias does not look like motion
-    edges = _still_runs(log.dtheta[start:], log.dvel[start:], log.dt, w, np.asarray(rest_rate, dtype=float),
-                        np.radians(cfg.gyro_threshold_deg_s), gravity, cfg.accel_threshold_mps2)
+    edges = _still_runs(log.dtheta[start:], log.dvel[start:], log.dt, w, np.asarray(ref, dtype=float),
+                        thr_g, gravity, thr_a)
     # a gap of missing samples ends a static run only if the cube moved across it
     runs = [[int(s) + start, int(e) + start] for s, e in zip(edges[::2], edges[1::2])]
     # a short blip (a spike, a knock) between two rests of the same attitude does not end the rest

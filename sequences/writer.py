@@ -1,4 +1,5 @@
-"""Writing logs (CSV, the conventions' two headers) and files in general (atomically)."""
+"""Writing logs (kfcal's CSV with the conventions' two headers, or any format a [log] table describes) and
+files in general (atomically)."""
 from __future__ import annotations
 
 import os
@@ -30,6 +31,8 @@ def atomic_open(path: str | Path, mode: str = "w"):
 def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:
     """Write a log as CSV in ``form`` ("rates" or "increments"), full double precision."""
     form = form or log.form
+    if form not in HEADERS:  # a mixed log (gyro and accelerometers of different forms) is written as increments
+        form = "increments"
     g, a = log.dtheta, log.dvel
     if form == "rates":
         g, a = g / log.dt, a / log.dt
@@ -38,3 +41,66 @@ def write_log(path: str | Path, log: ImuLog, form: str | None = None) -> None:
     with atomic_open(path) as f:
         f.write(header + "\n")
         np.savetxt(f, data, fmt="%.17g", delimiter=",")
+
+
+def write_formatted(path: str | Path, log: ImuLog, fmt, *, columns=None, extra=None, comments=(), preamble=(),
+                    number_formats=None) -> None:
+    """Write a log as a unit would have, in the format a [log] table describes (``fmt``, a
+    :class:`kfcal.sequences.formats.LogFormat`): so that tests read files exactly as real units write them.
+
+    ``columns``: with ``header = true``, the file's column names in order (each either one of the
+    format's or a key of ``extra``); with ``header = false`` the columns are numbered 1.. and ``extra``
+    is keyed by number.  ``extra``: other columns, an array (numbers) or a str (the same text on every
+    row, e.g. a status).  ``comments``: lines written first, after the format's comment character;
+    ``preamble``: the ``skip_rows`` lines of a vendor's header block.  ``number_formats``: printf
+    formats per quantity ("time", "gyro", "accel", "temperature"; default "%.17g"); an integer format
+    ("%d") rounds the values, and a time stamp is truncated (a counter's reading)."""
+    extra = dict(extra or {})
+    nf = {"time": "%.17g", "gyro": "%.17g", "accel": "%.17g", "temperature": "%.17g", **(number_formats or {})}
+    if len(preamble) != fmt.skip_rows:
+        raise ValueError(f"the format skips {fmt.skip_rows} rows, {len(preamble)} preamble lines given")
+    vals: dict = {}  # column ref -> (numbers, printf format)
+    if fmt.time:
+        x = log.t / fmt.time_factor
+        if nf["time"].endswith("d"):
+            x = np.floor(x + 1e-6)  # a clock counter reads the whole ticks elapsed
+        vals[fmt.time[0]] = (x, nf["time"])
+    for name, tri, data in (("gyro", fmt.gyro, log.dtheta), ("accel", fmt.accel, log.dvel)):
+        si = data / log.dt if tri.is_rate else data
+        raw = si / (tri.factor * tri.scale)
+        for i, (sign, k) in enumerate(fmt.axis_map()):  # sensor i = sign * (log axis k)
+            x = sign * raw[:, i]
+            if nf[name].endswith("d"):
+                x = np.rint(x)
+            vals[tri.columns[k]] = (x, nf[name])
+    if fmt.temperature:
+        if log.temperature is None:
+            raise ValueError("the format has a temperature column but the log has no temperature")
+        x = log.temperature / fmt.temperature[2]
+        vals[fmt.temperature[0]] = (np.rint(x) if nf["temperature"].endswith("d") else x, nf["temperature"])
+    if fmt.header:
+        order = list(columns) if columns is not None else [c for c in vals]
+    else:
+        order = list(range(1, max([c for c in vals] + [c for c in extra]) + 1))
+    numeric, parts = [], []
+    for c in order:
+        if c in vals:
+            numeric.append(vals[c][0])
+            parts.append(vals[c][1])
+        elif c in extra and isinstance(extra[c], str):
+            parts.append(extra[c].replace("%", "%%"))
+        elif c in extra:
+            numeric.append(np.asarray(extra[c], dtype=float))
+            parts.append("%.6g")
+        else:
+            raise ValueError(f"column {c!r} has no values")
+    sep = {"whitespace": " "}.get(fmt.delimiter, fmt.delimiter)
+    row_fmt = sep.join(parts)
+    with atomic_open(path) as f:
+        for line in comments:
+            f.write(f"{fmt.comment}{line}\n")
+        for line in preamble:
+            f.write(line + "\n")
+        if fmt.header:
+            f.write(sep.join(str(c) for c in order) + "\n")
+        np.savetxt(f, np.column_stack(numeric), fmt=row_fmt)

@@ -23,9 +23,9 @@ from kfcal.sequences.imulog import ImuLog, SampleBuffer
 from kfcal.sequences.matching import check_position
 from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
-from kfcal.sequences.static import StaticConfig, detect_static, resting_rate
+from kfcal.sequences.static import StaticConfig, detect_static, rest_reference
 
-from ..plan import Plan, noise_terms, position_events
+from ..plan import Plan, noise_terms, position_events, rescale_for_time_base
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
@@ -83,7 +83,7 @@ class _Follower:
         state = load_checkpoint(fs.resume) if fs.resume else None
         if state is not None and path == "-":
             raise KfcalError("--resume needs the log file, not standard input")
-        self.gl = GrowingLog(path, state["consumed"] if state is not None else 0)
+        self.gl = GrowingLog(path, state["consumed"] if state is not None else 0, seq.log_format)
         self.intervals: list = []
         self.spikes = 0
         self.reanchored: list = []
@@ -220,7 +220,7 @@ class _Follower:
         need = max(SPIKE_STAT_SAMPLES, int(cfg.resting_rate_s * fsz))
         if self.lim is None and (gl.n >= need or ended):
             self.lim = spike_limits(log) if opts.repair_spikes else None
-            self.rest_rate = resting_rate(log, cfg)
+            self.rest_rate = rest_reference(log, cfg)
         if self.lim is None and (self.rest_rate is None or opts.repair_spikes):
             return None
         if opts.repair_spikes:
@@ -284,6 +284,10 @@ class _Follower:
             raise KfcalError("no complete rest in the log: nothing to calibrate", path=self.path)
         if self.live["p"] is not None and self.live["next"] == intervals[-1].i0:  # stopped as a rest began
             intervals.pop()
+        rho = gl.finish()  # the time base fitted over the whole log: the final passes use it
+        if rho != 1.0:
+            of.events = rescale_for_time_base(of.events, self.noise_done, rho, gl.cleaner.rate_mask)
+            of._merged_cache = ([], 0)  # the merged rests were of the old blocks
         log = gl.log
         # the final passes with the noise of all rests (the batch run's), as a whole file would give
         of.log = log
