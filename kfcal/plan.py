@@ -147,97 +147,101 @@ class Noise:
 
 
 # The noise model of the rests: white rate noise of density N^2 (angle and velocity random walk) plus a
-# bounded angle (velocity) noise of variance s_e^2 on the integrated output: quantization with carried
-# residue (s_e^2 = q^2 / 12 for pulses of q), a dithered laser gyro's residual.  Its Allan variance is
-# N^2 / tau + 3 s_e^2 / tau^2, and a rest of T seconds averages to N^2 / T + 2 s_e^2 / T^2: the bounded
-# part matters at short blocks and fades over a rest.  At tau = 0.1 s alone (as before) 0.1" pulses of a
-# navigation-grade gyro at 100 Hz would read as several times its random walk.
-NOISE_TAUS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)  # s: the Allan variance's cluster times
-NOISE_CLIP = 79.0  # squared differences above 79 times their median (6 sigma for Gaussian noise) are spikes
-_TERMS_SHAPE = (len(NOISE_TAUS) + 1, 12)
+# bounded angle (velocity) noise of variance s^2 on the integrated output: quantization with carried
+# residue (s^2 = q^2 / 12 for pulses of q), a dithered laser gyro's residual.  Summed over blocks of m
+# samples the increments are W_j + e_j - e_(j-1): spectrum N^2 m dt + 2 s^2 (1 - cos 2 pi u) at block
+# frequency u, and a rest of T seconds averages to N^2 / T + 2 s^2 / T^2: the bounded part dominates
+# short blocks and fades over a rest.  (The Allan variance at 0.1 s alone, as before, read 0.1" pulses of
+# a navigation-grade gyro at 100 Hz as several times its random walk.)  The two are fitted to the rests'
+# periodograms (Whittle's approximation), binned in frequency so that a rest's share is a fixed-size sum:
+# the white part is seen at the low frequencies where it dominates, however strong the quantization.
+NOISE_BLOCK_S = 0.05  # s: the rests are summed over blocks of this (the bounded part's model holds exactly)
+NOISE_BINS = np.geomspace(1e-4, 0.5, 25)  # edges of the periodogram's bins in block frequency (cycles/block)
+NOISE_CLIP = 8.0  # block sums this many robust sigmas off the rest's median (spikes) are set to it
+_TERMS_SHAPE = (len(NOISE_BINS), 8)  # per bin: periodogram sums of the 6 channels, sum of x, count; + totals
 
 
-def _taus(dt: float):
-    """[(block multiple f of the base block, base block samples m1)] per cluster time (f = 0: a duplicate)."""
-    m1 = max(1, int(round(NOISE_TAUS[0] / dt)))
-    out, seen = [], set()
-    for tau in NOISE_TAUS:
-        f = max(1, int(round(tau / (m1 * dt))))
-        out.append(0 if f in seen else f)
-        seen.add(f)
-    return out, m1
+def _block(dt: float) -> int:
+    return max(1, int(round(NOISE_BLOCK_S / dt)))
 
 
 def noise_terms(log: ImuLog, iv: Interval) -> np.ndarray:
     """One rest's share of :func:`estimate_noise` (a followed log keeps these, not the rest's samples):
-    per cluster time, the sums of squared differences of consecutive block-mean rates and their counts,
-    per channel [accel (3), gyro (3)]; the last row holds [rest seconds, 1]."""
+    per frequency bin, the periodogram sums of its block increments per channel [accel (3), gyro (3)],
+    the sum of x = 2 (1 - cos 2 pi u) and the count; the last row holds [rest seconds, 1]."""
     out = np.zeros(_TERMS_SHAPE)
     out[-1, :2] = iv.n * log.dt, 1.0
-    fs, m1 = _taus(log.dt)
-    nb = iv.n // m1
-    if nb < 3:
+    m = _block(log.dt)
+    nb = iv.n // m
+    if nb < 8:
         return out
-    sums = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, nb * m1 + 1, m1),
-                      np.zeros(6), np.full(6, np.inf))[0]
-    for j, f in enumerate(fs):
-        k = nb // f if f else 0
-        if k < 3:
-            continue
-        d = np.diff(sums[:k * f].reshape(k, f, 6).sum(axis=1), axis=0) / (f * m1 * log.dt)
-        d2 = d * d
-        med = np.median(d2, axis=0)
-        ok = (d2 <= NOISE_CLIP * med) | (med == 0)  # spikes left out
-        out[j, :6] = np.where(ok, d2, 0.0).sum(axis=0)
-        out[j, 6:] = ok.sum(axis=0)
+    x = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, nb * m + 1, m),
+                   np.zeros(6), np.full(6, np.inf))[0]
+    med = np.median(x, axis=0)
+    mad = np.median(np.abs(x - med), axis=0) * 1.4826
+    if log.quanta is not None:
+        mad = np.maximum(mad, np.concatenate([log.quanta[3:], log.quanta[:3]]))
+    x = np.where(np.abs(x - med) > NOISE_CLIP * np.where(mad > 0, mad, np.inf), med, x)
+    # a Hann taper: the bounded part's spectrum rises as u^2, and a plain window's sidelobes would leak it
+    # into the low frequencies that tell the white part; the two lowest bins (the mean's) are left out
+    w = np.sin(np.pi * (np.arange(nb) + 0.5) / nb) ** 2
+    spec = np.abs(np.fft.rfft((x - x.mean(axis=0)) * w[:, None], axis=0)[2:nb // 2 + 1]) ** 2 / (w @ w)
+    u = np.arange(2, nb // 2 + 1) / nb
+    b = np.clip(np.searchsorted(NOISE_BINS, u, side="right") - 1, 0, len(NOISE_BINS) - 2)
+    for c in range(6):
+        out[:-1, c] = np.bincount(b, weights=spec[:, c], minlength=len(NOISE_BINS) - 1)
+    out[:-1, 6] = np.bincount(b, weights=2.0 * (1.0 - np.cos(2 * np.pi * u)), minlength=len(NOISE_BINS) - 1)
+    out[:-1, 7] = np.bincount(b, minlength=len(NOISE_BINS) - 1)
     return out
 
 
-def _fit_channel(y, w, x):
-    """Weighted least squares y = a + b x with a, b >= 0 (a: the white density, b: 3 s_e^2)."""
-    W, Wx, Wxx, Wy, Wxy = w.sum(), w @ x, w @ (x * x), w @ y, w @ (x * y)
-    det = W * Wxx - Wx * Wx
-    a, b = (Wy * Wxx - Wx * Wxy) / det, (W * Wxy - Wx * Wy) / det
-    if b < 0 or not np.isfinite(b):
-        return Wy / W, 0.0
-    if a < 0:
-        return 0.0, Wxy / Wxx
-    return a, b
+def _fit_channel(i_mean, x_mean, count):
+    """Whittle's fit of the binned periodogram: E[I] = a + b x, each bin's mean with variance S^2 / count
+    (iteratively reweighted least squares), a, b >= 0 (a: the white block variance, b: s^2)."""
+    w = count.astype(float)
+    a = b = 0.0
+    for _ in range(30):
+        W, Wx, Wxx, Wy, Wxy = w.sum(), w @ x_mean, w @ (x_mean * x_mean), w @ i_mean, w @ (x_mean * i_mean)
+        det = W * Wxx - Wx * Wx
+        a_new, b_new = (Wy * Wxx - Wx * Wxy) / det, (W * Wxy - Wx * Wy) / det
+        if b_new < 0:
+            a_new, b_new = Wy / W, 0.0
+        elif a_new < 0:
+            a_new, b_new = 0.0, Wxy / Wxx
+        if abs(a_new - a) <= 1e-9 * (a_new + 1e-300) and abs(b_new - b) <= 1e-9 * (b_new + 1e-300):
+            break
+        a, b = a_new, b_new
+        S = np.maximum(a + b * x_mean, 1e-300)
+        w = count / (S * S)
+    return a_new, b_new
 
 
 def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = None):
-    """The rests' noise (see NOISE_TAUS): per channel the white density N^2 and the bounded part s_e^2,
-    fitted to the Allan variance at the cluster times the rests allow, robust to spikes.  Returns
-    (gyro density rad^2/s, accel density (m/s^2)^2/s, detail): the densities the filter uses are
-    N^2 + 2 s_e^2 / T for the mean rest length T (its rest updates have R = density / T, which then holds
-    for a whole rest; the quantization's share is reported in ``detail``).  ``terms``:
-    :func:`noise_terms` of rests no longer in memory."""
+    """The rests' noise (see NOISE_BLOCK_S): per channel the white density N^2 and the bounded part s^2,
+    fitted to the rests' periodograms, robust to spikes.  Returns (gyro density rad^2/s, accel density
+    (m/s^2)^2/s, detail): the densities the filter uses are N^2 + 2 s^2 / T for the mean rest length T
+    (its rest updates have R = density / T, which then holds for a whole rest; the quantization's and
+    dither's share is reported in ``detail``).  ``terms``: :func:`noise_terms` of rests no longer in
+    memory."""
     t = sum((noise_terms(log, iv) for iv in intervals), np.zeros(_TERMS_SHAPE))
     t = t + sum(terms or [], np.zeros(_TERMS_SHAPE))
-    fs, m1 = _taus(log.dt)
-    tau = np.array([f * m1 * log.dt for f in fs])
     rests, t_ref = t[-1, 1], t[-1, 0] / max(t[-1, 1], 1.0)
-    white, bounded = np.zeros(6), np.zeros(6)
-    used = []
+    cnt = t[:-1, 7]
+    ok = cnt > 0
+    if not ok.any():
+        raise ValueError("no rest long enough to estimate noise")
+    block = _block(log.dt) * log.dt
+    white, s_e2 = np.zeros(6), np.zeros(6)
     for c in range(6):
-        cnt, s = t[:-1, 6 + c], t[:-1, c]
-        ok = (cnt >= 2) & (np.array(fs) > 0) & (s > 0)
-        if not ok.any():
-            if cnt.sum() == 0:
-                raise ValueError("no rest long enough to estimate noise")
-            continue
-        y = s[ok] / (2 * cnt[ok]) * tau[ok]  # Allan variance times tau
-        white[c], bounded[c] = _fit_channel(y, cnt[ok] / (2 * y * y), 3.0 / tau[ok])
-        used = tau[ok]
-    s_e2 = bounded / 3.0
+        a, b = _fit_channel(t[:-1, c][ok] / cnt[ok], t[:-1, 6][ok] / cnt[ok], cnt[ok])
+        white[c], s_e2[c] = a / block, b
     psd = white + 2.0 * s_e2 / t_ref
     if np.any(psd <= 0):
         raise ValueError("the rests show no noise")
     detail = {
-        "model": "white noise plus bounded angle/velocity noise (quantization, dither): Allan variance "
-                 "N^2/tau + 3 s^2/tau^2 over the rests; the filter's density is N^2 + 2 s^2 / T",
-        "rests": int(rests), "mean_rest_s": float(t_ref),
-        "cluster_times_s": [float(x) for x in used],
+        "model": "white noise N plus bounded angle/velocity noise s (quantization, dither), fitted to the rests' "
+                 "periodograms; the filter's density is N^2 + 2 s^2 / T for rests of T seconds",
+        "rests": int(rests), "mean_rest_s": float(t_ref), "periodogram_values": int(cnt.sum()),
         "gyro_white_arw_deg_rth": (np.sqrt(white[3:]) * 180 / np.pi * 60).tolist(),
         "gyro_angle_noise_arcsec": (np.sqrt(s_e2[3:]) * 180 / np.pi * 3600).tolist(),
         "accel_white_vrw_ug_rthz": (np.sqrt(white[:3]) / 9.80665e-6).tolist(),
@@ -248,16 +252,17 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = 
 
 def rescale_for_time_base(events: list, terms: dict, rho: float, rate_mask) -> list:
     """A followed log's final time base (its interval times ``rho``) applied to what its given-back rests
-    left: rest block means of the increment channels (mean = sum / (n dt)) by 1/rho, and their noise
-    terms (squared mean rates) by 1/rho^2; rate channels were made increments with dt, so their means
-    do not change.  ``rate_mask``: [gyro (3), accel (3)] hold rates.  Returns the events (``terms`` is
-    changed in place)."""
+    left.  Rate channels were made increments with the preliminary interval: their samples are rescaled
+    by rho (:meth:`~kfcal.sequences.imulog.SampleBuffer.rescale`), their noise terms (squared increments)
+    by rho^2, their rest means (sum / (n dt)) do not change; increment channels keep their samples and
+    noise terms, their rest means change by 1/rho.  ``rate_mask``: [gyro (3), accel (3)] hold rates.
+    Returns the events (``terms`` is changed in place)."""
     from dataclasses import replace
 
-    inc = ~np.asarray(rate_mask, bool)
-    f_g = np.where(inc[:3], 1.0 / rho, 1.0)
-    f_a = np.where(inc[3:], 1.0 / rho, 1.0)
-    f2 = np.concatenate([f_a, f_g]) ** 2
+    rate = np.asarray(rate_mask, bool)
+    f_g = np.where(rate[:3], 1.0, 1.0 / rho)
+    f_a = np.where(rate[3:], 1.0, 1.0 / rho)
+    f2 = np.where(np.concatenate([rate[3:], rate[:3]]), rho * rho, 1.0)  # terms' channels: [accel, gyro]
     for k, v in terms.items():
         v = v.copy()
         v[:-1, :6] *= f2

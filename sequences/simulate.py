@@ -172,3 +172,62 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
         temp = t_end + (t_start - t_end) * np.exp(-t / tau) + rng.normal(0.0, cfg.temperature_noise_c, N)
     log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>", temperature=temp)
     return log, SimTruth(theta, cfg, intervals, eps)
+
+
+# Two real units' formats (README, "Your own log"): a PSINS-style .imu pulse file and a vendor's CSV.
+EXAMPLE_FORMATS = {
+    "psins": """[log]
+delimiter = "whitespace"   # runs of blanks
+comment = "%"
+skip_rows = 3              # the unit's name, the date, the column labels
+header = false             # columns by number
+rate_hz = 100.0            # no time column
+gyro = { columns = [1, 2, 3], unit = "arcsec", scale = 0.1 }    # pulses of 0.1 arcsec
+accel = { columns = [4, 5, 6], unit = "ug*s", scale = 125.0 }   # pulses of 125 ug*s
+""",
+    "vendor": """[log]
+delimiter = ";"
+skip_rows = 2              # the vendor's banner and settings lines
+header = true
+time = { column = "TimeMs", unit = "ms" }
+gyro = { columns = ["GyroX_dps", "GyroY_dps", "GyroZ_dps"], unit = "deg/s" }
+accel = { columns = ["AccX_g", "AccY_g", "AccZ_g"], unit = "g" }
+temperature = { column = "Temp_C", unit = "degC" }
+axes = ["-y", "x", "z"]    # sensor x is the vendor's -y, sensor y its x
+""",
+}
+VENDOR_COLUMNS = ["TimeMs", "GyroX_dps", "GyroY_dps", "GyroZ_dps", "AccX_g", "AccY_g", "AccZ_g", "Temp_C", "Status"]
+VENDOR_CLOCK_START_MS = 1234567.0  # the vendor's clock counts from its power-on, not from the log's start
+
+
+def example_format(kind: str, **changes):
+    """The LogFormat of EXAMPLE_FORMATS[kind] (``changes``: fields replaced, e.g. rate_hz)."""
+    import tomllib
+    from dataclasses import replace
+
+    from .formats import parse_log_table
+
+    fmt = parse_log_table(tomllib.loads(EXAMPLE_FORMATS[kind])["log"], f"<{kind} example>", source=f"{kind} example")
+    return replace(fmt, **changes) if changes else fmt
+
+
+def write_unit_log(path, log: ImuLog, kind: str, fmt=None) -> None:
+    """Write a simulated log as the example unit ``kind`` would: "psins" (integer pulses: simulate with
+    gyro_quantum_rad and accel_quantum_mps at the format's pulse weights), "vendor" (a millisecond clock
+    that counts from power-on, deg/s and g with a vendor's digits, temperature, a text status column)."""
+    from .writer import write_formatted
+
+    fmt = fmt or example_format(kind)
+    if kind == "psins":
+        write_formatted(path, log, fmt, comments=[" PSINS-format IMU pulse file (kfcal simulator)",
+                                                  f" {fmt.rate_hz:g} Hz, gyro 0.1 arcsec/pulse, acc 125 ug*s/pulse"],
+                        preamble=["SIM-RLG-90  S/N 0042", "2026-12-13 10:00:00", "wx wy wz fx fy fz"],
+                        number_formats={"gyro": "%d", "accel": "%d"})
+    elif kind == "vendor":
+        shifted = ImuLog(log.t + VENDOR_CLOCK_START_MS * 1e-3, log.dt, log.dtheta, log.dvel, log.form,
+                         temperature=log.temperature if log.temperature is not None else np.full(len(log), 25.0))
+        write_formatted(path, shifted, fmt, columns=VENDOR_COLUMNS, extra={"Status": "0x00"},
+                        preamble=["ACME IMU-300 data log", f"serial=A1234;fw=2.1.0;rate={1 / log.dt:g}Hz"],
+                        number_formats={"time": "%d", "gyro": "%.7f", "accel": "%.8f", "temperature": "%.2f"})
+    else:
+        raise ValueError(kind)
