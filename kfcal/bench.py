@@ -11,7 +11,10 @@ and reports the median of ``--repeat`` runs after a warm-up:
   the first 20 000 samples of the same log (it is too slow for the whole);
 - batch: the batch least-squares solver.
 Then (unless --no-headline) the speed issue's log: 1 kHz, 48 rotations with
-30 s rests (1.9 M samples), end to end beside the filterpy loop; and the
+30 s rests (1.9 M samples), end to end beside the filterpy loop, and the
+same tumbling read from the example units' formats (end_to_end_psins: a
+PSINS-style blank-separated pulse file; end_to_end_vendor: a vendor's ";"
+CSV with a ms clock, temperature and a status column); and the
 peak memory of ``--follow`` over logs of 1 M and 4 M samples (longer rests,
 the same moves).  Then (unless --no-latency) the follow latency.
 """
@@ -33,9 +36,19 @@ from pathlib import Path
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
 
 
-def _make_log(rate: float, n: float, out: Path):
+FORMAT_CASES = ("end_to_end_psins", "end_to_end_vendor")  # the readers of other formats (a [log] table)
+
+
+def _make_log(rate: float, n: float, out: Path, formats: bool = False):
+    """The log of a case; with ``formats`` also the same tumbling as the example units would write it:
+    unit.imu (PSINS-style integer pulses of 0.1" and 125 ug*s, blank-separated, no time column) and
+    unit.csv (a vendor's ";" CSV with a millisecond clock, deg/s and g, relabelled axes, temperature and
+    a text status column), with their --log-format files."""
+    from dataclasses import replace
+
+    from kfcal.models import params
     from kfcal.sequences.schemes import preset_positions
-    from kfcal.sequences.simulate import SimConfig
+    from kfcal.sequences.simulate import EXAMPLE_FORMATS, SimConfig, example_format, write_unit_log
 
     from .api import simulate
 
@@ -46,7 +59,17 @@ def _make_log(rate: float, n: float, out: Path):
     while len(pos) > 3 and len(pos) * static + (len(pos) - 1) * 5.0 > T * 1.05:
         pos = pos[:-1]
     cfg = SimConfig(rate_hz=rate, static_s=static, seed=11)
+    if formats:
+        cfg = replace(cfg, temperature_c=(24.0, 31.0, 600.0))
     log, seq, _ = simulate(out, positions=pos, config=cfg)
+    if formats:
+        write_unit_log(out / "unit.csv", log, "vendor")
+        (out / "vendor.toml").write_text(EXAMPLE_FORMATS["vendor"])
+        pulses = replace(cfg, gyro_quantum_rad=0.1 * params.ARCSEC, accel_quantum_mps=125 * params.UG)
+        plog, _, _ = simulate(None, positions=pos, config=pulses)
+        fmt = example_format("psins", rate_hz=rate)
+        write_unit_log(out / "unit.imu", plog, "psins", fmt)
+        (out / "psins.toml").write_text(fmt.to_toml())
     return len(log)
 
 
@@ -183,8 +206,12 @@ def _case(what: str, d: Path, repeat: int) -> dict:
             run_filter(prep, Options())
             times.append(time.perf_counter() - t)
         samples = n_samples
-    elif what in ("end_to_end", "end_to_end_rerun"):
+    elif what in ("end_to_end", "end_to_end_rerun") + FORMAT_CASES:
         extra = ["--rerun-save", str(d / "r.rrd")] if what == "end_to_end_rerun" else []
+        if what in FORMAT_CASES:
+            kind = what.rsplit("_", 1)[1]
+            log_p = d / ("unit.imu" if kind == "psins" else "unit.csv")
+            extra = ["--log-format", str(d / f"{kind}.toml")]
         for _ in range(repeat):
             t = time.perf_counter()
             p = subprocess.run([sys.executable, "-m", "kfcal", "calibrate", str(log_p), "--sequence", str(seq_p),
@@ -235,12 +262,13 @@ def main(argv=None) -> int:
                     help="skip the 1.9 M-sample 1 kHz log and the follow-memory cases")
     ap.add_argument("--case", nargs=2, metavar=("WHAT", "DIR"), help=argparse.SUPPRESS)
     ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
+    ap.add_argument("--make-formats", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.case:
         print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat)))
         return 0
     if a.make:
-        print(_make_log(float(a.make[0]), float(a.make[1]), Path(a.make[2])))
+        print(_make_log(float(a.make[0]), float(a.make[1]), Path(a.make[2]), a.make_formats))
         return 0
     rows = []
     print(f"{'what':18s} {'rate Hz':>8s} {'samples':>10s} {'median s':>9s} {'samples/s':>11s} {'peak MB':>8s}")
@@ -249,11 +277,12 @@ def main(argv=None) -> int:
     # end to end against the filterpy loop side by side), then --follow's memory on two log lengths
     cases = [(rate, n, a.what) for rate in a.rates for n in a.sizes]
     if a.headline:
-        cases.append((1000.0, 1.9e6, ["end_to_end", "filterpy", "filter"]))
+        cases.append((1000.0, 1.9e6, ["end_to_end", "filterpy", "filter", *FORMAT_CASES]))
         cases += [(1000.0, n, ["follow_memory"]) for n in (1e6, 4e6)]
     for rate, n, whats in cases:
         with tempfile.TemporaryDirectory() as td:
-            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", str(rate), str(n), td], check=True,
+            fm = ["--make-formats"] if any(w in FORMAT_CASES for w in whats) else []
+            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", str(rate), str(n), td, *fm], check=True,
                            capture_output=True, env=env)
             for what in whats:
                 if what == "batch" and n > 1e6 + 1:

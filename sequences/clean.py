@@ -43,40 +43,6 @@ def clock_tick(steps: np.ndarray) -> float:
     return 0.0
 
 
-@numba.njit(cache=True, nogil=True)
-def _line_sums(t, breaks, dt_ref, open_, closed, t0):
-    """Accumulate the stamps t of consecutive samples into the clock fit: a new run starts at each index
-    in ``breaks`` (a gap before it).  A run's sums [count, n, r, n^2, n r, r^2] (n its sample index,
-    r = t - t0 - n dt_ref) stay open across calls; a finished run adds its centred sums to ``closed``
-    [S_nn, S_nr, S_rr, samples, runs].  Returns the open run's t0."""
-    nb = 0
-    for i in range(t.shape[0]):
-        new = np.isnan(t0)
-        if nb < breaks.shape[0] and breaks[nb] == i:
-            nb += 1
-            new = True
-        if new:
-            c = open_[0]
-            if c > 0:
-                closed[0] += open_[3] - open_[1] * open_[1] / c
-                closed[1] += open_[4] - open_[1] * open_[2] / c
-                closed[2] += open_[5] - open_[2] * open_[2] / c
-                closed[3] += c
-                closed[4] += 1
-            for k in range(6):
-                open_[k] = 0.0
-            t0 = t[i]
-        n = open_[0]
-        r = t[i] - t0 - n * dt_ref
-        open_[0] += 1.0
-        open_[1] += n
-        open_[2] += r
-        open_[3] += n * n
-        open_[4] += n * r
-        open_[5] += r * r
-    return t0
-
-
 class ClockFit:
     """The least-squares fit of the stamps against the sample index, one offset per run between gaps and
     one slope (the interval), accumulated chunk by chunk (residuals against a fixed reference interval
@@ -88,10 +54,24 @@ class ClockFit:
         self.closed = np.zeros(5)
         self.t0 = np.nan
 
-    def add(self, t: np.ndarray, breaks: np.ndarray) -> None:
-        if len(t):
-            self.t0 = _line_sums(np.ascontiguousarray(t), np.asarray(breaks, np.int64), self.dt_ref, self.open,
-                                 self.closed, self.t0)
+    def scan(self, rows: np.ndarray, prev_t: float, breaks=None):
+        """:func:`_scan` of parsed rows with their stamps taken into the fit (``breaks``: see there).
+        Returns (finite, smallest step, largest step); :meth:`commit` keeps the fit's new state (rows
+        that are not emitted as they are are not committed, and their clean output is scanned again)."""
+        self._trial = (self.open.copy(), self.closed.copy())
+        finite, smin, smax, t0 = _scan(rows, prev_t, np.zeros(0, np.int64) if breaks is None else breaks,
+                                       self.dt_ref, self._trial[0], self._trial[1], self.t0)
+        self._trial += (t0,)
+        return finite, smin, smax
+
+    def commit(self) -> None:
+        self.open, self.closed, self.t0 = self._trial
+
+    def add(self, rows: np.ndarray, breaks) -> None:
+        """Clean rows (emitted, consecutive but for the gaps before the indices in ``breaks``) into the fit."""
+        if len(rows):
+            self.scan(rows, np.nan, np.asarray(breaks, np.int64))
+            self.commit()
 
     def result(self):
         """(interval s, rms residual s, samples, runs); the interval is None with too few samples."""
@@ -229,8 +209,11 @@ class RowCleaner:
         self.faults[key] = self.faults.get(key, 0) + n
 
     def _emitted(self, out: np.ndarray, breaks) -> None:
-        """Clean rows leave: into the clock fit and the temperature track."""
-        self.clock.add(out[:, 0], breaks)
+        """Clean rows leave: into the clock fit (unless scanned into it already) and the temperature track."""
+        if breaks is None:
+            self.clock.commit()
+        else:
+            self.clock.add(out, breaks)
         if self.temps is not None:
             self.temps.add(self.n_out, out[:, 7])
 
@@ -242,12 +225,12 @@ class RowCleaner:
         dt, path = self.dt, self.path
         n = len(data)
         if n:  # the common case in one pass: all finite, time steps within (0, gap threshold]
-            finite_all, smin, smax = _scan(data, np.nan if self.prev is None else self.prev[0])
+            finite_all, smin, smax = self.clock.scan(data, np.nan if self.prev is None else self.prev[0])
             if finite_all and smin > 0 and smax <= self.gap_threshold:
                 self.n_in += n
                 if smin <= smax:  # at least one step
                     self.step_range = [min(self.step_range[0], smin), max(self.step_range[1], smax)]
-                self._emitted(data, np.zeros(0, np.int64))
+                self._emitted(data, None)
                 self.prev = data[-1].copy()
                 self.n_out += n
                 return data
@@ -421,12 +404,18 @@ class RowCleaner:
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan(rows, prev_t):
-    """(the seven sample cells finite, smallest and largest time step) of parsed rows in one pass; prev_t:
-    the time before the first row (NaN if none).  A single row with no previous one has steps (inf, -inf)."""
+def _scan(rows, prev_t, breaks, dt_ref, open_, closed, t0):
+    """One pass over parsed rows [t, 6 outputs, ...]: are the seven cells all finite, the smallest and
+    largest time step (prev_t: the time before the first row, NaN if none; a single row with no previous
+    one has steps (inf, -inf)), and the stamps accumulated into the clock fit as consecutive samples, a
+    new run starting at each index in ``breaks`` (a gap before it).  A run's sums [count, n, r, n^2,
+    n r, r^2] (n its sample index, r = t - t0 - n dt_ref) stay open across calls; a finished run adds
+    its centred sums to ``closed`` [S_nn, S_nr, S_rr, samples, runs].  Returns (finite, smin, smax, the
+    open run's t0)."""
     finite = True
     smin, smax = np.inf, -np.inf
     last = prev_t
+    nb = 0
     for i in range(rows.shape[0]):
         for j in range(7):
             if not np.isfinite(rows[i, j]):
@@ -437,4 +426,27 @@ def _scan(rows, prev_t):
             smin = min(smin, d)
             smax = max(smax, d)
         last = t
-    return finite, smin, smax
+        new = np.isnan(t0)
+        if nb < breaks.shape[0] and breaks[nb] == i:
+            nb += 1
+            new = True
+        if new:
+            c = open_[0]
+            if c > 0:
+                closed[0] += open_[3] - open_[1] * open_[1] / c
+                closed[1] += open_[4] - open_[1] * open_[2] / c
+                closed[2] += open_[5] - open_[2] * open_[2] / c
+                closed[3] += c
+                closed[4] += 1
+            for k in range(6):
+                open_[k] = 0.0
+            t0 = t
+        n = open_[0]
+        r = t - t0 - n * dt_ref
+        open_[0] += 1.0
+        open_[1] += n
+        open_[2] += r
+        open_[3] += n * n
+        open_[4] += n * r
+        open_[5] += r * r
+    return finite, smin, smax, t0

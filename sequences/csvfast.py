@@ -24,19 +24,22 @@ def _lower(c):
     return c + 32 if 65 <= c <= 90 else c
 
 
+_WORDS = np.frombuffer(b"naninfinity", dtype=np.uint8)  # "nan" is [0:3], "inf" [3:6], "infinity" [3:11]
+
+
 @numba.njit(cache=True, nogil=True)
-def _word(buf, i, n, w):
-    """Does buf[i:] start with the lower-case ASCII word w (case-insensitive)?"""
-    if i + len(w) > n:
+def _word(buf, i, n, words, a, b):
+    """Does buf[i:] start with the lower-case ASCII word words[a:b] (case-insensitive)?"""
+    if i + b - a > n:
         return False
-    for k in range(len(w)):
-        if _lower(buf[i + k]) != w[k]:
+    for k in range(b - a):
+        if _lower(buf[i + k]) != words[a + k]:
             return False
     return True
 
 
 @numba.njit(cache=True, nogil=True)
-def _parse(buf, out, pow10, delim, comment, dest, factor):
+def _parse(buf, out, pow10, words, delim, comment, dest, factor):
     """Parse rows of buf into out: input cell c of a row goes to out[row, dest[c]] times factor[c], or is
     skipped unparsed when dest[c] < 0 (a text column).  ``delim``: the delimiter byte, or 32 for runs of
     blanks; lines whose first non-blank byte is ``comment`` (-1: none) and blank lines are skipped.
@@ -47,9 +50,6 @@ def _parse(buf, out, pow10, delim, comment, dest, factor):
     i = 0
     row = 0
     line = 0
-    nan_w = np.array([110, 97, 110], dtype=np.uint8)
-    inf_w = np.array([105, 110, 102], dtype=np.uint8)
-    infinity_w = np.array([105, 110, 102, 105, 110, 105, 116, 121], dtype=np.uint8)
     while i < n:
         line += 1
         j = i  # blank lines (and \r) and comment lines are skipped
@@ -135,13 +135,13 @@ def _parse(buf, out, pow10, delim, comment, dest, factor):
                             val = val * 10.0 ** e10
                         else:
                             val = (val / 1e22) * 10.0 ** (e10 + 22)
-                elif _word(buf, i, n, nan_w):
+                elif _word(buf, i, n, words, 0, 3):
                     val = np.nan
                     i += 3
-                elif _word(buf, i, n, infinity_w):
+                elif _word(buf, i, n, words, 3, 11):
                     val = np.inf
                     i += 8
-                elif _word(buf, i, n, inf_w):
+                elif _word(buf, i, n, words, 3, 6):
                     val = np.inf
                     i += 3
                 else:
@@ -208,7 +208,7 @@ def parse_rows(body, layout=None, out: np.ndarray | None = None, factor: np.ndar
     n = buf.shape[0]
     if out is None:
         out = np.empty((max_rows(n, dest.shape[0]), width))
-    args = (_POW10, delim, comment, dest, fac)
+    args = (_POW10, _WORDS, delim, comment, dest, fac)
     if n < PARALLEL_BYTES:
         rows, status, line, cell, off = _parse(buf, out, *args)
         return out[:rows], status, line, cell, off
