@@ -184,20 +184,23 @@ class RowCleaner:
         if not d.size or (d.max() <= 0 and not self.rate_given):
             raise KfcalError("cannot find the sample interval from the time column (fewer than two distinct "
                              "stamps at its start)", path=self.path)
+        self.tick = clock_tick(d) if self.has_time else 0.0
         if self.rate_given:
             dt = 1.0 / self.rate_given
         else:
             dt = float(d.sum() / len(d))
             for _ in range(20):
-                keep = d <= GAP_FACTOR * dt
+                # a clock coarser than the interval steps by whole ticks (0 or 1 ms at 2 kHz): not gaps
+                slack = self.tick if self.tick > (1 + TICK_TOLERANCE) * dt else 0.0
+                keep = d <= GAP_FACTOR * dt + slack
                 new = float(d[keep].sum() / keep.sum()) if keep.any() else dt
-                if new == dt:
+                if new == dt or new <= 0:
                     break
                 dt = new
         self.dt = dt
-        self.tick = clock_tick(d) if self.has_time else 0.0
         self.coarse = self.tick >= COARSE_TICK * dt
-        steps = d[(d > 0) & (d <= GAP_FACTOR * dt)]
+        slack = self.tick if self.tick > (1 + TICK_TOLERANCE) * dt else 0.0
+        steps = d[(d > 0) & (d <= GAP_FACTOR * dt + slack)]
         self.spread = float(np.abs(steps - dt).max()) if steps.size and self.has_time else 0.0
         self.clock = ClockFit(dt)
 
