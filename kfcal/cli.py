@@ -138,7 +138,8 @@ def _log_report(info: dict) -> list[str]:
         if tb.get("time_column") is False:
             out.append(f"clock: {tb['rate_hz']:g} Hz given by rate_hz (no time column)")
         else:
-            how = "fitted to the stamps" if tb["source"] == "fit" else f"given ({tb['source']})"
+            how = {"fit": "fitted to the stamps", "given": "given by rate_hz"}.get(
+                tb["source"], "from the first stamps (too few for a fit)")
             parts = [f"{tb['rate_hz']:.9g} Hz {how}"]
             if tb["source"] == "given" and tb.get("rate_hz_fit"):
                 parts.append(f"the stamps fit {tb['rate_hz_fit']:.9g} Hz")
