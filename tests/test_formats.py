@@ -77,6 +77,8 @@ def test_psins_pulse_file_calibrates_through_the_cli(psins):
     _within_3_sigma(res, truth)
     _near_the_bound(res, batch)
     _consistent(res)
+    rest = np.loadtxt(d / "unit.imu", skiprows=5, max_rows=1500)[200:]  # in the first rest
+    assert (rest == 0).mean(axis=0).max() > 0.5  # one-pulse sparsity: channels that are mostly zeros
     assert not res.rejected.get("spike_samples_repaired")  # single pulses are the signal, not glitches
     # the noise the filter uses is what this unit's noise allows: white noise plus the pulses' (and the
     # dither's) bounded part, a rest of T seconds averaging to N^2/T + 2 s^2/T^2
@@ -198,6 +200,44 @@ def test_apply_reads_the_format(vendor, tmp_path):
     assert len(a) == len(b) == len(log)
     np.testing.assert_allclose(a.gyro_rate, b.gyro_rate, rtol=0, atol=np.radians(2e-7))
     np.testing.assert_allclose(a.accel_rate, b.accel_rate, rtol=0, atol=2e-8 * 9.80665)
+
+
+# -- increments, tab-separated, a jittered microsecond clock ---------------------------------------
+
+TSV_FORMAT = """[log]
+delimiter = "\\t"
+header = true
+time = { column = "t_us", unit = "us" }
+gyro = { columns = ["dax", "day", "daz"], unit = "urad" }
+accel = { columns = ["dvx", "dvy", "dvz"], unit = "mg*s" }
+"""
+
+
+def test_increments_with_a_jittered_clock_followed_on_standard_input(tmp_path):
+    """Increment logs keep their samples when the final fit changes the interval, but their rest means
+    (sum / (n dt)) change: a followed log that gave its rests back rescales what it kept of them."""
+    from kfcal.sequences.writer import write_formatted
+
+    cfg = SimConfig(rate_hz=200, static_s=8, seed=9, form="increments")
+    log, seq, _ = simulate(tmp_path, scheme="24-position", config=cfg)
+    rng = np.random.default_rng(1)
+    stamped = ImuLog(log.t + 5.0 + rng.normal(0, 2e-5, len(log)), log.dt, log.dtheta, log.dvel)
+    (tmp_path / "f.toml").write_text(TSV_FORMAT)
+    fmt = load_log_format(tmp_path / "f.toml")
+    write_formatted(tmp_path / "u.tsv", stamped, fmt, columns=["t_us", "dax", "day", "daz", "dvx", "dvy", "dvz"],
+                    number_formats={"time": "%d", "gyro": "%.6f", "accel": "%.9f"})
+    common = ("--sequence", tmp_path / "sequence.toml", "--log-format", tmp_path / "f.toml")
+    run_cli("calibrate", tmp_path / "u.tsv", *common, "-o", tmp_path / "r.json")
+    p = subprocess.run([sys.executable, "-m", "kfcal", "calibrate", "-", "--follow", "--idle-timeout", "2",
+                        *map(str, common), "-o", str(tmp_path / "f.json"), "--quiet"],
+                       input=(tmp_path / "u.tsv").read_bytes(), capture_output=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r, f = load_result(tmp_path / "r.json"), load_result(tmp_path / "f.json")
+    assert r.log["form"] == "increments" and abs(r.log["rate_hz"] / 200 - 1) < 1e-6
+    assert r.log["time_base"]["jitter_rms_s"] == pytest.approx(2e-5, rel=0.1)
+    assert (np.abs(f.values - r.values) / r.sigma).max() < 0.01
+    np.testing.assert_allclose(f.sigma, r.sigma, rtol=1e-3)
+    _within_3_sigma(r, load_truth(tmp_path / "truth.json"))
 
 
 # -- library input ----------------------------------------------------------------------------------
