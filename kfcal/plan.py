@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kfcal.models import params
 from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.static import Interval, block_sums, gap_between
 
@@ -243,9 +244,9 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = 
                  "periodograms; the filter's density is N^2 + 2 s^2 / T for rests of T seconds",
         "rests": int(rests), "mean_rest_s": float(t_ref), "periodogram_values": int(cnt.sum()),
         "gyro_white_arw_deg_rth": (np.sqrt(white[3:]) * 180 / np.pi * 60).tolist(),
-        "gyro_angle_noise_arcsec": (np.sqrt(s_e2[3:]) * 180 / np.pi * 3600).tolist(),
-        "accel_white_vrw_ug_rthz": (np.sqrt(white[:3]) / 9.80665e-6).tolist(),
-        "accel_velocity_noise_ug_s": (np.sqrt(s_e2[:3]) / 9.80665e-6).tolist(),
+        "gyro_angle_noise_arcsec": (np.sqrt(s_e2[3:]) / params.ARCSEC).tolist(),
+        "accel_white_vrw_ug_rthz": (np.sqrt(white[:3]) / params.UG).tolist(),
+        "accel_velocity_noise_ug_s": (np.sqrt(s_e2[:3]) / params.UG).tolist(),
     }
     return psd[3:], psd[:3], detail
 

@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from kfcal.models.errors import KfcalError
+from kfcal.models.earth import G0_STANDARD as G0  # m/s^2 per g (conventions)
+from kfcal.models.params import ARCSEC  # rad
 
-G0 = 9.80665  # m/s^2 per g (conventions, "Logs in other formats")
-ARCSEC = math.pi / 648000.0  # rad
 DEG = math.pi / 180.0
 
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -88,7 +88,6 @@ class LogFormat:
     temperature: tuple | None = None  # (column, unit, scale)
     axes: tuple = AXIS_NAMES
     source: str = "built-in header"  # where the table came from (messages and the result)
-    builtin: bool = field(default=False, compare=False)
 
     @property
     def form(self) -> str:
@@ -189,7 +188,7 @@ def builtin_format(form: str) -> LogFormat:
     rates = form == "rates"
     return LogFormat(gyro=Triad(h[1:4], "rad/s" if rates else "rad", 1.0, 1.0, rates),
                      accel=Triad(h[4:7], "m/s^2" if rates else "m/s", 1.0, 1.0, rates),
-                     time=(h[0], "s"), source="built-in header", builtin=True)
+                     time=(h[0], "s"), source="built-in header")
 
 
 # -- validation of a user's table ------------------------------------------------------------------

@@ -7,8 +7,9 @@ import numba
 import numpy as np
 
 
-from .imulog import ImuLog
-from .imulog import doubled
+from kfcal.models.earth import OMEGA_IE  # the resting rate differs between positions by up to twice it
+
+from .imulog import ImuLog, doubled
 
 
 @dataclass
@@ -127,7 +128,6 @@ def resting_rate(log: ImuLog, cfg: StaticConfig | None = None) -> np.ndarray:
 
 CHI3_Q25 = 1.1011  # 25th percentile of the norm of a 3-D standard normal vector (sqrt of chi2(3)'s)
 NORMAL_ABS_Q25 = 0.3186  # 25th percentile of |N(0, 1)|
-EARTH_RATE = 7.2921151467e-5  # rad/s: the resting rate differs between positions by up to twice it
 
 
 @dataclass
@@ -165,7 +165,7 @@ def rest_reference(log: ImuLog, cfg: StaticConfig | None = None) -> RestReferenc
     n = max(cfg.noise_samples, int(round(cfg.resting_rate_s * log.rate_hz)))
     sg, sa = window_noise(log, w, n)
     k = cfg.noise_sigmas
-    return RestReference(resting_rate(log, cfg), max(np.radians(cfg.gyro_threshold_deg_s), k * sg + 2 * EARTH_RATE),
+    return RestReference(resting_rate(log, cfg), max(np.radians(cfg.gyro_threshold_deg_s), k * sg + 2 * OMEGA_IE),
                          max(cfg.accel_threshold_mps2, k * sa), sg, sa)
 
 
