@@ -135,7 +135,8 @@ class RowCleaner:
 
     NaN or infinite rows are dropped and counted (above ``max_bad_fraction``
     of the rows, an error; a missing temperature alone does not drop a row);
-    exact duplicates are dropped and counted; one or two lost samples are
+    exact duplicates are dropped and counted (but on a clock coarser than the
+    interval, where equal stamps are routine: samples); one or two lost samples are
     bridged by interpolation; longer gaps are recorded (a gap while moving
     restarts the attitude chain); time running backwards is an error naming
     the line; equal consecutive stamps with different values are consecutive
@@ -166,6 +167,8 @@ class RowCleaner:
         self.spread = 0.0  # the largest deviation of the first steps from the interval (the clock's rounding)
         self.coarse = False  # equal consecutive stamps accepted
         self.equal_stamps = 0
+        self.routine = False  # equal stamps expected (a clock coarser than the interval)
+        self.equal_rows_kept = 0  # identical rows on such a clock: samples
         self.step_range = [np.inf, -np.inf]  # of the steps that are not gaps
         self.clock: ClockFit | None = None
         self.temps = TemperatureTrack() if width > 7 else None
@@ -199,7 +202,11 @@ class RowCleaner:
                 dt = new
         self.dt = dt
         self.coarse = self.tick >= COARSE_TICK * dt
-        slack = self.tick if self.tick > (1 + TICK_TOLERANCE) * dt else 0.0
+        # a clock coarser than the interval: equal stamps are routine, and identical rows (quantized outputs
+        # at rest) are two samples as likely as one repeated, so they are kept: one sample lost or added
+        # shifts every later stamp against the count, and the fit's rate by about 1.5 / N
+        self.routine = self.tick > (1 + TICK_TOLERANCE) * dt
+        slack = self.tick if self.routine else 0.0
         steps = d[(d > 0) & (d <= GAP_FACTOR * dt + slack)]
         self.spread = float(np.abs(steps - dt).max()) if steps.size and self.has_time else 0.0
         self.clock = ClockFit(dt)
@@ -271,6 +278,9 @@ class RowCleaner:
                 raise KfcalError("two rows with the same time but different values (the clock resolves the "
                                  "interval, so this is not a coarse clock's rounding)", path=path,
                                  line=int(line[k - off]))
+            if self.routine:
+                self.equal_rows_kept += int(same.sum())
+                same[:] = False
             self.equal_stamps += int((~same).sum())
             if same.any():
                 self._add("duplicate_rows", int(same.sum()))
@@ -359,6 +369,21 @@ class RowCleaner:
         return (rows[:, 0].copy(), np.ascontiguousarray(v[:, :3]), np.ascontiguousarray(v[:, 3:]),
                 rows[:, 7].copy() if rows.shape[1] > 7 else None)
 
+    def refine(self) -> float:
+        """The interval refitted to the stamps so far (a followed log, before anything is derived from its
+        samples: far closer to the final fit than the first rows' mean step on a coarse clock).  Returns
+        the factor the rate columns must be multiplied by (1.0: nothing to do)."""
+        if not self.has_time or self.rate_given or self.clock is None:
+            return 1.0
+        dt_fit = self.clock.result()[0]
+        if not dt_fit or dt_fit <= 0:
+            return 1.0
+        rho = dt_fit / self.dt
+        if abs(rho - 1.0) <= RESCALE_TOL:
+            return 1.0
+        self.dt = dt_fit
+        return rho
+
     # -- the end: the time base ------------------------------------------------------------------
     def finish(self) -> float:
         """Fit the time base over all samples; returns the factor (final interval / the one the rates were
@@ -395,6 +420,7 @@ class RowCleaner:
             "step_max_s": float(self.step_range[1]) if np.isfinite(self.step_range[1]) else None,
             "equal_stamps_accepted": bool(self.coarse),
             "equal_stamps": int(self.equal_stamps),
+            "equal_rows_kept": int(self.equal_rows_kept),  # identical rows taken as samples (routine equal stamps)
         })
         if np.isfinite(self.step_range[0]):  # deviations of the steps beyond what the clock's rounding explains
             dev = max(abs(self.step_range[1] - dt), abs(self.step_range[0] - dt))

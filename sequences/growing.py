@@ -139,9 +139,12 @@ class GrowingLog:
         return self.samples.n - n0
 
     def _quanta(self, final: bool):
-        """The outputs' quanta from the first samples, once there are enough (before any is given back)."""
+        """Once there are SPIKE_STAT_SAMPLES samples (before the follower derives anything from them): the
+        interval refitted to their stamps (all samples are still held, so they are rescaled to it), and the
+        outputs' quanta."""
         c = self.cleaner
         if c.quanta is None and (self.samples.n >= SPIKE_STAT_SAMPLES or (final and self.samples.n)):
+            self.samples.rescale(c.refine(), c.rate_mask)
             c.quanta = output_quanta(*self.samples.arrays()[1:])
 
     def finish(self) -> float:

@@ -81,10 +81,14 @@ def test_equal_stamps_on_a_coarse_clock_are_samples():
     """2 kHz on a millisecond clock: every other stamp repeats.  The fit says the clock is coarser than the
     interval: equal stamps are consecutive samples (counted), and the rate is right."""
     t_ms = np.floor(np.arange(1, 40001) / 2.0 + 17.0)
-    log = _log(t_ms, time_unit="ms")
+    g, a = _outputs(len(t_ms))
+    g[20002], a[20002] = g[20001], a[20001]  # quantized outputs at rest repeat: two samples, one stamp
+    log = ImuLog.from_arrays(t_ms, g, a, gyro_unit="deg/s", accel_unit="g", time_unit="ms")
     tb = log.time_base
     assert tb["equal_stamps_accepted"] and tb["equal_stamps"] == pytest.approx(20000, abs=2)
-    assert len(log) == 40000 and abs(log.rate_hz / 2000 - 1) < 1e-7 and "duplicate_rows" not in log.faults
+    assert tb["equal_rows_kept"] == 1 and "duplicate_rows" not in log.faults
+    # a sample dropped there would shift every later stamp against the count: about 2e-5 on the rate here
+    assert len(log) == 40000 and abs(log.rate_hz / 2000 - 1) < 1e-7
 
 
 def test_equal_stamps_on_a_fine_clock_are_an_error():
