@@ -369,13 +369,18 @@ class RowCleaner:
         return (rows[:, 0].copy(), np.ascontiguousarray(v[:, :3]), np.ascontiguousarray(v[:, 3:]),
                 rows[:, 7].copy() if rows.shape[1] > 7 else None)
 
-    def refine(self) -> float:
-        """The interval refitted to the stamps so far (a followed log, before anything is derived from its
-        samples: far closer to the final fit than the first rows' mean step on a coarse clock).  Returns
+    def refine(self, t: np.ndarray) -> float:
+        """The interval refitted to the stamps ``t`` of the first samples (a followed log, before anything is
+        derived from them: far closer to the final fit than the first rows' mean step on a coarse clock;
+        the same samples however the log came in pieces, so that a resumed run gets the same).  Returns
         the factor the rate columns must be multiplied by (1.0: nothing to do)."""
         if not self.has_time or self.rate_given or self.clock is None:
             return 1.0
-        dt_fit = self.clock.result()[0]
+        fit = ClockFit(self.dt)
+        rows = np.zeros((len(t), 7))
+        rows[:, 0] = t
+        fit.add(rows, [k for k, _ in self.gaps if k < len(t)])
+        dt_fit = fit.result()[0]
         if not dt_fit or dt_fit <= 0:
             return 1.0
         rho = dt_fit / self.dt

@@ -144,7 +144,8 @@ class GrowingLog:
         outputs' quanta."""
         c = self.cleaner
         if c.quanta is None and (self.samples.n >= SPIKE_STAT_SAMPLES or (final and self.samples.n)):
-            self.samples.rescale(c.refine(), c.rate_mask)
+            t = self.samples.arrays()[0]
+            self.samples.rescale(c.refine(t[:SPIKE_STAT_SAMPLES]), c.rate_mask)
             c.quanta = output_quanta(*self.samples.arrays()[1:])
 
     def finish(self) -> float:

@@ -192,6 +192,22 @@ def test_follow_a_formatted_log_on_standard_input(vendor):
     assert f.log["temperature_degC"] == pytest.approx(res.log["temperature_degC"])
 
 
+def test_resume_a_formatted_log(vendor, tmp_path):
+    """A run stopped half-way (the log stopped growing) and resumed from its checkpoint once the log is
+    whole: the re-read samples take the same time base as before (refitted on the same first samples)."""
+    d, _, _, res = vendor
+    data = (d / "unit.csv").read_bytes()
+    live, ck = tmp_path / "live.csv", tmp_path / "ck.pkl"
+    live.write_bytes(data[:len(data) // 2])
+    common = ["--sequence", d / "sequence.toml", "--log-format", d / "vendor.toml", "--follow", "--quiet"]
+    run_cli("calibrate", live, *common, "-o", tmp_path / "half.json", "--idle-timeout", "1", "--checkpoint", ck)
+    assert not load_result(tmp_path / "half.json").complete and ck.exists()
+    live.write_bytes(data)
+    run_cli("calibrate", live, *common, "-o", tmp_path / "r.json", "--idle-timeout", "1", "--resume", ck)
+    r = load_result(tmp_path / "r.json")
+    assert r.complete and (np.abs(r.values - res.values) / res.sigma).max() < 0.01
+
+
 def test_apply_reads_the_format(vendor, tmp_path):
     d, log, _, res = vendor
     run_cli("apply", d / "r.json", d / "unit.csv", "--log-format", d / "vendor.toml", "-o", tmp_path / "a.csv")
@@ -200,6 +216,28 @@ def test_apply_reads_the_format(vendor, tmp_path):
     assert len(a) == len(b) == len(log)
     np.testing.assert_allclose(a.gyro_rate, b.gyro_rate, rtol=0, atol=np.radians(2e-7))
     np.testing.assert_allclose(a.accel_rate, b.accel_rate, rtol=0, atol=2e-8 * 9.80665)
+
+
+def test_a_ms_clock_at_2_khz_gives_the_exact_stamps_result(tmp_path):
+    """Every other stamp repeats and the outputs are quantized (identical rows happen): the clock is coarser
+    than the interval, so equal stamps and identical rows are samples, and the fit finds 2 kHz (one sample
+    dropped would move the rate by 1.5/N, several sigma on the scale factors)."""
+    from kfcal.sequences.schemes import preset_positions
+
+    cfg = SimConfig(rate_hz=2000, static_s=6, seed=4)
+    simulate(tmp_path, positions=preset_positions("24-position")[:8], config=cfg)
+    log = read_log(tmp_path / "log.csv")
+    write_unit_log(tmp_path / "u.csv", log, "vendor")
+    (tmp_path / "v.toml").write_text(EXAMPLE_FORMATS["vendor"])
+    p = run_cli("calibrate", tmp_path / "u.csv", "--sequence", tmp_path / "sequence.toml", "--log-format",
+                tmp_path / "v.toml", "-o", tmp_path / "v.json")
+    assert "equal consecutive stamps accepted (coarse clock)" in p.stdout
+    run_cli("calibrate", tmp_path / "log.csv", "--sequence", tmp_path / "sequence.toml", "-o", tmp_path / "c.json")
+    v, c = load_result(tmp_path / "v.json"), load_result(tmp_path / "c.json")
+    tb = v.log["time_base"]
+    assert tb["equal_stamps_accepted"] and tb["equal_stamps"] > 0.4 * len(log) and "duplicate_rows" not in v.rejected
+    assert v.log["samples"] == len(log) and abs(v.log["rate_hz"] / 2000 - 1) < 1e-8
+    assert (np.abs(v.values - c.values) / c.sigma).max() < 0.01
 
 
 # -- increments, tab-separated, a jittered microsecond clock ---------------------------------------
