@@ -22,6 +22,7 @@ def _fail(msg, path, line=None):
 
 
 READ_CHUNK = 16 << 20  # bytes parsed at a time: memory holds the samples, not the whole file
+PREAMBLE_BYTES = 1 << 20  # the comments, skipped rows and header must lie in the file's first MB
 BOM = b"\xef\xbb\xbf"
 
 
@@ -137,9 +138,11 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         head = bytes(mv[:min(fill, 1 << 16)])
         if not fill or re.search(rb"\S", head) is None and size <= len(head):
             _fail("the file is empty", spath)
-        pre = read_preamble(bytes(mv[:fill]), fmt, spath, final=fill < len(buf))
+        n_pre = min(fill, PREAMBLE_BYTES)
+        pre = read_preamble(bytes(mv[:n_pre]), fmt, spath, final=n_pre == fill < len(buf))
         if pre is None:
-            _fail(f"no complete line in the first {READ_CHUNK >> 20} MB", spath, 1)
+            _fail(f"the lines before the data (comments, skipped rows, header) run past the first "
+                  f"{PREAMBLE_BYTES >> 20} MB", spath, 1)
         fmt, layout, off, lines = pre
         cleaner = RowCleaner(spath, layout.rate_mask, max_bad_fraction, fmt.rate_hz, layout.has_time, layout.width)
         dt_given = 1.0 / fmt.rate_hz if fmt.rate_hz else None
