@@ -63,6 +63,10 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
               auto_positions: bool = False) -> CalibrationResult:
     """Calibrate a log against its sequence. Returns a :class:`CalibrationResult`.
 
+    ``log``: a path (kfcal's CSV, or the format of the sequence's [log] table), or an
+    :class:`~kfcal.sequences.imulog.ImuLog` (e.g. ``ImuLog.from_arrays(t, gyro, accel, gyro_unit=...,
+    accel_unit=...)`` for a user with their own reader).
+
     ``method``: "filter" (the sequential filter) or "batch" (the batch least-squares solver of the same
     model; it takes the filter's outlier decisions and noise levels, so that both use the same data).
     ``viewer``: an optional stream (e.g. :class:`kfcal.viz.rerun_stream.RerunStream`) told of positions,

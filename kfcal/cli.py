@@ -59,7 +59,7 @@ def _calibrate(a) -> int:
 
     digest = None if (a.follow or a.early_stop) else file_digest(a.log)  # hashed beside the imports
     from kfcal.sequences.reader import read_log
-    from kfcal.sequences.seqfile import load_sequence
+    from kfcal.sequences.seqfile import load_sequence, with_log_format
 
     from .api import calibrate
     from .follow.earlystop import EarlyStop
@@ -96,13 +96,15 @@ def _calibrate(a) -> int:
                            targets=rule.state_targets())
 
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions, prior=_fixture(a))
+    if a.log != "-" and not Path(a.log).exists():  # the log's error first, whatever else is wrong
+        raise KfcalError("no such file", path=a.log)
+    seq = with_log_format(load_sequence(a.sequence), a.log_format, a.sequence)
     try:
         if a.follow or a.early_stop:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
             # result as --follow --early-stop on that file
             from .follow import EarlyStop, FollowSettings, Follower
 
-            seq = load_sequence(a.sequence)
             if opts.prior is not None:
                 opts.prior.check_site(seq.site)
             es = EarlyStop.for_sequence(seq, _targets(a.target)) if a.early_stop else None
@@ -118,8 +120,7 @@ def _calibrate(a) -> int:
                 if status is not None:
                     status.close()
         else:
-            log = read_log(a.log, strict=a.strict, digest=digest)
-            seq = load_sequence(a.sequence)
+            log = read_log(a.log, strict=a.strict, digest=digest, fmt=seq.log_format)
             viewer = make_viewer(EarlyStop.for_sequence(seq))
             prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \
                 Progress(len(log), len(seq.positions))
@@ -137,6 +138,8 @@ def _calibrate(a) -> int:
         f"method {res.method} -> {a.output}")
     if rej:
         say("handled: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
+    for line in _log_report(res.log):
+        say(line)
     for w in res.warnings:
         say("note: " + w)
     if emit:
@@ -285,6 +288,32 @@ def _study(a) -> int:
     return 1 if res["failed"] else 0
 
 
+def _log_report(info: dict) -> list[str]:
+    """What kfcal found about the log's clock and temperature (README, "Your own log")."""
+    out = []
+    tb = info.get("time_base") or {}
+    if tb:
+        if tb.get("time_column") is False:
+            out.append(f"clock: {tb['rate_hz']:g} Hz given by rate_hz (no time column)")
+        else:
+            how = {"fit": "fitted to the stamps", "given": "given by rate_hz"}.get(
+                tb["source"], "from the first stamps (too few for a fit)")
+            parts = [f"{tb['rate_hz']:.9g} Hz {how}"]
+            if tb["source"] == "given" and tb.get("rate_hz_fit"):
+                parts.append(f"the stamps fit {tb['rate_hz_fit']:.9g} Hz")
+            if tb.get("clock_resolution_s"):
+                parts.append(f"clock resolution {tb['clock_resolution_s'] * 1e3:.6g} ms")
+            if tb.get("jitter_rms_s") is not None:
+                parts.append(f"stamps {tb['jitter_rms_s'] * 1e3:.3g} ms rms about the fit")
+            if tb.get("equal_stamps"):
+                parts.append(f"{tb['equal_stamps']} equal consecutive stamps accepted (coarse clock)")
+            out.append("clock: " + ", ".join(parts))
+    tr = info.get("temperature_degC")
+    if tr:
+        out.append(f"temperature: {tr['min']:.2f} to {tr['max']:.2f} degC (mean {tr['mean']:.2f})")
+    return out
+
+
 def _import_viewer():
     try:
         import kfcal.viz.rerun_stream  # noqa: F401
@@ -409,11 +438,15 @@ def _show(a) -> int:
     else:
         for p_ in res.health["problems"]:
             print(f"health: NOT TO BE TRUSTED: {p_['message']}")
+    for line in _log_report(res.log):
+        print(line)
     return 0
 
 
 def _apply(a) -> int:
     import numpy as np
+
+    from kfcal.sequences.formats import load_log_format
 
     from kfcal.sequences.reader import data_lines, read_log
     from kfcal.sequences.writer import write_rows
@@ -426,11 +459,13 @@ def _apply(a) -> int:
     if why and not a.force:
         raise KfcalError(f"not applied: {why} (--force to apply it anyway)", path=a.result)
     # row for row, in the file's units: nothing dropped, nothing inserted
-    log = read_log(a.log, strict=a.strict, raw=True)
+    fmt = load_log_format(a.log_format) if a.log_format else None
+    log = read_log(a.log, strict=a.strict, fmt=fmt, raw=True)
     y_g, y_a = log.dtheta, log.dvel
     bad = ~(np.isfinite(y_g).all(axis=1) & np.isfinite(y_a).all(axis=1) & np.isfinite(log.t))
     g, acc = compensate(res, y_g, y_a, dt=None if log.form == "rates" else log.dt, force=True)
-    verbatim = data_lines(a.log, np.flatnonzero(bad)) if bad.any() else None  # a bad row stays the row it was
+    # a bad row stays the row it was (verbatim when the log is kfcal's CSV, whose rows the output's are)
+    verbatim = data_lines(a.log, np.flatnonzero(bad), fmt) if bad.any() and fmt is None else None
     write_rows(a.output, log.form, log.t, g, acc, flags=bad if a.bad_rows == "flag" else None, verbatim=verbatim)
     print(f"wrote {a.output}: {len(log)} rows compensated with {a.result}"
           + (f", {int(bad.sum())} bad rows {'flagged' if a.bad_rows == 'flag' else 'passed through'}" if bad.any()
@@ -496,6 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--model", default="hexahedron", choices=["hexahedron", "traditional"])
     c.add_argument("--method", default="filter", choices=["filter", "batch"])
     c.add_argument("--strict", action="store_true", help="a truncated last line is an error")
+    c.add_argument("--log-format", metavar="FILE",
+                   help="a TOML file with the [log] table of LOG's format (one per IMU model; README, "
+                        "\"Your own log\"); not with a [log] table in the sequence file")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.add_argument("--json-events", action="store_true", help="machine-readable events on standard output")
     c.add_argument("--follow", action="store_true",
@@ -582,6 +620,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rows with NaN or infinite values: written as they came (pass), or also marked in an "
                          "extra last column flag = 1 (flag)")
     ap.add_argument("--force", action="store_true", help="apply an incomplete or untrusted result anyway")
+    ap.add_argument("--log-format", metavar="FILE", help="a TOML file with the [log] table of LOG's format")
     ap.set_defaults(func=_apply)
     ex = sub.add_parser("export", help="write the compensation (a 3x3 matrix and a bias per triad) for a "
                                        "navigation program")

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kfcal.models import params
 from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.static import Interval, block_sums, gap_between
 
@@ -35,13 +36,17 @@ class Plan:
     unused_samples: int = 0
 
 
-def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray, quanta=None) -> tuple[np.ndarray, np.ndarray]:
     """(median, SPIKE_SIGMAS robust sigmas) of a rest's samples, per channel [dvel, dtheta]
-    (statistics on <= 1000 samples: the 8-sigma limit to within about 5 %)."""
+    (statistics on <= 1000 samples: the 8-sigma limit to within about 5 %).  ``quanta``: the outputs'
+    quanta [gyro, accel] (:func:`kfcal.sequences.spikes.output_quanta`): a channel's robust sigma is at
+    least its quantum (a pulse channel that is mostly one value has a median deviation of zero)."""
     k = max(1, len(dvel) // 1000)
     sub = np.vstack([dvel[::k].T, dtheta[::k].T])  # one (6, m) array: two medians for the six channels
     med = np.median(sub, axis=1)
     mad = np.median(np.abs(sub - med[:, None]), axis=1) * 1.4826
+    if quanta is not None:
+        mad = np.maximum(mad, np.concatenate([quanta[3:], quanta[:3]]))
     return med, SPIKE_SIGMAS * np.where(mad > 0, mad, np.inf)
 
 
@@ -71,7 +76,7 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
         events.append(("contact", p, iv.t0))
     dvel, dtheta = log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]
     # the spike statistics come from the whole rest, so a rest followed while it goes on gets the same
-    med, lim = _spike_limits(dvel, dtheta)
+    med, lim = _spike_limits(dvel, dtheta, log.quanta)
     # block edges: blocks of nb samples, a short tail folded into the last block
     b0 = 0 if blocks_from is None else blocks_from - iv.i0
     edges = list(range(b0, iv.n, nb))
@@ -140,10 +145,11 @@ def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=fro
 
 @dataclass
 class Noise:
-    """White-noise densities per axis: gyro rad^2/s, accel (m/s^2)^2/s; placement arcsec; where each
-    came from: "given" (the sequence file's [noise]), "estimated" (gyro and accel: from the rests;
-    placement: from the contact innovations) or, for the placement, "floor" (neither: the filter's
-    smallest, PLACEMENT_FLOOR_ARCSEC)."""
+    """White-noise densities per axis: gyro rad^2/s, accel (m/s^2)^2/s, as the filter uses them (R = density
+    / block length); placement arcsec; where each came from: "given" (the sequence file's [noise]),
+    "estimated" (gyro and accel: from the rests; placement: from the contact innovations) or, for the
+    placement, "floor" (neither: the filter's smallest, PLACEMENT_FLOOR_ARCSEC); ``detail``: how the
+    densities were found (:func:`estimate_noise`)."""
 
     gyro_psd: np.ndarray
     accel_psd: np.ndarray
@@ -151,34 +157,132 @@ class Noise:
     gyro_source: str = "estimated"
     accel_source: str = "estimated"
     placement_source: str = "floor"
+    detail: dict = field(default_factory=dict)
 
 
-def noise_terms(log: ImuLog, iv: Interval, tau_s: float = 0.1) -> np.ndarray:
-    """One rest's share of :func:`estimate_noise`: [accel (3), gyro (3), count] (a followed log keeps
-    these, not the rest's samples)."""
-    m = max(1, int(round(tau_s / log.dt)))
-    n = (iv.n // m) * m
-    out = np.zeros(7)
-    if n < 3 * m:
+# The noise model of the rests: white rate noise of density N^2 (angle and velocity random walk) plus a
+# bounded angle (velocity) noise of variance s^2 on the integrated output: quantization with carried
+# residue (s^2 = q^2 / 12 for pulses of q), a dithered laser gyro's residual.  Summed over blocks of m
+# samples the increments are W_j + e_j - e_(j-1): spectrum N^2 m dt + 2 s^2 (1 - cos 2 pi u) at block
+# frequency u, and a rest of T seconds averages to N^2 / T + 2 s^2 / T^2: the bounded part dominates
+# short blocks and fades over a rest.  (The Allan variance at 0.1 s alone, as before, read 0.1" pulses of
+# a navigation-grade gyro at 100 Hz as several times its random walk.)  The two are fitted to the rests'
+# periodograms (Whittle's approximation), binned in frequency so that a rest's share is a fixed-size sum:
+# the white part is seen at the low frequencies where it dominates, however strong the quantization.
+NOISE_BLOCK_S = 0.05  # s: the rests are summed over blocks of this (the bounded part's model holds exactly)
+NOISE_BINS = np.geomspace(1e-4, 0.5, 25)  # edges of the periodogram's bins in block frequency (cycles/block)
+NOISE_CLIP = 8.0  # block sums this many robust sigmas off the rest's median (spikes) are set to it
+_TERMS_SHAPE = (len(NOISE_BINS), 8)  # per bin: periodogram sums of the 6 channels, sum of x, count; + totals
+
+
+def _block(dt: float) -> int:
+    return max(1, int(round(NOISE_BLOCK_S / dt)))
+
+
+def noise_terms(log: ImuLog, iv: Interval) -> np.ndarray:
+    """One rest's share of :func:`estimate_noise` (a followed log keeps these, not the rest's samples):
+    per frequency bin, the periodogram sums of its block increments per channel [accel (3), gyro (3)],
+    the sum of x = 2 (1 - cos 2 pi u) and the count; the last row holds [rest seconds, 1]."""
+    out = np.zeros(_TERMS_SHAPE)
+    out[-1, :2] = iv.n * log.dt, 1.0
+    m = _block(log.dt)
+    nb = iv.n // m
+    if nb < 8:
         return out
-    sums = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, n + 1, m),
-                      np.zeros(6), np.full(6, np.inf))[0]
-    d = np.diff(sums / (m * log.dt), axis=0)
-    # median of squared differences, scaled to the mean for Gaussian noise: robust to spikes
-    out[:6] = np.median(d * d, axis=0) / 0.4549364231195728 * 0.5 * len(d)
-    out[6] = n // m - 1
+    x = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, nb * m + 1, m),
+                   np.zeros(6), np.full(6, np.inf))[0]
+    med = np.median(x, axis=0)
+    mad = np.median(np.abs(x - med), axis=0) * 1.4826
+    if log.quanta is not None:
+        mad = np.maximum(mad, np.concatenate([log.quanta[3:], log.quanta[:3]]))
+    x = np.where(np.abs(x - med) > NOISE_CLIP * np.where(mad > 0, mad, np.inf), med, x)
+    # a Hann taper: the bounded part's spectrum rises as u^2, and a plain window's sidelobes would leak it
+    # into the low frequencies that tell the white part; the two lowest bins (the mean's) are left out
+    w = np.sin(np.pi * (np.arange(nb) + 0.5) / nb) ** 2
+    spec = np.abs(np.fft.rfft((x - x.mean(axis=0)) * w[:, None], axis=0)[2:nb // 2 + 1]) ** 2 / (w @ w)
+    u = np.arange(2, nb // 2 + 1) / nb
+    b = np.clip(np.searchsorted(NOISE_BINS, u, side="right") - 1, 0, len(NOISE_BINS) - 2)
+    for c in range(6):
+        out[:-1, c] = np.bincount(b, weights=spec[:, c], minlength=len(NOISE_BINS) - 1)
+    out[:-1, 6] = np.bincount(b, weights=2.0 * (1.0 - np.cos(2 * np.pi * u)), minlength=len(NOISE_BINS) - 1)
+    out[:-1, 7] = np.bincount(b, minlength=len(NOISE_BINS) - 1)
     return out
 
 
-def estimate_noise(log: ImuLog, intervals: list[Interval], tau_s: float = 0.1,
-                   terms: list | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """White-noise densities (gyro rad^2/s, accel (m/s^2)^2/s) from the rests: the Allan variance at
-    tau_s, robust to quantization.  ``terms``: :func:`noise_terms` of rests no longer in memory."""
-    t = sum((noise_terms(log, iv, tau_s) for iv in intervals), np.zeros(7)) + sum(terms or [], np.zeros(7))
-    if t[6] == 0:
+def _fit_channel(i_mean, x_mean, count):
+    """Whittle's fit of the binned periodogram: E[I] = a + b x, each bin's mean with variance S^2 / count
+    (iteratively reweighted least squares), a, b >= 0 (a: the white block variance, b: s^2)."""
+    w = count.astype(float)
+    a = b = 0.0
+    for _ in range(30):
+        W, Wx, Wxx, Wy, Wxy = w.sum(), w @ x_mean, w @ (x_mean * x_mean), w @ i_mean, w @ (x_mean * i_mean)
+        det = W * Wxx - Wx * Wx
+        a_new, b_new = (Wy * Wxx - Wx * Wxy) / det, (W * Wxy - Wx * Wy) / det
+        if b_new < 0:
+            a_new, b_new = Wy / W, 0.0
+        elif a_new < 0:
+            a_new, b_new = 0.0, Wxy / Wxx
+        if abs(a_new - a) <= 1e-9 * (a_new + 1e-300) and abs(b_new - b) <= 1e-9 * (b_new + 1e-300):
+            break
+        a, b = a_new, b_new
+        S = np.maximum(a + b * x_mean, 1e-300)
+        w = count / (S * S)
+    return a_new, b_new
+
+
+def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = None):
+    """The rests' noise (see NOISE_BLOCK_S): per channel the white density N^2 and the bounded part s^2,
+    fitted to the rests' periodograms, robust to spikes.  Returns (gyro density rad^2/s, accel density
+    (m/s^2)^2/s, detail): the densities the filter uses are N^2 + 2 s^2 / T for the mean rest length T
+    (its rest updates have R = density / T, which then holds for a whole rest; the quantization's and
+    dither's share is reported in ``detail``).  ``terms``: :func:`noise_terms` of rests no longer in
+    memory."""
+    t = sum((noise_terms(log, iv) for iv in intervals), np.zeros(_TERMS_SHAPE))
+    t = t + sum(terms or [], np.zeros(_TERMS_SHAPE))
+    rests, t_ref = t[-1, 1], t[-1, 0] / max(t[-1, 1], 1.0)
+    cnt = t[:-1, 7]
+    ok = cnt > 0
+    if not ok.any():
         raise ValueError("no rest long enough to estimate noise")
-    tau = max(1, int(round(tau_s / log.dt))) * log.dt
-    return t[3:6] / t[6] * tau, t[:3] / t[6] * tau
+    block = _block(log.dt) * log.dt
+    white, s_e2 = np.zeros(6), np.zeros(6)
+    for c in range(6):
+        a, b = _fit_channel(t[:-1, c][ok] / cnt[ok], t[:-1, 6][ok] / cnt[ok], cnt[ok])
+        white[c], s_e2[c] = a / block, b
+    psd = white + 2.0 * s_e2 / t_ref
+    if np.any(psd <= 0):
+        raise ValueError("the rests show no noise")
+    detail = {
+        "model": "white noise N plus bounded angle/velocity noise s (quantization, dither), fitted to the rests' "
+                 "periodograms; the filter's density is N^2 + 2 s^2 / T for rests of T seconds",
+        "rests": int(rests), "mean_rest_s": float(t_ref), "periodogram_values": int(cnt.sum()),
+        "gyro_white_arw_deg_rth": (np.sqrt(white[3:]) * 180 / np.pi * 60).tolist(),
+        "gyro_angle_noise_arcsec": (np.sqrt(s_e2[3:]) / params.ARCSEC).tolist(),
+        "accel_white_vrw_ug_rthz": (np.sqrt(white[:3]) / params.UG).tolist(),
+        "accel_velocity_noise_ug_s": (np.sqrt(s_e2[:3]) / params.UG).tolist(),
+    }
+    return psd[3:], psd[:3], detail
+
+
+def rescale_for_time_base(events: list, terms: dict, rho: float, rate_mask) -> list:
+    """A followed log's final time base (its interval times ``rho``) applied to what its given-back rests
+    left.  Rate channels were made increments with the preliminary interval: their samples are rescaled
+    by rho (:meth:`~kfcal.sequences.imulog.SampleBuffer.rescale`), their noise terms (squared increments)
+    by rho^2, their rest means (sum / (n dt)) do not change; increment channels keep their samples and
+    noise terms, their rest means change by 1/rho.  ``rate_mask``: [gyro (3), accel (3)] hold rates.
+    Returns the events (``terms`` is changed in place)."""
+    from dataclasses import replace
+
+    rate = np.asarray(rate_mask, bool)
+    f_g = np.where(rate[:3], 1.0, 1.0 / rho)
+    f_a = np.where(rate[3:], 1.0, 1.0 / rho)
+    f2 = np.where(np.concatenate([rate[3:], rate[:3]]), rho * rho, 1.0)  # terms' channels: [accel, gyro]
+    for k, v in terms.items():
+        v = v.copy()
+        v[:-1, :6] *= f2
+        terms[k] = v
+    return [("static", replace(ev[1], accel_mean=ev[1].accel_mean * f_a, gyro_mean=ev[1].gyro_mean * f_g))
+            if ev[0] == "static" else ev for ev in events]
 
 
 # -- as data (checkpoints): plain lists, numbers and strings, no code -----------------------------------
@@ -216,9 +320,9 @@ def events_from_data(data: list) -> list:
 def noise_to_data(n: Noise) -> dict:
     return {"gyro_psd": [float(v) for v in n.gyro_psd], "accel_psd": [float(v) for v in n.accel_psd],
             "placement_arcsec": float(n.placement_arcsec), "gyro_source": n.gyro_source,
-            "accel_source": n.accel_source, "placement_source": n.placement_source}
+            "accel_source": n.accel_source, "placement_source": n.placement_source, "detail": n.detail}
 
 
 def noise_from_data(d: dict) -> Noise:
     return Noise(np.array(d["gyro_psd"], float), np.array(d["accel_psd"], float), float(d["placement_arcsec"]),
-                 str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]))
+                 str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]), dict(d["detail"]))

@@ -78,7 +78,7 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
     if not isinstance(seq, Sequence):
         seq = load_sequence(seq)
     if not isinstance(log, ImuLog):
-        log = read_log(log)
+        log = read_log(log, fmt=seq.log_format)
     if opts.repair_spikes:
         n = repair_spikes(log)
         if n:
@@ -102,10 +102,10 @@ def block_length(log, opts: Options) -> float:
 def noise_for(log, intervals, seq, terms=None) -> Noise:
     """The noise levels: the sequence file's where it gives them, else estimated from the rests
     (``terms``: see :func:`kfcal.plan.estimate_noise`)."""
-    gyro_psd, accel_psd = estimate_noise(log, intervals, terms=terms)
+    gyro_psd, accel_psd, detail = estimate_noise(log, intervals, terms=terms)
     nz = seq.noise
     out = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0),
-                placement_source="given" if "placement_arcsec" in nz else "floor")
+                placement_source="given" if "placement_arcsec" in nz else "floor", detail=detail)
     if "gyro_arw_deg_rth" in nz:
         out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"
     if "accel_vrw_ug_rthz" in nz:

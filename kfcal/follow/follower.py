@@ -11,7 +11,7 @@ at most a couple of seconds ahead), and the filter is the same
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -23,11 +23,11 @@ from kfcal.sequences.imulog import ImuLog, SampleBuffer
 from kfcal.sequences.matching import check_position
 from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
-from kfcal.sequences.static import Interval, StaticConfig, detect_static, resting_rate
+from kfcal.sequences.static import Interval, RestReference, StaticConfig, detect_static, rest_reference
 
 from .. import state
 from ..outcome import make_result
-from ..plan import Plan, noise_from_data, noise_terms, position_events, unused_samples
+from ..plan import Plan, noise_from_data, noise_terms, position_events, rescale_for_time_base, unused_samples
 from ..progress import show_position, viewer_hooks
 from ..result import CalibrationResult
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
@@ -116,8 +116,8 @@ class Follower:
         ckpt = load_checkpoint(fs.resume, seq, self.prior_sha) if fs.resume else None
         if ckpt is not None and path == "-":
             raise KfcalError("--resume needs the log file, not standard input")
-        self.gl = GrowingLog(path, ckpt["log"]["consumed"] if ckpt is not None else 0, complete=fs.complete,
-                             strict=fs.strict)
+        self.gl = GrowingLog(path, ckpt["log"]["consumed"] if ckpt is not None else 0, seq.log_format,
+                             complete=fs.complete, strict=fs.strict)
         self.intervals: list = []
         self.spikes = 0
         self.reanchored: list = []
@@ -154,7 +154,9 @@ class Follower:
             self.spikes, self.search, self.repaired = int(st["spikes"]), int(st["search"]), int(st["repaired"])
             self.reanchored = [int(p) for p in st["reanchored"]]
             self.nb = None if st["nb"] is None else int(st["nb"])
-            self.rest_rate = None if st["rest_rate"] is None else np.array(st["rest_rate"], float)
+            r = st["rest_rate"]
+            self.rest_rate = None if r is None else RestReference(np.array(r["rate"], float), *map(
+                float, (r["gyro_threshold"], r["accel_threshold"], r["gyro_noise"], r["accel_noise"])))
             self.lim = None if st["lim"] is None else tuple(np.array(x, float) for x in st["lim"])
             self.intervals = [Interval(int(a), int(b), float(c), float(d)) for a, b, c, d in st["intervals"]]
             self.of = OnlineFilter(gl.log, self.seq, noise_from_data(st["filter"]["noise"]), self.opts,
@@ -173,7 +175,8 @@ class Follower:
         arr = (lambda x: None if x is None else np.asarray(x).tolist())
         save_checkpoint(self.fs.checkpoint, self._log_id(), self.seq, {
             "spikes": self.spikes, "reanchored": self.reanchored, "search": self.search,
-            "rest_rate": arr(self.rest_rate), "lim": None if self.lim is None else [arr(x) for x in self.lim],
+            "rest_rate": None if self.rest_rate is None else {**asdict(self.rest_rate), "rate": arr(self.rest_rate.rate)},
+            "lim": None if self.lim is None else [arr(x) for x in self.lim],
             "repaired": self.repaired, "nb": self.nb,
             "intervals": [[iv.i0, iv.i1, iv.t0, iv.t1] for iv in self.intervals], "filter": self.of.to_data()},
             self.prior_sha)
@@ -292,7 +295,7 @@ class Follower:
         need = max(SPIKE_STAT_SAMPLES, int(cfg.resting_rate_s * fsz))
         if self.lim is None and (gl.n >= need or ended):
             self.lim = spike_limits(log) if opts.repair_spikes else None
-            self.rest_rate = resting_rate(log, cfg)
+            self.rest_rate = rest_reference(log, cfg)
         if self.lim is None and (self.rest_rate is None or opts.repair_spikes):
             return None
         if opts.repair_spikes:
@@ -392,6 +395,10 @@ class Follower:
             raise KfcalError("no complete rest in the log: nothing to calibrate", path=self.path)
         if self.live["p"] is not None and self.live["next"] == intervals[-1].i0:  # stopped as a rest began
             intervals.pop()
+        rho = gl.finish()  # the time base fitted over the whole log: the final passes use it
+        if rho != 1.0:
+            of.events = rescale_for_time_base(of.events, self.noise_done, rho, gl.cleaner.rate_mask)
+            of._merged_cache = ([], 0)  # the merged rests were of the old blocks
         log = gl.log
         # the final passes with the noise of all rests (the batch run's), as a whole file would give
         of.log = log
