@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 from kfcal.models import params
@@ -30,37 +29,17 @@ _REST_ARGS = rest_update_args()
 _GYRO_DISPLAY = params.SCALE[params.GYRO_TRIAD] / params.ARCSEC  # G (rad per SI unit) to arcsec per state unit
 
 
-@numba.njit(cache=True, nogil=True)
 def _transition(x, P, A, Gs, Qd, g0):
     """In place: phi <- A phi + Gs x_gyro (states 0..2 and g0..g0+11), P <- F P F^T + Q, F the identity
-    but for the attitude rows [A, Gs]."""
-    n = x.shape[0]
-    xa = np.zeros(3)
-    Pa = np.zeros((3, n))  # the attitude rows of F P
-    for i in range(3):
-        for k in range(3):
-            xa[i] += A[i, k] * x[k]
-            for j in range(n):
-                Pa[i, j] += A[i, k] * P[k, j]
-        for k in range(12):
-            xa[i] += Gs[i, k] * x[g0 + k]
-            for j in range(n):
-                Pa[i, j] += Gs[i, k] * P[g0 + k, j]
-    Paa = Qd.copy()  # (F P F^T)[att, att] + Q
-    for i in range(3):
-        for j in range(3):
-            for k in range(3):
-                Paa[i, j] += Pa[i, k] * A[j, k]
-            for k in range(12):
-                Paa[i, j] += Pa[i, g0 + k] * Gs[j, k]
-    for i in range(3):
-        x[i] = xa[i]
-        for j in range(n):
-            P[i, j] = Pa[i, j]
-            P[j, i] = Pa[i, j]
-    for i in range(3):
-        for j in range(3):
-            P[i, j] = 0.5 * (Paa[i, j] + Paa[j, i])
+    but for the attitude rows [A, Gs].  Once a move, in numpy (a kernel would cost more to compile than
+    it saves: a few ms a run)."""
+    g = slice(g0, g0 + 12)
+    x[:3] = A @ x[:3] + Gs @ x[g]
+    Pa = A @ P[:3] + Gs @ P[g]  # the attitude rows of F P
+    Paa = Pa[:, :3] @ A.T + Pa[:, g] @ Gs.T + Qd  # (F P F^T)[att, att] + Q
+    P[:3] = Pa
+    P[:, :3] = Pa.T
+    P[:3, :3] = 0.5 * (Paa + Paa.T)
 
 
 ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude sigma before the first anchor (replaced by it)

@@ -1,107 +1,188 @@
-"""The rest update of the fast engine in numba: accelerometer and gyro means at once, Joseph form.
+"""The fast engine's updates in numba: the rest update (accelerometer and gyro means at once) and the
+general sparse update, both in Joseph form.
 
 The same maths as :class:`kfcal.measurements.RestMeasurement` through
 :meth:`kfcal.filter.FastEngine.update` (a test checks they agree), with the
 sparsity of H used: each row touches the attitude and its own triad's 12
 parameters only.
+
+Written as plain loops, with a small Cholesky factorisation of S instead of
+np.linalg and no array expressions: numba compiles such code in a fraction
+of the time np.linalg and slicing cost it (together about 10 s on a first
+run), and it runs as fast for these sizes (m <= 6 rows).
 """
 from __future__ import annotations
 
 import numba
 import numpy as np
+from numpy.linalg import LinAlgError
 
 from kfcal.models import params
 from kfcal.models.sensors import MISALIGNMENT_TABLE
 
+from . import state
+
+ACCEL_T0 = params.SLICES["accel_scale"].start  # first of the accelerometer triad's 12 parameters in theta
+GYRO_T0 = params.GYRO_TRIAD.start  # and the gyro triad's
+ACCEL_COL0, GYRO_COL0 = state.PAR.start + ACCEL_T0, state.GYRO.start  # their first state columns
+REST_COLS = state.GYRO.stop  # a rest's H is nonzero on the attitude and the two triads' parameters only
+assert state.ATT == slice(0, 3) and max(ACCEL_COL0, GYRO_COL0) + 12 == REST_COLS
+
+
+REST_PARTS = np.array([[0, 6], [0, 3], [3, 3]])  # (first row, rows) of a rest's update, its accel and gyro means
 
 
 @numba.njit(cache=True, nogil=True)
-def _triad_rows(H, h, r0, col0, C, theta, t0, ref, unit, mis, ppm, arcsec):
-    """Rows r0..r0+2 of H and h for one triad (parameters theta[t0:t0+12]); state column col0 = its dK_x."""
-    dK = theta[t0:t0 + 3]
-    B = theta[t0 + 3:t0 + 6]
-    M = np.eye(3)
-    for k in range(6):
-        M[int(mis[k, 0]), int(mis[k, 1])] = mis[k, 2] * theta[t0 + 6 + k]
-    f = C.T @ ref
-    y = M @ f
-    # d/d phi: (1+dK) M C^T [ref x]
-    Sk = np.array([[0.0, -ref[2], ref[1]], [ref[2], 0.0, -ref[0]], [-ref[1], ref[0], 0.0]])
-    A = M @ (C.T @ Sk)
-    for i in range(3):
-        h[r0 + i] = ((1.0 + dK[i]) * y[i] + B[i]) / unit
-        for j in range(3):
-            H[r0 + i, j] = (1.0 + dK[i]) * A[i, j] * arcsec / unit
-        H[r0 + i, col0 + i] = y[i] * ppm / unit
-        H[r0 + i, col0 + 3 + i] = 1.0
-    for k in range(6):
-        i, j, s = int(mis[k, 0]), int(mis[k, 1]), mis[k, 2]
-        H[r0 + i, col0 + 6 + k] = (1.0 + dK[i]) * s * f[j] * arcsec / unit
+def _factor(S, r0, m, L):
+    """L[:m, :m] <- the lower Cholesky factor of the symmetric block S[r0:r0+m, r0:r0+m]."""
+    for j in range(m):
+        d = S[r0 + j, r0 + j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            raise LinAlgError("the innovation covariance is not positive definite")
+        d = np.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            s = S[r0 + i, r0 + j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
 
 
 @numba.njit(cache=True, nogil=True)
-def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, arcsec, bias_scale):
-    """In place on x, P if accepted. Returns (nis, nis_accel, nis_gyro, accepted).
-
-    z: [accel mean / ug, gyro mean / (deg/h)]; Rdiag: their variances (same units);
-    bias_scale: (accel bias unit / ug, gyro bias unit / (deg/h)) = (1, 1).
-    """
-    n = x.shape[0]
-    H = np.zeros((6, n))
-    h = np.zeros(6)
-    _triad_rows(H, h, 0, 3, C, theta, 0, g_n, ug, mis, ppm, arcsec)
-    _triad_rows(H, h, 3, 15, C, theta, 12, w_ie, degh, mis, ppm, arcsec)
-    cols = np.array([0, 1, 2] + list(range(3, 27)))
-    y = z - h - H[:, cols] @ x[cols]
-    Hc = H[:, cols]
-    PHt = P[:, cols] @ Hc.T  # (n, 6)
-    S = Hc @ PHt[cols, :]
-    for i in range(6):
-        S[i, i] += Rdiag[i]
-    S = 0.5 * (S + S.T)
-    L = np.linalg.cholesky(S)
-    v = np.linalg.solve(L, y)
-    nis = v @ v
-    ya, yg = y[:3], y[3:]
-    nis_a = ya @ np.linalg.solve(S[:3, :3], ya)
-    nis_g = yg @ np.linalg.solve(S[3:, 3:], yg)
-    if nis > gate:
-        return nis, nis_a, nis_g, False
-    _joseph(x, P, Hc, cols, y, S, PHt)
-    return nis, nis_a, nis_g, True
+def _whitened_sq(L, y, r0, m, v):
+    """|L^-1 y[r0:r0+m]|^2, L (its [:m, :m]) the Cholesky factor of that part's covariance: its NIS.
+    v[:m] <- L^-1 y[r0:r0+m]."""
+    acc = 0.0
+    for i in range(m):
+        s = y[r0 + i]
+        for k in range(i):
+            s -= L[i, k] * v[k]
+        v[i] = s / L[i, i]
+        acc += v[i] * v[i]
+    return acc
 
 
 @numba.njit(cache=True, nogil=True)
-def _joseph(x, P, Hc, cols, y, S, PHt):
-    """x += K y; P = (I - K H) P (I - K H)^T + K R K^T in place, H nonzero on ``cols`` only (Hc),
-    S = H P H^T + R, PHt = P H^T (R enters through S only).
+def kalman_update(x, P, y, S, PHt, gate, parts):
+    """The Joseph-form update of x, P (in place) by a measurement of innovation y (m), innovation
+    covariance S = H P H^T + R (m, m, symmetric) and PHt = P H^T (n, m), unless its NIS exceeds ``gate``.
+    Returns (NIS, accepted, the NIS of each part (first row, rows) in ``parts``), parts[0] the whole (0, m).
 
-    With P symmetric, H P = PHt^T and the Joseph form is exactly
-    P - K PHt^T - D K^T with D = PHt - K S (zero but for round-off: the term that keeps the form
-    robust), computed in one fused loop."""
+    K = PHt S^-1 through the Cholesky factor of S; with P symmetric, H P = PHt^T and the Joseph form
+    (I - K H) P (I - K H)^T + K R K^T is exactly P - K PHt^T - D K^T with D = PHt - K S (zero but for
+    round-off: the term that keeps the form robust), computed in one fused loop."""
     n, m = x.shape[0], y.shape[0]
-    K = np.linalg.solve(S, PHt.T).T  # (n, m)
-    D = PHt - K @ S
+    L = np.zeros((m, m))
+    v = np.zeros(m)
+    part_nis = np.zeros(parts.shape[0])
+    for p in range(parts.shape[0] - 1, -1, -1):  # the whole last: L is its factor
+        _factor(S, parts[p, 0], parts[p, 1], L)
+        part_nis[p] = _whitened_sq(L, y, parts[p, 0], parts[p, 1], v)
+    nis = part_nis[0]
+    if nis > gate:
+        return nis, False, part_nis
+    K = np.zeros((n, m))
+    for i in range(n):  # row i of K: L^-T L^-1 PHt[i]
+        for r in range(m):
+            s = PHt[i, r]
+            for k in range(r):
+                s -= L[r, k] * v[k]
+            v[r] = s / L[r, r]
+        for r in range(m - 1, -1, -1):
+            s = v[r]
+            for k in range(r + 1, m):
+                s -= L[k, r] * K[i, k]
+            K[i, r] = s / L[r, r]
+    D = np.zeros((n, m))
     for i in range(n):
         acc = 0.0
         for k in range(m):
             acc += K[i, k] * y[k]
+            d = PHt[i, k]
+            for r in range(m):
+                d -= K[i, r] * S[r, k]
+            D[i, k] = d
         x[i] += acc
     for i in range(n):
         for j in range(i + 1):
             acc = 0.0
             for k in range(m):
                 acc += K[i, k] * PHt[j, k] + D[i, k] * K[j, k] + K[j, k] * PHt[i, k] + D[j, k] * K[i, k]
-            v = P[i, j] - 0.5 * acc  # the mean of (i, j) and (j, i): the result symmetric
-            P[i, j] = v
-            P[j, i] = v
+            v_ij = P[i, j] - 0.5 * acc  # the mean of (i, j) and (j, i): the result symmetric
+            P[i, j] = v_ij
+            P[j, i] = v_ij
+    return nis, True, part_nis
 
 
 @numba.njit(cache=True, nogil=True)
+def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, arcsec, parts):
+    """In place on x, P if accepted. Returns (nis, nis_accel, nis_gyro, accepted).
+
+    z: [accel mean / ug, gyro mean / (deg/h)]; Rdiag: their variances (same units); C = C_b^n;
+    g_n, w_ie: gravity and Earth rate (n frame); parts: REST_PARTS.
+    """
+    H = np.zeros((6, REST_COLS))  # columns 0..26 of the state: attitude, accel triad, gyro triad
+    h = np.zeros(6)
+    f = np.zeros(3)
+    A = np.zeros((3, 3))
+    M = np.zeros((3, 3))
+    for tr in range(2):  # the rows of a triad's mean output at rest, ref (n frame) seen through C
+        r0, t0, col0 = 3 * tr, (ACCEL_T0, GYRO_T0)[tr], (ACCEL_COL0, GYRO_COL0)[tr]
+        ref, unit = (g_n, w_ie)[tr], (ug, degh)[tr]
+        for i in range(3):  # f = C^T ref (body frame); A = C^T [ref x] = d f / d phi
+            f[i] = C[0, i] * ref[0] + C[1, i] * ref[1] + C[2, i] * ref[2]
+            A[i, 0] = C[1, i] * ref[2] - C[2, i] * ref[1]
+            A[i, 1] = C[2, i] * ref[0] - C[0, i] * ref[2]
+            A[i, 2] = C[0, i] * ref[1] - C[1, i] * ref[0]
+            for j in range(3):  # the misalignment matrix: the identity and the table's six entries
+                M[i, j] = 1.0 if i == j else 0.0
+        for k in range(6):
+            M[int(mis[k, 0]), int(mis[k, 1])] = mis[k, 2] * theta[t0 + 6 + k]
+        for i in range(3):
+            s = 1.0 + theta[t0 + i]  # 1 + dK_i
+            yi = M[i, 0] * f[0] + M[i, 1] * f[1] + M[i, 2] * f[2]
+            h[r0 + i] = (s * yi + theta[t0 + 3 + i]) / unit
+            for j in range(3):  # d/d phi: (1+dK) M C^T [ref x]
+                H[r0 + i, j] = s * (M[i, 0] * A[0, j] + M[i, 1] * A[1, j] + M[i, 2] * A[2, j]) * arcsec / unit
+            H[r0 + i, col0 + i] = yi * ppm / unit
+            H[r0 + i, col0 + 3 + i] = 1.0
+        for k in range(6):
+            i, j = int(mis[k, 0]), int(mis[k, 1])
+            H[r0 + i, col0 + 6 + k] = (1.0 + theta[t0 + i]) * mis[k, 2] * f[j] * arcsec / unit
+    nc = H.shape[1]
+    y = np.zeros(6)
+    for r in range(6):
+        acc = z[r] - h[r]
+        for k in range(nc):
+            acc -= H[r, k] * x[k]
+        y[r] = acc
+    n = x.shape[0]
+    PHt = np.zeros((n, 6))
+    for i in range(n):
+        for r in range(6):
+            acc = 0.0
+            for k in range(nc):
+                acc += P[i, k] * H[r, k]
+            PHt[i, r] = acc
+    S = np.zeros((6, 6))
+    for r in range(6):  # S symmetric: its lower triangle computed, copied up
+        for c in range(r + 1):
+            acc = 0.0
+            for k in range(nc):
+                acc += H[r, k] * PHt[k, c]
+            S[r, c] = acc
+            S[c, r] = acc
+        S[r, r] += Rdiag[r]
+    nis, ok, part_nis = kalman_update(x, P, y, S, PHt, gate, parts)
+    return nis, part_nis[1], part_nis[2], ok
+
+
 def update_with_S(x, P, Hc, cols, y, S):
     """The Joseph-form update, in place on x and P, of a measurement with innovation y, innovation
     covariance S = H P H^T + R (symmetric) and H nonzero on ``cols`` only (Hc = H[:, cols])."""
-    _joseph(x, P, Hc, cols, y, S, P[:, cols] @ Hc.T)
+    kalman_update(x, P, y, S, P[:, cols] @ Hc.T, np.inf, np.array([[0, y.shape[0]]]))
 
 
 def sparse_update(x, P, Hc, cols, y, Rdiag):
@@ -115,4 +196,4 @@ def sparse_update(x, P, Hc, cols, y, Rdiag):
 
 def rest_update_args():
     """The constant arguments (misalignment table and unit factors)."""
-    return MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.PPM, params.ARCSEC, np.ones(2)
+    return MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.PPM, params.ARCSEC, REST_PARTS

@@ -13,11 +13,13 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .rotations import so3_coeffs
+from .rotations import exp_so3, so3_coeffs
 from .sensors import MISALIGNMENT_TABLE, triad
 
-
 _coeffs = numba.njit(cache=True, inline="always")(so3_coeffs)  # the same series as models.rotations
+_MIS_I = MISALIGNMENT_TABLE[:, 0].astype(int)  # misalignment k: row i, column j, sign s of M
+_MIS_J = MISALIGNMENT_TABLE[:, 1].astype(int)
+_MIS_S = MISALIGNMENT_TABLE[:, 2]
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True)
@@ -28,7 +30,8 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
     V[j] = sum dth_j W, T = sum W, Qa = sum W Nl Nl^T W^T with
     W_k = R_k J_l(dth_k) (R_k the rotation before sample k).
     """
-    R = np.eye(3)
+    R = np.zeros((3, 3))
+    R[0, 0] = R[1, 1] = R[2, 2] = 1.0
     S = np.zeros((3, 3, 3))
     V = np.zeros((3, 3, 3))
     T = np.zeros((3, 3))
@@ -98,28 +101,16 @@ def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.nda
 
 def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarray):
     """(C_end, A, G, Q) of a move of n samples from :func:`move_sums`, starting at C_b^n = C0:
-    A = Exp(-omega_ie^n T); L = A C0 maps the accumulated body-frame sums into n at the move's end."""
-    return _compose(*sums, int(n), float(dt), np.ascontiguousarray(C0, dtype=float),
-                    np.asarray(omega_ie_n, dtype=float), MISALIGNMENT_TABLE)
+    A = Exp(-omega_ie^n T); L = A C0 maps the accumulated body-frame sums into n at the move's end.
 
-
-@numba.njit(cache=True, nogil=True)
-def _compose(R, S, V, T, Qa, dK, Minv, n, dt, C0, omega_ie_n, mis):
-    """:func:`compose` in numba (the same sums to the same (C_end, A, G, Q))."""
-    w = -omega_ie_n * (n * dt)
-    a, b, _ = _coeffs(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    A = np.eye(3) + a * K + b * (K @ K)
-    L = A @ C0
-    G = np.zeros((3, 12))
-    LT = L @ T
-    for i in range(3):
-        Me = np.ascontiguousarray(Minv[:, i])
-        G[:, i] = -(L @ (S[i] @ Me)) / (1.0 + dK[i])
-        G[:, 3 + i] = -(LT @ Me) * dt / (1.0 + dK[i])
-    for k in range(6):
-        i, j, s = int(mis[k, 0]), int(mis[k, 1]), mis[k, 2]
-        G[:, 6 + k] = -s * (L @ (V[j] @ np.ascontiguousarray(Minv[:, i])))
+    Plain numpy (a few 3 x 3 products, once a move: not worth a kernel to compile)."""
+    R, S, V, T, Qa, dK, Minv = sums
+    A = exp_so3(-np.asarray(omega_ie_n, dtype=float) * (n * dt))
+    L = A @ np.asarray(C0, dtype=float)
+    G = np.empty((3, 12))
+    G[:, 0:3] = -(L @ np.einsum("icd,di->ci", S, Minv)) / (1.0 + dK)  # scale: S[i] Minv[:, i]
+    G[:, 3:6] = -(L @ (T @ Minv)) * (dt / (1.0 + dK))  # bias
+    G[:, 6:12] = -_MIS_S * (L @ np.einsum("kcd,dk->ck", V[_MIS_J], Minv[:, _MIS_I]))  # misalignment
     Q = L @ Qa @ L.T
     return L @ R, A, G, 0.5 * (Q + Q.T)
 

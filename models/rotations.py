@@ -5,6 +5,8 @@ rotation matrix of the rotation vector ``phi`` (rad); ``log_so3`` its inverse.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _SMALL = 1e-4  # below this angle (rad) the series forms are exact to 1e-17
@@ -25,17 +27,18 @@ SERIES_TH2 = 1e-4  # t^2 below which the series of so3_coeffs are used: their er
 
 
 def so3_coeffs(th2: float):
-    """a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3 for t^2 = th2 (plain arithmetic: the numba
-    kernel of kfcal.propagate compiles this same function)."""
+    """a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3 for t^2 = th2 (a scalar; plain arithmetic and
+    ``math``, which numba types faster than numpy's ufuncs: the kernel of kfcal.models.attitude compiles
+    this same function)."""
     if th2 < SERIES_TH2:
         a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
         b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
         c = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
     else:
-        th = np.sqrt(th2)
-        a = np.sin(th) / th
-        b = (1.0 - np.cos(th)) / th2
-        c = (th - np.sin(th)) / (th2 * th)
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+        c = (th - math.sin(th)) / (th2 * th)
     return a, b, c
 
 
