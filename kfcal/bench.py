@@ -13,7 +13,11 @@ and reports the median of ``--repeat`` runs after a warm-up:
 Then (unless --no-headline) the speed issue's log: 1 kHz, 48 rotations with
 30 s rests (1.9 M samples), end to end beside the filterpy loop; and the
 peak memory of ``--follow`` over logs of 1 M and 4 M samples (longer rests,
-the same moves).  Then (unless --no-latency) the follow latency.
+the same moves).  Then (unless --no-latency) the follow latency.  Then (unless --no-startup) the start of a run
+that a new user feels, on the demo's log (``kfcal simulate``: 200 Hz, 370 k samples):
+``kfcal calibrate`` in a new process, cold (an empty kernel cache each time: the first run after
+an install, which compiles the numba kernels) and warm (the kernels loaded from the cache), and
+what each kernel costs to compile, by stage (``--kernels`` alone prints only that).
 """
 from __future__ import annotations
 
@@ -167,6 +171,76 @@ log.close()
             "start_up_max_ms": float(max(lat_start) * 1e3) if lat_start else None}
 
 
+def _startup(d: Path, repeat: int) -> list[dict]:
+    """``kfcal calibrate`` of d's log in a new process, cold and warm, ``repeat`` times each: every
+    cold run with an empty kernel cache of its own, then a warm run on the cache it filled."""
+    cmd = [sys.executable, "-m", "kfcal", "calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"),
+           "-o", str(d / "r.json"), "--quiet"]
+    times: dict = {"start_cold": [], "start_warm": []}
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as cache:
+            env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONWARNINGS": "ignore"}
+            for what in times:
+                t = time.perf_counter()
+                subprocess.run(cmd, check=True, capture_output=True, env=env)
+                times[what].append(time.perf_counter() - t)
+    n = json.loads((d / "r.json").read_text())["log"]["samples"]
+    return [{"what": w, "samples": n, "median_s": statistics.median(v), "samples_per_s": n / statistics.median(v),
+             "runs_s": v} for w, v in times.items()]
+
+
+def _kernel_costs(d: Path) -> dict:
+    """CPU seconds each kernel costs to compile in a cold ``kfcal calibrate`` of d's log (run here, with
+    no helper process, an empty kernel cache): numba's compile events, each kernel charged with the
+    numba library code compiled for it (np.zeros, ...), not with the kernels it calls (their own rows).
+    Run in a process of its own (``--case compile DIR``)."""
+    from numba.core import event
+
+    from . import kernels
+    from .cli import main as cli
+
+    own: dict = {}
+    stack: list = []  # [name, thread CPU time at its start, time of the compiles inside it]
+
+    class Listener(event.Listener):
+        def on_start(self, e):
+            f = e.data["dispatcher"].py_func
+            stack.append([f"{f.__module__}.{f.__qualname__}", time.thread_time(), 0.0])
+
+        def on_end(self, e):
+            name, t0, inner = stack.pop()
+            t = time.thread_time() - t0
+            owner = next((s[0] for s in reversed(stack + [[name]]) if s[0].startswith("kfcal.")), "numba")
+            own[owner] = own.get(owner, 0.0) + t - inner
+            if stack:
+                stack[-1][2] += t
+
+    kernels.USE_HELPER = False
+    event.register("numba:compile", Listener())
+    tic = time.perf_counter()
+    cli(["calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"), "-o", str(d / "r.json"), "--quiet"])
+    wall = time.perf_counter() - tic
+    stage_of = {f"{k.module}.{k.name}": s for s, ks in kernels.STAGES.items() for k in ks}
+    stages: dict = {}
+    for name, t in own.items():
+        stage = stage_of.get(name, "other")
+        stages[stage] = stages.get(stage, 0.0) + t
+    return {"what": "compile", "samples": 0, "median_s": sum(own.values()), "samples_per_s": 0.0, "wall_s": wall,
+            "kernels": dict(sorted(own.items(), key=lambda kv: -kv[1])), "stages": stages}
+
+
+def _print_startup(rows: list) -> None:
+    for r in rows:
+        if r["what"] == "compile":
+            print(f"compile (CPU s, one process) {r['median_s']:.2f} s in all, whole run {r['wall_s']:.2f} s: "
+                  + ", ".join(f"{s} {t:.2f}" for s, t in r["stages"].items()))
+            for name, t in r["kernels"].items():
+                print(f"    {t:6.2f}  {name}")
+        else:
+            print(f"{r['what']:18s} {200:8.0f} {r['samples']:10d} {r['median_s']:9.3f} "
+                  f"{'':>11s} {'':>8s}  runs: {', '.join(f'{x:.2f}' for x in r['runs_s'])}")
+
+
 def _case(what: str, d: Path, repeat: int) -> dict:
     from .api import calibrate
     from .runner import Options, prepare, run_filter
@@ -207,6 +281,10 @@ def _case(what: str, d: Path, repeat: int) -> dict:
                            capture_output=True, text=True)
             times.append(time.perf_counter() - t - 0.5)
         samples = json.loads((d / "r.json").read_text())["log"]["samples"]
+    elif what == "startup":
+        return {"what": what, "rows": _startup(d, repeat)}
+    elif what == "compile":
+        return _kernel_costs(d)
     elif what == "batch":
         for _ in range(repeat):
             t = time.perf_counter()
@@ -233,6 +311,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-latency", dest="latency", action="store_false", help="skip the follow-latency case")
     ap.add_argument("--no-headline", dest="headline", action="store_false",
                     help="skip the 1.9 M-sample 1 kHz log and the follow-memory cases")
+    ap.add_argument("--no-startup", dest="startup", action="store_false",
+                    help="skip the cold and warm start rows and the kernels' compile costs")
+    ap.add_argument("--kernels", action="store_true", help="only the start rows and the kernels' compile costs")
     ap.add_argument("--case", nargs=2, metavar=("WHAT", "DIR"), help=argparse.SUPPRESS)
     ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -245,6 +326,12 @@ def main(argv=None) -> int:
     rows = []
     print(f"{'what':18s} {'rate Hz':>8s} {'samples':>10s} {'median s':>9s} {'samples/s':>11s} {'peak MB':>8s}")
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    if a.kernels:
+        rows = _startup_rows(a.repeat, env)
+        _print_startup(rows)
+        if a.json:
+            Path(a.json).write_text(json.dumps(rows, indent=1))
+        return 0
     # the grid, then the speed issue's headline log (1 kHz, 48 rotations with 30 s rests: 1.9 M samples,
     # end to end against the filterpy loop side by side), then --follow's memory on two log lengths
     cases = [(rate, n, a.what) for rate in a.rates for n in a.sizes]
@@ -283,9 +370,32 @@ def main(argv=None) -> int:
                       f"start-up (first {SPIKE_STAT_SAMPLES} samples) max {r['start_up_max_ms']:.0f} ms")
             else:
                 print("follow latency failed:", p.stderr.strip().splitlines()[-1:])
+    if a.startup:
+        start_rows = _startup_rows(a.repeat, env)
+        _print_startup(start_rows)
+        rows += start_rows
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0
+
+
+def _startup_rows(repeat: int, env: dict) -> list:
+    """The start rows and the kernels' compile costs on the demo's log (each case in a new process)."""
+    with tempfile.TemporaryDirectory() as td:
+        subprocess.run([sys.executable, "-m", "kfcal", "simulate", td], check=True, capture_output=True, env=env)
+        out = []
+        for what in ("startup", "compile"):
+            run_env = env if what == "startup" else {**env, "NUMBA_CACHE_DIR": str(Path(td) / "cache")}
+            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, td, "--repeat", str(repeat)],
+                               capture_output=True, text=True, env=run_env)
+            if p.returncode:
+                print(f"{what} failed: {p.stderr.strip().splitlines()[-1:]}")
+                continue
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            out += r["rows"] if what == "startup" else [r]
+        for r in out:
+            r["rate_hz"] = 200.0
+        return out
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ def _calibrate(a) -> int:
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.seqfile import load_sequence
 
+    from . import kernels
     from .api import calibrate, make_result
     from .progress import Progress, Tee, json_emitter
     from .runner import STOP, Options
@@ -51,6 +52,8 @@ def _calibrate(a) -> int:
     quiet = a.quiet or a.json_events
     emit = json_emitter() if a.json_events else None
     say = (lambda *x, **k: None) if quiet else print
+    # a first run compiles the kernels: say so (standard error, not with --quiet), the later ones beside
+    kernels.start(kernels.stages_for(a.method), say=None if a.quiet else kernels.announce)
     say(f"reading {a.log}", flush=True)
     if a.json_events:
         emit({"event": "start", "log": a.log})
@@ -215,9 +218,11 @@ def _apply(a) -> int:
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.writer import write_log
 
+    from . import kernels
     from .result import load_result
 
     res = load_result(a.result)
+    kernels.start(("read",), say=kernels.announce)
     log = read_log(a.log, strict=a.strict)
     th = res.theta
     out = ImuLog(log.t, log.dt, inverse(th, "gyro", log.dtheta, log.dt), inverse(th, "accel", log.dvel, log.dt),

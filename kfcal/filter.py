@@ -19,7 +19,7 @@ from kfcal.models import params
 from kfcal.models.contact import position_attitude
 from kfcal.models.rotations import exp_so3
 
-from . import chi2, state
+from . import chi2, kernels, state
 from .measurements import ContactMeasurement
 from .plan import Noise, Plan
 from kfcal.models.attitude import compose, move_sums, prefetch
@@ -63,6 +63,7 @@ class FastEngine:
 
     def __init__(self, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
                  theta_lin: np.ndarray | None = None):
+        kernels.ready("update")  # a first run's helper may still be compiling the updates
         self.linearized = theta_lin is not None
         self.theta_nom = (theta_lin if self.linearized else theta_prior).astype(float).copy()
         self.x = np.zeros(state.N)

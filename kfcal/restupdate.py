@@ -33,38 +33,6 @@ REST_PARTS = np.array([[0, 6], [0, 3], [3, 3]])  # (first row, rows) of a rest's
 
 
 @numba.njit(cache=True, nogil=True)
-def _factor(S, r0, m, L):
-    """L[:m, :m] <- the lower Cholesky factor of the symmetric block S[r0:r0+m, r0:r0+m]."""
-    for j in range(m):
-        d = S[r0 + j, r0 + j]
-        for k in range(j):
-            d -= L[j, k] * L[j, k]
-        if not d > 0.0:
-            raise LinAlgError("the innovation covariance is not positive definite")
-        d = np.sqrt(d)
-        L[j, j] = d
-        for i in range(j + 1, m):
-            s = S[r0 + i, r0 + j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = s / d
-
-
-@numba.njit(cache=True, nogil=True)
-def _whitened_sq(L, y, r0, m, v):
-    """|L^-1 y[r0:r0+m]|^2, L (its [:m, :m]) the Cholesky factor of that part's covariance: its NIS.
-    v[:m] <- L^-1 y[r0:r0+m]."""
-    acc = 0.0
-    for i in range(m):
-        s = y[r0 + i]
-        for k in range(i):
-            s -= L[i, k] * v[k]
-        v[i] = s / L[i, i]
-        acc += v[i] * v[i]
-    return acc
-
-
-@numba.njit(cache=True, nogil=True)
 def kalman_update(x, P, y, S, PHt, gate, parts):
     """The Joseph-form update of x, P (in place) by a measurement of innovation y (m), innovation
     covariance S = H P H^T + R (m, m, symmetric) and PHt = P H^T (n, m), unless its NIS exceeds ``gate``.
@@ -78,8 +46,27 @@ def kalman_update(x, P, y, S, PHt, gate, parts):
     v = np.zeros(m)
     part_nis = np.zeros(parts.shape[0])
     for p in range(parts.shape[0] - 1, -1, -1):  # the whole last: L is its factor
-        _factor(S, parts[p, 0], parts[p, 1], L)
-        part_nis[p] = _whitened_sq(L, y, parts[p, 0], parts[p, 1], v)
+        r0, mp = parts[p, 0], parts[p, 1]
+        acc = 0.0
+        for j in range(mp):  # L[:mp, :mp]: the Cholesky factor of S[r0:r0+mp, r0:r0+mp]; v = L^-1 y[r0:r0+mp]
+            d = S[r0 + j, r0 + j]
+            for k in range(j):
+                d -= L[j, k] * L[j, k]
+            if not d > 0.0:
+                raise LinAlgError("the innovation covariance is not positive definite")
+            d = np.sqrt(d)
+            L[j, j] = d
+            for i in range(j + 1, mp):
+                s = S[r0 + i, r0 + j]
+                for k in range(j):
+                    s -= L[i, k] * L[j, k]
+                L[i, j] = s / d
+            s = y[r0 + j]
+            for k in range(j):
+                s -= L[j, k] * v[k]
+            v[j] = s / d
+            acc += v[j] * v[j]
+        part_nis[p] = acc
     nis = part_nis[0]
     if nis > gate:
         return nis, False, part_nis

@@ -15,6 +15,7 @@ from kfcal.sequences.matching import identify_positions, match_positions
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
+from . import kernels
 from .filter import FastEngine, RunStats, run_plan
 from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests
 
@@ -67,6 +68,7 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
     intervals = detect_static(log, seq.site.gravity_mps2, opts.static)
+    kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     if opts.auto_positions:
         if not intervals:
             raise KfcalError("no rest found in the log", path=log.path)

@@ -17,42 +17,18 @@ import numpy as np
 
 from kfcal.models import params
 from kfcal.models.errors import KfcalError
-from kfcal.sequences.csvfast import parse_rows
 from kfcal.sequences.growing import GrowingLog
-from kfcal.sequences.imulog import ImuLog, SampleBuffer
 from kfcal.sequences.matching import check_position
 from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
 from kfcal.sequences.static import StaticConfig, detect_static, resting_rate
 
+from .. import kernels
 from ..plan import Plan, noise_terms, position_events
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
 from .earlystop import EarlyStop
-
-
-def _warm_up():
-    """Load the compiled kernels before data arrive, so that the first update is not late."""
-    from kfcal.models.attitude import propagate_block
-    from ..filter import _transition
-    from ..restupdate import rest_update, rest_update_args, update_with_S
-
-    from kfcal.sequences.static import _still_runs, block_sums
-
-    z = np.zeros(params.N_PARAMS)
-    buf = SampleBuffer(16)  # the layout of a followed log's arrays (views of one sample array)
-    buf.add(np.arange(10.0), np.zeros((10, 3)), np.zeros((10, 3)))
-    log = ImuLog(buf.arrays()[0], 1.0, *buf.arrays()[1:])
-    propagate_block(log.dtheta[:2], 0.01, z, np.eye(3), np.zeros(3), np.zeros(3))
-    rest_update(np.zeros(39), np.eye(39), np.eye(3), z, np.ones(3), np.ones(3), np.zeros(6), np.ones(6), 1.0,
-                *rest_update_args())
-    update_with_S(np.zeros(39), np.eye(39), np.ones((3, 2)), np.arange(2), np.zeros(3), np.eye(3))
-    _transition(np.zeros(39), np.eye(39), np.eye(3), np.zeros((3, 12)), np.zeros((3, 3)), 15)
-    parse_rows(b"1,2,3,4,5,6,7\n")
-    _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
-    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
-    repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
 
 
 @dataclass
@@ -79,7 +55,7 @@ class _Follower:
         self.path, self.seq, self.opts, self.fs, self.viewer = path, seq, opts, fs, viewer
         self.cfg: StaticConfig = opts.static
         self.emit = fs.events or (lambda d: None)
-        _warm_up()
+        kernels.warm_up(kernels.RUN_STAGES)  # before data arrive, so that the first update is not late
         state = load_checkpoint(fs.resume) if fs.resume else None
         if state is not None and path == "-":
             raise KfcalError("--resume needs the log file, not standard input")

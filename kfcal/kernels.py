@@ -1,0 +1,246 @@
+"""The compiled (numba) kernels of a run, by stage: which are compiled already, and compiling them
+ahead on a first run.
+
+numba compiles a kernel the first time it is called and keeps it on disk (``cache=True``; where:
+:func:`kfcal.kernel_cache_dir`), so only the first run after an install or an upgrade compiles,
+and later runs load the kernels in a fraction of a second.  This module
+
+- lists the kernels (the numba functions called from Python) of each stage of a run (:data:`STAGES`),
+  with what each costs to compile, so that a first run can say what it is doing and for how long
+  (:func:`start`, the line "compiling kernels, first run only, about N s");
+- tells which are not in the cache, without compiling anything (:func:`missing`);
+- compiles a run's later stages (propagation and updates) in a helper process on another core while
+  this one reads the log and compiles the reader's kernels (:func:`start`, :func:`ready`): the
+  helper writes them into the cache, and this process loads them from there when it needs them;
+- warms up given stages now (:func:`warm_up`: following a log, whose first update must not be late),
+  by calls with the argument types of a run, so that exactly the signatures a run uses compile.
+
+Every kernel compiles lazily on its first call as well: this module only makes that happen sooner
+or beside; without it a run gives the same results.
+"""
+from __future__ import annotations
+
+import atexit
+import importlib
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+COMPILE_START_S = 0.5  # numba's own start on its first compile in a process (typing registries), s
+HELPER_START_S = 0.8  # a helper process's start: Python, numpy, numba and the kernels' modules, s
+HELPER_TIMEOUT_S = 120.0  # longest wait for the helper; then this process compiles what it still needs
+USE_HELPER = True  # False: compile everything in this process (the bench's per-kernel costs)
+
+
+@dataclass(frozen=True)
+class Kernel:
+    module: str  # where the numba function is (imported on demand)
+    name: str
+    compile_s: float  # CPU seconds to compile it and what it alone calls (`kfcal bench --kernels`, bench machine)
+
+
+# In the order a run meets them.  The reader's and the detector's kernels (kfcal.sequences) are listed
+# for the estimate and the follow warm-up; the compile times are those of `kfcal bench --kernels` on the
+# bench machine (2-core Xeon VM), numba 0.68.
+STAGES: dict[str, tuple[Kernel, ...]] = {
+    "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.2), Kernel("kfcal.sequences.csvfast", "_count_nl", 0.2),
+             Kernel("kfcal.sequences.clean", "_scan", 0.3)),
+    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.6), Kernel("kfcal.sequences.imulog", "doubled", 2.0),
+               Kernel("kfcal.sequences.static", "_still_runs", 0.6), Kernel("kfcal.sequences.static", "block_sums", 0.4)),
+    "propagate": (Kernel("kfcal.models.attitude", "_kernel", 1.2),),
+    "update": (Kernel("kfcal.restupdate", "rest_update", 1.0), Kernel("kfcal.restupdate", "kalman_update", 0.6)),
+}
+RUN_STAGES = ("read", "detect", "propagate", "update")  # a whole-file filter run
+AHEAD = ("propagate", "update")  # compiled by the helper: not needed before the rests are found
+
+
+def stages_for(method: str = "filter") -> tuple:
+    """The stages of a run by ``method`` (the batch solver has no filter updates)."""
+    return RUN_STAGES if method == "filter" else tuple(s for s in RUN_STAGES if s != "update")
+
+
+def announce(line: str) -> None:
+    """The CLI's ``say`` for :func:`start`: standard error (standard output may be a JSON stream)."""
+    print(line, file=sys.stderr, flush=True)
+
+
+def _dispatcher(k: Kernel):
+    return getattr(importlib.import_module(k.module), k.name)
+
+
+def _jit_enabled() -> bool:
+    import numba
+
+    return not numba.config.DISABLE_JIT
+
+
+def is_cached(disp) -> bool | None:
+    """Does numba's cache hold a compiled version of ``disp`` for this machine and this source (None:
+    cannot tell, e.g. another numba version)?  Reads the cache's index only: nothing is compiled."""
+    if disp.signatures:
+        return True  # loaded or compiled in this process already
+    try:  # numba's cache objects are not a public interface: any change there only means "cannot tell"
+        cache = disp._cache
+        index = cache._cache_file._load_index()
+        codegen = disp.targetctx.codegen()
+        return any(key == cache._index_key(key[0], codegen) for key in index)
+    except Exception:
+        return None
+
+
+def missing(stages) -> list[Kernel]:
+    """The kernels of these stages that are not in the cache (would compile on their first call)."""
+    if not _jit_enabled():
+        return []
+    return [k for s in stages for k in STAGES[s] if is_cached(_dispatcher(k)) is False]
+
+
+def estimate_s(here: list[Kernel], helper: list[Kernel]) -> float:
+    """Wall seconds for compiling ``here`` in this process and ``helper`` beside it."""
+    mine = COMPILE_START_S + sum(k.compile_s for k in here) if here else 0.0
+    theirs = HELPER_START_S + COMPILE_START_S + sum(k.compile_s for k in helper) if helper else 0.0
+    return max(mine, theirs)
+
+
+def _cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+class _Helper:
+    """The helper process: it compiles its stages in order and prints each one's name when done."""
+
+    def __init__(self, stages: tuple):
+        self.stages, self.done = stages, set()
+        self.proc = subprocess.Popen([sys.executable, "-m", "kfcal.kernels", *stages], stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                     start_new_session=True)  # Ctrl-C is this process's to handle
+        atexit.register(self.stop)
+
+    def wait_for(self, stage: str) -> None:
+        deadline = time.monotonic() + HELPER_TIMEOUT_S
+        while stage not in self.done and time.monotonic() < deadline:
+            line = self.proc.stdout.readline()  # the helper's stages, one a line, as they are done
+            if not line:  # it ended (or failed): what it did not do compiles here on first use
+                break
+            self.done.add(line.strip())
+        if stage not in self.done:
+            self.stop()
+            self.done.update(self.stages)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()  # numba writes its cache files whole (written aside, then renamed)
+            self.proc.wait()
+
+
+_helper: _Helper | None = None
+_announced = False
+
+
+def start(stages=RUN_STAGES, ahead=AHEAD, say=None) -> list[Kernel]:
+    """At the start of a run: if kernels of ``stages`` are not compiled yet, say so once
+    (``say(line)``) and compile those of the ``ahead`` stages in a helper process (given a second
+    core).  Returns the kernels that were missing.  :func:`ready` waits for a stage of the helper's."""
+    global _helper, _announced
+    todo = missing(stages)
+    if not todo:
+        return []
+    later = [k for s in ahead if s in stages for k in STAGES[s] if k in todo]
+    use_helper = USE_HELPER and bool(later) and _cpus() > 1 and _helper is None
+    here = [k for k in todo if not use_helper or k not in later]
+    if say is not None and not _announced:
+        n = estimate_s(here, later if use_helper else [])
+        say(f"compiling kernels, first run only, about {max(1, round(n))} s")
+        _announced = True
+    if use_helper:
+        _helper = _Helper(tuple(s for s in ahead if s in stages and any(k in later for k in STAGES[s])))
+    return todo
+
+
+def helper_stages() -> tuple:
+    """The stages the helper compiles (none without one)."""
+    return _helper.stages if _helper is not None else ()
+
+
+def ready(stage: str) -> None:
+    """Wait until the helper has compiled ``stage`` (at once if it does not compile it): from then on
+    its kernels load from the cache."""
+    if _helper is not None and stage in _helper.stages:
+        _helper.wait_for(stage)
+
+
+# -- warm-up calls: the argument types of a run (a log's arrays are views of one (N, 7) sample array) --
+
+def _log(n: int = 10):
+    import numpy as np
+
+    from kfcal.sequences.imulog import ImuLog, SampleBuffer
+
+    buf = SampleBuffer(16)
+    buf.add(np.arange(float(n)), np.zeros((n, 3)), np.zeros((n, 3)))
+    t, g, a = buf.arrays()
+    return ImuLog(t, 1.0, g, a)
+
+
+def _warm_read():
+    from kfcal.sequences.csvfast import parse_rows
+
+    parse_rows(b"1,2,3,4,5,6,7\n")
+
+
+def _warm_detect():
+    import numpy as np
+
+    from kfcal.sequences.spikes import repair_spikes
+    from kfcal.sequences.static import _still_runs, block_sums
+
+    log = _log()
+    _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
+    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
+    repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
+
+
+def _warm_propagate():
+    import numpy as np
+
+    from kfcal.models.attitude import move_sums
+    from kfcal.models.params import N_PARAMS
+
+    move_sums(_log().dtheta[:2], 0.01, np.zeros(N_PARAMS), np.zeros(3))
+
+
+def _warm_update():
+    import numpy as np
+
+    from . import state
+    from .restupdate import rest_update, rest_update_args, update_with_S
+
+    n, z = state.N, np.zeros(state.N - 3)
+    rest_update(np.zeros(n), np.eye(n), np.eye(3), z, np.ones(3), np.ones(3), np.zeros(6), np.ones(6), 1.0,
+                *rest_update_args())
+    update_with_S(np.zeros(n), np.eye(n), np.ones((3, 2)), np.arange(2), np.zeros(3), np.eye(3))
+
+
+WARM_UPS = {"read": _warm_read, "detect": _warm_detect, "propagate": _warm_propagate, "update": _warm_update}
+
+
+def warm_up(stages, say=None) -> float:
+    """Load or compile the kernels of ``stages`` now (saying so first when they compile, as
+    :func:`start`); the ahead stages in a helper beside.  Returns the seconds it took."""
+    tic = time.perf_counter()
+    start(stages, AHEAD, say)
+    for s in sorted(stages, key=lambda s: s in helper_stages()):  # the helper's last: from the cache then
+        ready(s)
+        WARM_UPS[s]()
+    return time.perf_counter() - tic
+
+
+if __name__ == "__main__":  # the helper: python -m kfcal.kernels STAGE...
+    for _s in sys.argv[1:]:
+        WARM_UPS[_s]()
+        print(_s, flush=True)
