@@ -39,13 +39,14 @@ class Kernel:
     module: str  # where the numba function is (imported on demand)
     name: str
     compile_s: float  # CPU seconds to compile it and what it alone calls (`kfcal bench --kernels`, bench machine)
+    always: bool = True  # every run of its stage calls it (else it is left out of "missing")
 
 
 # In the order a run meets them.  The reader's and the detector's kernels (kfcal.sequences) are listed
 # for the estimate and the follow warm-up; the compile times are those of `kfcal bench --kernels` on the
 # bench machine (2-core Xeon VM), numba 0.68.
 STAGES: dict[str, tuple[Kernel, ...]] = {
-    "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.2), Kernel("kfcal.sequences.csvfast", "_count_nl", 0.2),
+    "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.2), Kernel("kfcal.sequences.csvfast", "_count_nl", 0.2, always=False),  # files over 8 MB
              Kernel("kfcal.sequences.clean", "_scan", 0.3)),
     "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.6), Kernel("kfcal.sequences.imulog", "doubled", 2.0),
                Kernel("kfcal.sequences.static", "_still_runs", 0.6), Kernel("kfcal.sequences.static", "block_sums", 0.4)),
@@ -91,10 +92,11 @@ def is_cached(disp) -> bool | None:
 
 
 def missing(stages) -> list[Kernel]:
-    """The kernels of these stages that are not in the cache (would compile on their first call)."""
+    """The kernels of these stages that a run surely calls and that are not in the cache (they would
+    compile on their first call)."""
     if not _jit_enabled():
         return []
-    return [k for s in stages for k in STAGES[s] if is_cached(_dispatcher(k)) is False]
+    return [k for s in stages for k in STAGES[s] if k.always and is_cached(_dispatcher(k)) is False]
 
 
 def estimate_s(here: list[Kernel], helper: list[Kernel]) -> float:

@@ -1,0 +1,153 @@
+"""The compiled kernels: where they are cached (a read-only install keeps them per user), what a first
+run says, and that a second run compiles nothing.  (Compile times are the bench's business.)"""
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import run_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+LINE = "compiling kernels, first run only"
+
+
+def _install(dest: Path) -> Path:
+    """A non-editable install of the project into dest/site (built from a copy: the clone is left as it is)."""
+    src = dest / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    for name in ("kfcal", "models", "sequences", "viz"):
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+    site = dest / "site"
+    p = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(site),
+                        str(src)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert (site / "kfcal" / "models" / "attitude.py").exists()
+    return site
+
+
+def _read_only_runner(site: Path):
+    """A way to run a command with ``site`` truly read-only: permissions for a user; for root (whom
+    permissions do not stop) a read-only bind mount in a mount namespace of the command's own."""
+    if os.geteuid() != 0:
+        for p in [site, *site.rglob("*")]:
+            if p.is_dir():
+                p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+        return lambda cmd, **kw: subprocess.run(cmd, **kw)
+    wrap = ["unshare", "--mount", "sh", "-c", f'mount --bind -o ro "{site}" "{site}" && exec "$@"', "sh"]
+    probe = subprocess.run(wrap + ["touch", str(site / "probe")], capture_output=True, text=True)
+    if shutil.which("unshare") is None or "Read-only file system" not in probe.stderr:
+        pytest.skip(f"cannot make a folder read-only for root here (unshare/mount: {probe.stderr.strip()!r})")
+    return lambda cmd, **kw: subprocess.run(wrap + cmd, **kw)
+
+
+def _files(d: Path) -> dict:
+    return {str(p.relative_to(d)): (p.stat().st_mtime_ns, p.stat().st_size) for p in d.rglob("*") if p.is_file()}
+
+
+def test_read_only_install_compiles_once_into_the_user_cache(tmp_path):
+    """Installed where it cannot write (a root-built image run by a user, a shared install): the first
+    run says it compiles and keeps the kernels in the per-user cache; the second compiles nothing."""
+    site = _install(tmp_path)
+    data = tmp_path / "data"
+    run_cli("simulate", data, "--scheme", "24-position", "--static", "6", "--rate", "50", "--seed", "4")
+    installed = _files(site)
+    run = _read_only_runner(site)
+    cache_home = tmp_path / "cache-home"
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(PYTHONPATH=str(site), XDG_CACHE_HOME=str(cache_home), PYTHONWARNINGS="ignore")
+    cmd = [sys.executable, "-m", "kfcal", "calibrate", str(data / "log.csv"), "--sequence",
+           str(data / "sequence.toml"), "-o"]
+    where = run([sys.executable, "-c", "import kfcal, os; print(kfcal.__file__, os.environ['NUMBA_CACHE_DIR'])"],
+                capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert where.stdout.split() == [str(site / "kfcal" / "__init__.py"), str(cache_home / "kfcal" / "numba")], \
+        where.stdout + where.stderr
+    first = run(cmd + [str(tmp_path / "r1.json")], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert LINE in first.stderr and LINE not in first.stdout
+    cache = _files(cache_home)
+    kernels = [Path(f).name.split(".py3")[0] for f in cache if f.endswith(".nbc")]
+    assert len(kernels) >= 10, cache
+    # one compiled signature a kernel: what the helper process compiled ahead is what the run called
+    assert sorted(kernels) == sorted(set(kernels)), kernels
+    assert _files(site) == installed  # nothing written beside the code
+    second = run(cmd + [str(tmp_path / "r2.json")], capture_output=True, text=True, env=env, cwd=tmp_path,
+                 timeout=600)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert LINE not in second.stderr + second.stdout
+    assert _files(cache_home) == cache  # numba writes a kernel's files whenever it compiles one: none
+    r1, r2 = (json.loads((tmp_path / f"r{i}.json").read_text()) for i in (1, 2))
+    assert r1["parameters"] == r2["parameters"] and r1["covariance"] == r2["covariance"]
+    # a user's own cache folder wins
+    own = run([sys.executable, "-c", "import kfcal, os; print(os.environ['NUMBA_CACHE_DIR'])"],
+              capture_output=True, text=True, env={**env, "NUMBA_CACHE_DIR": str(tmp_path / "mine")}, cwd=tmp_path)
+    assert own.stdout.strip() == str(tmp_path / "mine")
+
+
+def _cache_dir_in(env_extra: dict, cwd: Path) -> str:
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    p = subprocess.run([sys.executable, "-c", "import kfcal; print(kfcal.kernel_cache_dir())"],
+                       capture_output=True, text=True, env={**env, **env_extra}, cwd=cwd)
+    assert p.returncode == 0, p.stderr
+    return p.stdout.strip()
+
+
+def test_a_cache_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
+    """numba's cache files are pickles: a per-user folder that others may write to is refused (the
+    private temporary folder is used instead)."""
+    import kfcal
+
+    monkeypatch.setattr(kfcal, "_writable", lambda path: False)  # as if installed read-only
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", None)  # TMPDIR read again
+    assert kfcal.kernel_cache_dir() == str(tmp_path / "xdg" / "kfcal" / "numba")
+    assert stat.S_IMODE(os.stat(tmp_path / "xdg" / "kfcal" / "numba").st_mode) == 0o700
+    os.chmod(tmp_path / "xdg" / "kfcal" / "numba", 0o777)
+    uid = os.getuid()
+    assert kfcal.kernel_cache_dir() == str(tmp_path / "tmp" / f"kfcal-numba-{uid}")
+    os.chmod(tmp_path / "tmp" / f"kfcal-numba-{uid}", 0o777)
+    fresh = kfcal.kernel_cache_dir()  # neither is safe: a new private folder (compiles every run)
+    assert Path(fresh).parent == tmp_path / "tmp" and Path(fresh).name.startswith("kfcal-numba-")
+    assert stat.S_IMODE(os.stat(fresh).st_mode) == 0o700
+
+
+def test_a_writable_tree_keeps_numbas_default(tmp_path):
+    """Where the code's folders are writable (this source tree) numba's own place is kept (beside
+    the code), and a user's NUMBA_CACHE_DIR is respected."""
+    assert _cache_dir_in({}, tmp_path) == "None"
+    assert _cache_dir_in({"NUMBA_CACHE_DIR": str(tmp_path / "c")}, tmp_path) == str(tmp_path / "c")
+
+
+def test_missing_kernels_are_told_without_compiling(tmp_path):
+    """With an empty cache every kernel of a run is missing, and finding that out compiles nothing;
+    --quiet keeps the first run's line off the screen."""
+    code = ("import kfcal.kernels as k, numba\n"
+            "m = k.missing(k.RUN_STAGES)\n"
+            "print(len(m), sum(len(k._dispatcher(x).signatures) for x in m))\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty")}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    n, compiled = map(int, p.stdout.split())
+    from kfcal.kernels import STAGES
+
+    assert n == sum(k.always for v in STAGES.values() for k in v) and compiled == 0
+    # a run that fails at once (no such log) has already told what it will compile, unless --quiet
+    seq = tmp_path / "s.toml"
+    seq.write_text('[site]\nlatitude_deg = 45.0\n\n[sequence]\nscheme = "24-position"\n')
+    args = [sys.executable, "-m", "kfcal", "calibrate", str(tmp_path / "none.csv"), "--sequence", str(seq), "-o",
+            str(tmp_path / "r.json")]
+    loud = subprocess.run(args, capture_output=True, text=True, env=env, cwd=tmp_path)
+    quiet = subprocess.run(args + ["--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert loud.returncode == quiet.returncode == 2
+    assert LINE in loud.stderr and LINE not in quiet.stderr + quiet.stdout
