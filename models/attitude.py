@@ -38,8 +38,6 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
     Qa = np.zeros((3, 3))
     u = np.zeros(3)
     th = np.zeros(3)
-    K = np.zeros((3, 3))
-    K2 = np.zeros((3, 3))
     E = np.zeros((3, 3))
     Jl = np.zeros((3, 3))
     W = np.zeros((3, 3))
@@ -52,23 +50,14 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
             th[i] = Minv[i, 0] * u[0] + Minv[i, 1] * u[1] + Minv[i, 2] * u[2]
         t2 = th[0] * th[0] + th[1] * th[1] + th[2] * th[2]
         a, b, c = _coeffs(t2)
-        K[0, 0] = 0.0
-        K[0, 1] = -th[2]
-        K[0, 2] = th[1]
-        K[1, 0] = th[2]
-        K[1, 1] = 0.0
-        K[1, 2] = -th[0]
-        K[2, 0] = -th[1]
-        K[2, 1] = th[0]
-        K[2, 2] = 0.0
-        for i in range(3):
-            for j in range(3):
-                K2[i, j] = th[i] * th[j] - (t2 if i == j else 0.0)
+        # E = Exp(th) = I + a K + b K^2 and Jl = I + b K + c K^2, with K = [th x] and K^2 = th th^T - t2 I
         for i in range(3):
             for j in range(3):
                 d = 1.0 if i == j else 0.0
-                E[i, j] = d + a * K[i, j] + b * K2[i, j]
-                Jl[i, j] = d + b * K[i, j] + c * K2[i, j]
+                kij = 0.0 if i == j else (-th[3 - i - j] if (j - i) % 3 == 1 else th[3 - i - j])
+                k2ij = th[i] * th[j] - t2 * d
+                E[i, j] = d + a * kij + b * k2ij
+                Jl[i, j] = d + b * kij + c * k2ij
         for i in range(3):
             for j in range(3):
                 W[i, j] = R[i, 0] * Jl[0, j] + R[i, 1] * Jl[1, j] + R[i, 2] * Jl[2, j]
