@@ -237,7 +237,7 @@ def _print_startup(rows: list) -> None:
             for name, t in r["kernels"].items():
                 print(f"    {t:6.2f}  {name}")
         else:
-            print(f"{r['what']:18s} {200:8.0f} {r['samples']:10d} {r['median_s']:9.3f} "
+            print(f"{r['what']:18s} {r['rate_hz']:8.0f} {r['samples']:10d} {r['median_s']:9.3f} "
                   f"{'':>11s} {'':>8s}  runs: {', '.join(f'{x:.2f}' for x in r['runs_s'])}")
 
 
@@ -314,6 +314,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-startup", dest="startup", action="store_false",
                     help="skip the cold and warm start rows and the kernels' compile costs")
     ap.add_argument("--kernels", action="store_true", help="only the start rows and the kernels' compile costs")
+    ap.add_argument("--startup-log", metavar="DIR", help="for the start rows: the log in DIR (log.csv, "
+                    "sequence.toml) instead of the demo's")
     ap.add_argument("--case", nargs=2, metavar=("WHAT", "DIR"), help=argparse.SUPPRESS)
     ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -327,7 +329,7 @@ def main(argv=None) -> int:
     print(f"{'what':18s} {'rate Hz':>8s} {'samples':>10s} {'median s':>9s} {'samples/s':>11s} {'peak MB':>8s}")
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     if a.kernels:
-        rows = _startup_rows(a.repeat, env)
+        rows = _startup_rows(a.repeat, env, a.startup_log)
         _print_startup(rows)
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1))
@@ -371,7 +373,7 @@ def main(argv=None) -> int:
             else:
                 print("follow latency failed:", p.stderr.strip().splitlines()[-1:])
     if a.startup:
-        start_rows = _startup_rows(a.repeat, env)
+        start_rows = _startup_rows(a.repeat, env, a.startup_log)
         _print_startup(start_rows)
         rows += start_rows
     if a.json:
@@ -379,22 +381,27 @@ def main(argv=None) -> int:
     return 0
 
 
-def _startup_rows(repeat: int, env: dict) -> list:
-    """The start rows and the kernels' compile costs on the demo's log (each case in a new process)."""
+def _startup_rows(repeat: int, env: dict, log_dir: str | None = None) -> list:
+    """The start rows and the kernels' compile costs on the demo's log, or the one in ``log_dir``
+    (each case in a new process)."""
     with tempfile.TemporaryDirectory() as td:
-        subprocess.run([sys.executable, "-m", "kfcal", "simulate", td], check=True, capture_output=True, env=env)
+        d = log_dir or td
+        if log_dir is None:
+            subprocess.run([sys.executable, "-m", "kfcal", "simulate", td], check=True, capture_output=True, env=env)
         out = []
         for what in ("startup", "compile"):
             run_env = env if what == "startup" else {**env, "NUMBA_CACHE_DIR": str(Path(td) / "cache")}
-            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, td, "--repeat", str(repeat)],
+            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, d, "--repeat", str(repeat)],
                                capture_output=True, text=True, env=run_env)
             if p.returncode:
                 print(f"{what} failed: {p.stderr.strip().splitlines()[-1:]}")
                 continue
             r = json.loads(p.stdout.strip().splitlines()[-1])
             out += r["rows"] if what == "startup" else [r]
+        rate = 1.0 / float(np.median(np.diff(np.loadtxt(Path(d) / "log.csv", delimiter=",", skiprows=1,
+                                                               max_rows=11, usecols=0))))
         for r in out:
-            r["rate_hz"] = 200.0
+            r["rate_hz"] = round(rate, 3)
         return out
 
 

@@ -7,7 +7,7 @@ from conftest import run_cli
 def test_bench_runs_and_reports_each_case(tmp_path):
     out = tmp_path / "bench.json"
     p = run_cli("bench", "--rates", "200", "--sizes", "3e4", "--what", "filter", "end_to_end", "filterpy",
-                "--repeat", "1", "--no-latency", "--no-headline", "--json", out)
+                "--repeat", "1", "--no-latency", "--no-headline", "--no-startup", "--json", out)
     rows = json.loads(out.read_text())
     assert [r["what"] for r in rows] == ["filter", "end_to_end", "filterpy"], p.stdout
     filt, e2e, fp = rows
@@ -16,3 +16,23 @@ def test_bench_runs_and_reports_each_case(tmp_path):
     for r in rows:
         assert r["samples_per_s"] > 0 and r["peak_rss_mb"] > 0
     assert "failed" not in p.stdout
+
+
+def test_bench_start_rows_and_kernel_costs(tmp_path):
+    """``kfcal bench --kernels``: a cold and a warm start in new processes, and what each kernel of a
+    run costs to compile, by stage (every kernel a run surely calls is there)."""
+    from kfcal.kernels import STAGES
+
+    d = tmp_path / "log"
+    run_cli("simulate", d, "--scheme", "24-position", "--static", "6", "--rate", "50", "--seed", "3")
+    out = tmp_path / "start.json"
+    p = run_cli("bench", "--kernels", "--startup-log", d, "--repeat", "1", "--json", out)
+    rows = {r["what"]: r for r in json.loads(out.read_text())}
+    assert set(rows) == {"start_cold", "start_warm", "compile"}, p.stdout
+    assert rows["start_cold"]["samples"] == rows["start_warm"]["samples"] > 10000
+    assert rows["start_cold"]["median_s"] > rows["start_warm"]["median_s"] > 0  # the cold one compiles
+    comp = rows["compile"]
+    assert set(STAGES) <= set(comp["stages"]) and all(comp["stages"][s] > 0 for s in STAGES)
+    for s, ks in STAGES.items():
+        for k in ks:
+            assert not k.always or comp["kernels"].get(f"{k.module}.{k.name}", 0) > 0, (k, comp["kernels"])
