@@ -32,8 +32,8 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
     """
     R = np.zeros((3, 3))
     R[0, 0] = R[1, 1] = R[2, 2] = 1.0
-    S = np.zeros((3, 3, 3))
-    V = np.zeros((3, 3, 3))
+    S = np.zeros((9, 3))  # S[3 l + i, j] = (S_l)[i, j]: 2-d (a 3-d array costs its own compile)
+    V = np.zeros((9, 3))
     T = np.zeros((3, 3))
     Qa = np.zeros((3, 3))
     u = np.zeros(3)
@@ -71,8 +71,8 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
                 w = W[i, j]
                 T[i, j] += w
                 for l in range(3):
-                    S[l, i, j] += u[l] * w
-                    V[l, i, j] += th[l] * w
+                    S[3 * l + i, j] += u[l] * w
+                    V[3 * l + i, j] += th[l] * w
                 Qa[i, j] += X[i, 0] * X[j, 0] + X[i, 1] * X[j, 1] + X[i, 2] * X[j, 2]
     return R, S, V, T, Qa
 
@@ -85,7 +85,8 @@ def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.nda
     dK, B, M = triad(theta, "gyro")
     Minv = np.linalg.inv(M)
     Nl = Minv * (np.sqrt(np.asarray(gyro_psd) * dt) / (1.0 + dK))  # Minv diag(sigma/(1+dK))
-    return _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl) + (dK, Minv)
+    R, S, V, T, Qa = _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl)
+    return R, S.reshape(3, 3, 3), V.reshape(3, 3, 3), T, Qa, dK, Minv
 
 
 def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarray):
