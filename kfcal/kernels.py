@@ -46,11 +46,14 @@ class Kernel:
 # for the estimate and the follow warm-up; the compile times are those of `kfcal bench --kernels` on the
 # bench machine (2-core Xeon VM), numba 0.68.
 STAGES: dict[str, tuple[Kernel, ...]] = {
-    "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.2), Kernel("kfcal.sequences.csvfast", "_count_nl", 0.2, always=False),  # files over 8 MB
-             Kernel("kfcal.sequences.clean", "_scan", 0.3)),
-    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.6), Kernel("kfcal.sequences.imulog", "doubled", 2.0),
-               Kernel("kfcal.sequences.static", "_still_runs", 0.6), Kernel("kfcal.sequences.static", "block_sums", 0.4)),
-    "propagate": (Kernel("kfcal.models.attitude", "_kernel", 1.2),),
+    "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.3),  # with _word, _lower
+             Kernel("kfcal.sequences.csvfast", "_count_nl", 0.1, always=False),  # files over 8 MB only
+             Kernel("kfcal.sequences.clean", "_scan", 0.25)),
+    # doubled: 1.9 s of it is numba 0.68's message for a slice assignment's shape mismatch, compiled
+    # by the first kernel with one (its `out[:n] = a`)
+    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.65), Kernel("kfcal.sequences.imulog", "doubled", 2.0),
+               Kernel("kfcal.sequences.static", "_still_runs", 0.55), Kernel("kfcal.sequences.static", "block_sums", 0.5)),
+    "propagate": (Kernel("kfcal.models.attitude", "_kernel", 1.0),),
     "update": (Kernel("kfcal.restupdate", "rest_update", 1.0), Kernel("kfcal.restupdate", "kalman_update", 0.6)),
 }
 RUN_STAGES = ("read", "detect", "propagate", "update")  # a whole-file filter run

@@ -5,8 +5,9 @@ Used by the filter (kfcal.filter) and by the matching of positions (kfcal.sequen
 Over a moving block the parameters have no process noise, so the
 transition is the identity but for the attitude rows:
     phi_end = A phi_0 + G dtheta_params + w,   w ~ N(0, Q)
-with A = Exp(-omega_ie^n T).  The kernel accumulates the sums from which
-G (3 x 12, gyro parameters) and Q (3 x 3) follow, at O(1) cost a sample.
+with A = Exp(-omega_ie^n T).  The kernel accumulates, at O(1) cost a sample, the body-frame
+G (3 x 12, gyro parameters) and Q (3 x 3), which do not depend on the attitude before the move;
+composing them with it (:func:`compose`) is a few 3 x 3 products.
 """
 from __future__ import annotations
 
@@ -17,22 +18,19 @@ from .rotations import exp_so3, so3_coeffs
 from .sensors import MISALIGNMENT_TABLE, triad
 
 _coeffs = numba.njit(cache=True, inline="always")(so3_coeffs)  # the same series as models.rotations
-_MIS_I = MISALIGNMENT_TABLE[:, 0].astype(int)  # misalignment k: row i, column j, sign s of M
-_MIS_J = MISALIGNMENT_TABLE[:, 1].astype(int)
-_MIS_S = MISALIGNMENT_TABLE[:, 2]
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True)
-def _kernel(dtheta, dt, dK, B, Minv, Nl):
-    """Integrate compensated increments; return (R, S, V, T, Qa).
+def _kernel(dtheta, dt, dK, B, Minv, Nl, mis):
+    """Integrate compensated increments; return (R, Gb, Qa), all in the body frame at the block's start.
 
-    R: body rotation over the block (C_b0^b-ish: C_end_rel); S[l] = sum u_l W,
-    V[j] = sum dth_j W, T = sum W, Qa = sum W Nl Nl^T W^T with
-    W_k = R_k J_l(dth_k) (R_k the rotation before sample k).
+    R = C_{b,end}^{b,start}, the body's rotation over the block; with W_k = R_k J_l(th_k) (R_k the
+    rotation before sample k), Gb = d(phi_end)/d(gyro scale, bias, misalignment) before the
+    rotation to n (from the sums S_l = sum u_l W, V_j = sum th_j W, T = sum W), Qa = sum W Nl Nl^T W^T.
     """
     R = np.zeros((3, 3))
     R[0, 0] = R[1, 1] = R[2, 2] = 1.0
-    S = np.zeros((9, 3))  # S[3 l + i, j] = (S_l)[i, j]: 2-d (a 3-d array costs its own compile)
+    S = np.zeros((9, 3))  # S[3 l + i, j] = (S_l)[i, j]: 2-d (a 3-d array costs a compile of its own)
     V = np.zeros((9, 3))
     T = np.zeros((3, 3))
     Qa = np.zeros((3, 3))
@@ -74,35 +72,46 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl):
                     S[3 * l + i, j] += u[l] * w
                     V[3 * l + i, j] += th[l] * w
                 Qa[i, j] += X[i, 0] * X[j, 0] + X[i, 1] * X[j, 1] + X[i, 2] * X[j, 2]
-    return R, S, V, T, Qa
+    # Gb[:, i] = -S_i Minv[:, i] / (1 + dK_i) (scale), Gb[:, 3+i] = -T Minv[:, i] dt / (1 + dK_i) (bias),
+    # Gb[:, 6+k] = -s_k V_j Minv[:, i] (misalignment k: row i, column j, sign s_k of M)
+    Gb = np.zeros((3, 12))
+    for c in range(3):
+        for i in range(3):
+            x = 0.0
+            y = 0.0
+            for d in range(3):
+                x += S[3 * i + c, d] * Minv[d, i]
+                y += T[c, d] * Minv[d, i]
+            Gb[c, i] = -x / (1.0 + dK[i])
+            Gb[c, 3 + i] = -y * dt / (1.0 + dK[i])
+        for k in range(6):
+            i, j = int(mis[k, 0]), int(mis[k, 1])
+            z = 0.0
+            for d in range(3):
+                z += V[3 * j + c, d] * Minv[d, i]
+            Gb[c, 6 + k] = -mis[k, 2] * z
+    return R, Gb, Qa
 
 
 def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.ndarray) -> tuple:
-    """The kernel's sums over gyro increments ``dtheta`` (n, 3) rad at interval dt s, compensated with
-    the SI parameters ``theta`` (gyro psd rad^2/s).  They do not depend on the attitude before the
+    """The kernel's results (R, Gb, Qa) over gyro increments ``dtheta`` (n, 3) rad at interval dt s,
+    compensated with the SI parameters ``theta`` (gyro psd rad^2/s).  They do not depend on the attitude before the
     move, so the moves of a pass about a fixed linearisation point can be computed ahead, in threads
     (:func:`prefetch`)."""
     dK, B, M = triad(theta, "gyro")
     Minv = np.linalg.inv(M)
     Nl = Minv * (np.sqrt(np.asarray(gyro_psd) * dt) / (1.0 + dK))  # Minv diag(sigma/(1+dK))
-    R, S, V, T, Qa = _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl)
-    return R, S.reshape(3, 3, 3), V.reshape(3, 3, 3), T, Qa, dK, Minv
+    return _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl, MISALIGNMENT_TABLE)
 
 
 def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarray):
     """(C_end, A, G, Q) of a move of n samples from :func:`move_sums`, starting at C_b^n = C0:
-    A = Exp(-omega_ie^n T); L = A C0 maps the accumulated body-frame sums into n at the move's end.
-
-    Plain numpy (a few 3 x 3 products, once a move: not worth a kernel to compile)."""
-    R, S, V, T, Qa, dK, Minv = sums
+    A = Exp(-omega_ie^n T); L = A C0 maps the kernel's body-frame results into n at the move's end."""
+    R, Gb, Qa = sums
     A = exp_so3(-np.asarray(omega_ie_n, dtype=float) * (n * dt))
     L = A @ np.asarray(C0, dtype=float)
-    G = np.empty((3, 12))
-    G[:, 0:3] = -(L @ np.einsum("icd,di->ci", S, Minv)) / (1.0 + dK)  # scale: S[i] Minv[:, i]
-    G[:, 3:6] = -(L @ (T @ Minv)) * (dt / (1.0 + dK))  # bias
-    G[:, 6:12] = -_MIS_S * (L @ np.einsum("kcd,dk->ck", V[_MIS_J], Minv[:, _MIS_I]))  # misalignment
     Q = L @ Qa @ L.T
-    return L @ R, A, G, 0.5 * (Q + Q.T)
+    return L @ R, A, L @ Gb, 0.5 * (Q + Q.T)
 
 
 def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.ndarray, omega_ie_n: np.ndarray,
