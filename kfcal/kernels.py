@@ -120,22 +120,26 @@ class _Helper:
     """The helper process: it compiles its stages in order and prints each one's name when done."""
 
     def __init__(self, stages: tuple):
-        self.stages, self.done = stages, set()
+        import threading
+
+        self.stages = stages
+        self.done = {s: threading.Event() for s in stages}
         self.proc = subprocess.Popen([sys.executable, "-m", "kfcal.kernels", *stages], stdin=subprocess.DEVNULL,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                      start_new_session=True)  # Ctrl-C is this process's to handle
+        threading.Thread(target=self._listen, daemon=True).start()
         atexit.register(self.stop)
 
+    def _listen(self) -> None:
+        for line in self.proc.stdout:  # the helper's stages, one a line, as they are done
+            if line.strip() in self.done:
+                self.done[line.strip()].set()
+        for e in self.done.values():  # it ended (or failed): what it did not do compiles here on first use
+            e.set()
+
     def wait_for(self, stage: str) -> None:
-        deadline = time.monotonic() + HELPER_TIMEOUT_S
-        while stage not in self.done and time.monotonic() < deadline:
-            line = self.proc.stdout.readline()  # the helper's stages, one a line, as they are done
-            if not line:  # it ended (or failed): what it did not do compiles here on first use
-                break
-            self.done.add(line.strip())
-        if stage not in self.done:
-            self.stop()
-            self.done.update(self.stages)
+        if not self.done[stage].wait(HELPER_TIMEOUT_S):
+            self.stop()  # this process compiles what it still needs, as without a helper
 
     def stop(self) -> None:
         if self.proc.poll() is None:
