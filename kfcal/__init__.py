@@ -5,12 +5,16 @@ The library API (imported lazily, so that ``import kfcal`` stays light):
 ``KfcalError`` (the one user-facing error type); a log being written: :mod:`kfcal.follow`
 (``Follower``, ``follow``).
 """
+from .cachedir import CACHE_ENV, kernel_cache_dir, set_kernel_cache
+
 __version__ = "0.1.0"
+
+set_kernel_cache()  # before numba is first imported: every module with kernels is under kfcal
 
 _LAZY = {"calibrate": "kfcal.api", "simulate": "kfcal.api",
          "load_result": "kfcal.result", "CalibrationResult": "kfcal.result", "KfcalError": "kfcal.models.errors"}
 
-__all__ = ["__version__", *_LAZY]
+__all__ = ["__version__", "CACHE_ENV", "kernel_cache_dir", *_LAZY]
 
 
 def __getattr__(name):

@@ -11,10 +11,9 @@ solution is the Cramer-Rao bound of the log under the model.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
-from scipy.linalg import solve_triangular
-from scipy.optimize import OptimizeResult, least_squares
 
 from kfcal.models import params
 from kfcal.models.contact import position_attitude_jacobian
@@ -43,7 +42,7 @@ class BatchProblem:
             self.prior_white = np.diag(1.0 / sigma0[self.free])
         else:
             L = np.linalg.cholesky(np.asarray(prior_cov)[np.ix_(self.free, self.free)])
-            self.prior_white = solve_triangular(L, np.eye(len(self.free)), lower=True)
+            self.prior_white = np.linalg.inv(L)  # L^-1 (lower triangular, 36 x 36 at most)
         self.P = len(prep.seq.positions)
         self.nf = len(self.free)
         self.n = self.nf + 3 * self.P
@@ -193,16 +192,19 @@ def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, st
     u0 = np.zeros(prob.n)
     if u0_theta is not None:
         u0[:prob.nf] = params.from_si(u0_theta)[prob.free]
-    if steps is not None:
+    if steps is not None:  # the residuals after the last step from its linearisation: second order
         x = u0
         for _ in range(steps):
             r, J = both(x)
-            x = x - np.linalg.lstsq(J, r, rcond=None)[0]
-        sol = OptimizeResult(x=x, nfev=steps + 1, status=1, success=True, message=f"{steps} Gauss-Newton step(s)")
+            dx = -np.linalg.lstsq(J, r, rcond=None)[0]
+            x, r = x + dx, r + J @ dx
+        sol = SimpleNamespace(x=x, nfev=steps, status=1, success=True, message=f"{steps} Gauss-Newton step(s)")
     else:
+        from scipy.optimize import least_squares  # imported here: a run that needs no batch solve skips it (0.3 s)
+
         sol = least_squares(lambda u: both(u)[0], u0, jac=lambda u: both(u)[1], method="lm", xtol=1e-15,
                             ftol=1e-15, gtol=1e-15, max_nfev=200)
-    r, J = both(sol.x)
+        r, J = both(sol.x)
     cov_u = np.linalg.inv(J.T @ J)
     cov = np.zeros((params.N_PARAMS, params.N_PARAMS))
     cov[np.ix_(prob.free, prob.free)] = cov_u[:prob.nf, :prob.nf]

@@ -61,6 +61,7 @@ def _calibrate(a) -> int:
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.seqfile import load_sequence, with_log_format
 
+    from . import kernels
     from .api import calibrate
     from .follow.earlystop import EarlyStop
     from .progress import Progress, StatusLine, Tee, json_emitter
@@ -79,6 +80,8 @@ def _calibrate(a) -> int:
     quiet = a.quiet or a.json_events
     emit = json_emitter() if a.json_events else None
     say = (lambda *x, **k: None) if quiet else print
+    # a first run compiles the kernels: say so (standard error, not with --quiet), the later ones beside
+    kernels.start(kernels.stages_for(a.method), say=None if a.quiet else kernels.announce)
     say(f"reading {a.log}", flush=True)
     if a.json_events:
         emit({"event": "start", "log": a.log})
@@ -451,6 +454,7 @@ def _apply(a) -> int:
     from kfcal.sequences.reader import data_lines, read_log
     from kfcal.sequences.writer import write_rows
 
+    from . import kernels
     from .compensate import compensate, refusal
     from .result import load_result
 
@@ -458,6 +462,7 @@ def _apply(a) -> int:
     why = refusal(res)
     if why and not a.force:
         raise KfcalError(f"not applied: {why} (--force to apply it anyway)", path=a.result)
+    kernels.start(("read",), say=kernels.announce)
     # row for row, in the file's units: nothing dropped, nothing inserted
     fmt = load_log_format(a.log_format) if a.log_format else None
     log = read_log(a.log, strict=a.strict, fmt=fmt, raw=True)

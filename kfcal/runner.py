@@ -15,7 +15,7 @@ from kfcal.sequences.matching import identify_positions, match_positions
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
-from . import chi2
+from . import chi2, kernels
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
 from .plan import (Noise, Plan, build_plan, estimate_noise, events_from_data, events_to_data, merge_rests,
@@ -84,6 +84,7 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
     intervals = detect_static(log, seq.site.gravity_mps2, opts.static)
+    kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     if opts.auto_positions:
         if not intervals:
             raise KfcalError("no rest found in the log", path=log.path)

@@ -9,6 +9,7 @@ the stamps show of the clock (its resolution, the jitter about the fit, equal st
 """
 from __future__ import annotations
 
+import math
 import numba
 import numpy as np
 
@@ -458,15 +459,15 @@ def _scan(rows, prev_t, breaks, dt_ref, open_, closed, t0):
     nb = 0
     for i in range(rows.shape[0]):
         for j in range(7):
-            if not np.isfinite(rows[i, j]):
+            if not math.isfinite(rows[i, j]):
                 finite = False
         t = rows[i, 0]
-        if not np.isnan(last):
+        if not math.isnan(last):
             d = t - last
             smin = min(smin, d)
             smax = max(smax, d)
         last = t
-        new = np.isnan(t0)
+        new = math.isnan(t0)
         if nb < breaks.shape[0] and breaks[nb] == i:
             nb += 1
             new = True

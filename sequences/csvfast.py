@@ -19,7 +19,7 @@ OK, BAD_CELL, BAD_COUNT = 0, 1, 2
 _POW10 = np.array([10.0**k for k in range(23)])
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")  # inlined: no compile of its own per literal argument
 def _lower(c):
     return c + 32 if 65 <= c <= 90 else c
 
@@ -27,7 +27,7 @@ def _lower(c):
 _WORDS = np.frombuffer(b"naninfinity", dtype=np.uint8)  # "nan" is [0:3], "inf" [3:6], "infinity" [3:11]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")  # inlined: its literal bounds would compile it thrice
 def _word(buf, i, n, words, a, b):
     """Does buf[i:] start with the lower-case ASCII word words[a:b] (case-insensitive)?"""
     if i + b - a > n:
@@ -205,6 +205,8 @@ def parse_rows(body, layout=None, out: np.ndarray | None = None, factor: np.ndar
         delim, comment, dest, fac, width = layout.delimiter, layout.comment, layout.dest, layout.factor, layout.width
     fac = np.asarray(fac if factor is None else factor, dtype=np.float64)
     buf = np.frombuffer(body, dtype=np.uint8)
+    if not buf.flags.writeable:  # bytes (a followed log's poll): one array type for the parser, not two
+        buf = buf.copy()
     n = buf.shape[0]
     if out is None:
         out = np.empty((max_rows(n, dest.shape[0]), width))

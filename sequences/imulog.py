@@ -210,5 +210,6 @@ class SampleBuffer:
 def doubled(a):
     """a copied into an array twice as long (the numba kernels that collect indices or runs)."""
     out = np.empty(2 * a.shape[0], a.dtype)
-    out[:a.shape[0]] = a
+    for i in range(a.shape[0]):  # a loop, not out[:n] = a: numba 0.68 compiles a slice assignment's
+        out[i] = a[i]  # shape-mismatch message (1.8 s on a first run) for the first kernel that has one
     return out

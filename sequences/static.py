@@ -1,6 +1,7 @@
 """Rest detection from the data: the intervals in which the cube lies still."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -78,7 +79,7 @@ def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
                 d = sg[j] * scale - rest_rate[j]
                 eg += d * d
                 ea += (sa[j] * scale) ** 2
-            still = np.sqrt(eg) < thr_g and abs(np.sqrt(ea) - gravity) < thr_a
+            still = math.sqrt(eg) < thr_g and abs(math.sqrt(ea) - gravity) < thr_a  # math: cheaper to compile
         if still and start < 0:
             start = i
         elif not still and start >= 0:
