@@ -23,6 +23,7 @@ from kfcal.models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_in
 from . import state
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
+from .plan import merge_rests
 from kfcal.models.attitude import compose, prefetch
 
 ARC = params.ARCSEC
@@ -52,7 +53,10 @@ class BatchProblem:
         self.place = max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
         ev = prep.plan.events
         rejected = outliers.blocks if outliers is not None else set()
-        self.blocks = [e[1] for e in ev if e[0] == "static" and e[1].i0 not in rejected]
+        # each position's rest as one block, as the filter's final passes take it: the same information
+        # for white noise, and the right one for a bounded (quantization, dither) part, which enters a
+        # rest at its two ends, not at every block's
+        self.blocks = [e[1] for e in merge_rests(ev, rejected) if e[0] == "static"]
         self.placed = np.ones(self.P, bool)  # positions whose placement prior holds
         if outliers is not None:
             self.placed[list(outliers.contacts)] = False
@@ -123,9 +127,10 @@ class BatchProblem:
         dt = prep.log.dt
         for blk in self.blocks:
             T = blk.n * dt
-            for sensor, ref, z, psd in (("accel", self.g_n, blk.accel_mean, prep.noise.accel_psd),
-                                        ("gyro", self.w_ie, blk.gyro_mean, prep.noise.gyro_psd)):
-                m = StaticMeasurement(sensor, ref, C[blk.position], th, z, np.diag(psd / T))
+            var_a, var_g = prep.noise.rest_var(T)
+            for sensor, ref, z, var in (("accel", self.g_n, blk.accel_mean, var_a),
+                                        ("gyro", self.w_ie, blk.gyro_mean, var_g)):
+                m = StaticMeasurement(sensor, ref, C[blk.position], th, z, np.diag(var))
                 x0 = np.zeros(state.N)
                 w = 1.0 / np.sqrt(np.diag(m.R))
                 H = m.H(x0)
@@ -137,9 +142,12 @@ class BatchProblem:
         scale_g = params.SCALE[params.GYRO_TRIAD] / ARC
         col_of = {int(j): k for k, j in enumerate(self.free)}
         ahead = prefetch([(i0, i1, prep.log.dtheta[i0:i1]) for i0, i1, _ in self.moves], dt, th,
-                         prep.noise.gyro_psd)
+                         prep.noise.move_psd)
+        v = prep.noise.gyro_angle_var
         for i0, i1, p in self.moves:
             C_end, A, G, Q = compose(ahead[i0, i1].result(), i1 - i0, dt, C[p - 1], self.w_ie)
+            if v is not None:  # the bounded angle noise at the move's two ends (as the filter's)
+                Q = Q + (C[p - 1] * v) @ C[p - 1].T + (C_end * v) @ C_end.T
             r = log_so3(C[p] @ C_end.T) / ARC
             Jm = jac_left_inv(r * ARC) @ dC[p] - jac_right_inv(r * ARC) @ (A @ dC[p - 1])
             Gs = G * scale_g

@@ -109,7 +109,8 @@ def design_noise(seq_noise: dict, given: dict | None = None) -> tuple[Noise, dic
         raise KfcalError("a design needs gyro and accelerometer noise levels above zero")
     arw = out["gyro_arw_deg_rth"]["value"] * np.pi / 180.0 / 60.0  # rad/sqrt(s)
     vrw = out["accel_vrw_ug_rthz"]["value"] * params.UG  # (m/s^2)/sqrt(Hz)
-    return Noise(np.full(3, arw**2), np.full(3, vrw**2), out["placement_arcsec"]["value"], "design"), out
+    return Noise(np.full(3, arw**2), np.full(3, vrw**2), out["placement_arcsec"]["value"], "given", "given",
+                 "given"), out
 
 
 def fork(eng: FastEngine) -> FastEngine:
@@ -126,7 +127,8 @@ def rest_update(eng: FastEngine, site: Site, noise: Noise, rest_s: float) -> Non
     w_ie = omega_ie_n(site.latitude_rad)
     C, th = eng.C_nom, eng.theta_nom
     blk = StaticBlock(-1, 0, 0, 0.0, 0, forward(th, "accel", C.T @ g_n), forward(th, "gyro", C.T @ w_ie))
-    eng.update_rest(g_n, w_ie, blk, np.diag(noise.accel_psd) / rest_s, np.diag(noise.gyro_psd) / rest_s, None)
+    var_a, var_g = noise.rest_var(rest_s)
+    eng.update_rest(g_n, w_ie, blk, np.diag(var_a), np.diag(var_g), None)
 
 
 def contact(eng: FastEngine, site: Site, noise: Noise, q, anchor: bool = False) -> None:
@@ -144,7 +146,7 @@ def rest_gain(eng: FastEngine, site: Site, noise: Noise, q, rest_s: float, idx) 
     engine's covariance: the sum of log(sigma before / sigma after).  The move there is not counted:
     the attitude is taken from the contact alone (the live advisor's ranking)."""
     e = fork(eng)
-    e.theta_nom, e.x, e.linearized = eng.theta.copy(), np.zeros_like(eng.x), True  # about the estimate
+    e.theta_nom, e.x = eng.theta.copy(), np.zeros_like(eng.x)  # about the estimate
     contact(e, site, noise, q, anchor=True)
     rest_update(e, site, noise, rest_s)
     before, after = np.diag(eng.P)[idx], np.maximum(np.diag(e.P)[idx], 1e-300)
@@ -202,7 +204,7 @@ class Design:
             true = nominal_move(C0, C1, max(2, int(round(tm.move_s(p, q) * tm.rate_hz))),
                                 int(round(tm.trim_s * tm.rate_hz)), self.dt, self.w_ie)
             raw = forward(self.lin, "gyro", true, self.dt)  # what the gyros output along it
-            hit = self._moves[(p, q)] = (raw, move_sums(raw, self.dt, self.lin, self.noise.gyro_psd))
+            hit = self._moves[(p, q)] = (raw, move_sums(raw, self.dt, self.lin, self.noise.move_psd))
         return hit
 
     def start(self, q) -> Node:
@@ -217,7 +219,7 @@ class Design:
         p, q = node.positions[-1], tuple(q)
         eng = fork(node.eng)
         raw, sums = self._move(p, q)
-        eng.propagate(raw, self.dt, self.w_ie, self.noise.gyro_psd, sums=sums)
+        eng.propagate(raw, self.dt, self.w_ie, self.noise.move_psd, self.noise.gyro_angle_var, sums=sums)
         contact(eng, self.site, self.noise, q)
         rest_update(eng, self.site, self.noise, self.rest_s())
         t = node.t + self.timing.move_s(p, q) + self.timing.static_s

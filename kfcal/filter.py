@@ -97,12 +97,15 @@ class FastEngine:
         self.P = 0.5 * (self.P + self.P.T)
 
     def propagate(self, dtheta: np.ndarray, dt: float, omega_ie_n: np.ndarray, gyro_psd: np.ndarray,
-                  sums=None) -> None:
-        """Over a move's gyro increments dtheta (n, 3) rad; ``sums``: its :func:`move_sums` at
-        theta_nom, if computed ahead."""
+                  angle_var: np.ndarray | None = None, sums=None) -> None:
+        """Over a move's gyro increments dtheta (n, 3) rad with white noise of density gyro_psd (rad^2/s);
+        ``angle_var``: the gyros' bounded angle noise, rad^2 per body axis (it enters the move's
+        attitude at its two ends); ``sums``: the move's :func:`move_sums` at theta_nom, if computed ahead."""
         if sums is None:
             sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd)
         C_end, A, G, Q = compose(sums, dtheta.shape[0], dt, self.C_nom, omega_ie_n)
+        if angle_var is not None:
+            Q = Q + (self.C_nom * angle_var) @ self.C_nom.T + (C_end * angle_var) @ C_end.T
         _transition(self.x, self.P, A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2, state.GYRO.start)
         self.C_nom = C_end
 
@@ -238,22 +241,20 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
     gate_c = chi2.isf(GATE_PROBABILITY, 3) if "contact" in gates else None
     stats = stats or RunStats()
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
-    accel_R = np.diag(noise.accel_psd)
-    gyro_R = np.diag(noise.gyro_psd)
     stats.stopped_at = None
     ahead = {}
     if engine.composes_moves:
         # about a fixed point the moves do not depend on the filter: compute them ahead, in threads
         moves = [(ev[1], ev[2], log.dtheta[ev[1]:ev[2]]) for ev in plan.events if ev[0] == "move"]
         if len(moves) > 1:
-            ahead = prefetch(moves, log.dt, engine.theta_nom, noise.gyro_psd)
+            ahead = prefetch(moves, log.dt, engine.theta_nom, noise.move_psd)
     for k, ev in enumerate(plan.events):
         if should_stop is not None and should_stop():
             stats.stopped_at = k  # between events: the engine is consistent
             break
         kind = ev[0]
         if kind == "move":
-            args = (log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.gyro_psd)
+            args = (log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.move_psd, noise.gyro_angle_var)
             f = ahead.get((ev[1], ev[2]))
             if f is None or f.cancel():  # not started yet: this thread computes it rather than wait
                 engine.propagate(*args)
@@ -282,7 +283,8 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
         # a rest block ("static")
         blk = ev[1]
         T = blk.n * log.dt
-        nis, ok, parts = engine.update_rest(g_n, w_ie, blk, accel_R / T, gyro_R / T, gate)
+        var_a, var_g = noise.rest_var(T)
+        nis, ok, parts = engine.update_rest(g_n, w_ie, blk, np.diag(var_a), np.diag(var_g), gate)
         if ok:
             _account(stats, parts, blk.t_end)
         else:

@@ -29,7 +29,9 @@ def within_rests(events: list, noise, dt: float) -> Outliers:
     """Rest blocks that disagree with the other blocks of their rest (worst first, repeated)."""
     out = Outliers()
     gate = chi2.isf(GATE_PROBABILITY, 6)
-    psd = np.concatenate([noise.accel_psd, noise.gyro_psd])  # per channel, of the means' variance x duration
+    def mean_var(T):  # of the mean outputs over T seconds, per channel [accel, gyro]
+        return np.concatenate(noise.rest_var(T))
+
     by_pos: dict = {}
     for ev in events:
         if ev[0] == "static":
@@ -41,7 +43,7 @@ def within_rests(events: list, noise, dt: float) -> Outliers:
             T = np.array([b.n * dt for b in kept])
             tot, Ttot = (z * T[:, None]).sum(axis=0), T.sum()
             others = (tot[None, :] - z * T[:, None]) / (Ttot - T)[:, None]  # the mean of the other blocks
-            var = psd[None, :] * (1.0 / T + 1.0 / (Ttot - T))[:, None]
+            var = np.array([mean_var(Tj) + mean_var(Ttot - Tj) for Tj in T])
             nis = np.sum((z - others) ** 2 / var, axis=1)
             j = int(np.argmax(nis))
             if nis[j] <= gate:

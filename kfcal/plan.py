@@ -158,6 +158,29 @@ class Noise:
     accel_source: str = "estimated"
     placement_source: str = "floor"
     detail: dict = field(default_factory=dict)
+    # the gyros' bounded angle noise (a dithered laser gyro's residual, quantization), rad^2 per axis, and
+    # their white density alone, rad^2/s: a move of any length integrates the white part over its
+    # duration and adds the bounded part at its two ends (2 s^2), which gyro_psd (the rests' density,
+    # N^2 + 2 s^2 / T for rests of T seconds) would get wrong for moves shorter or longer than the rests
+    gyro_white_psd: np.ndarray | None = None
+    gyro_angle_var: np.ndarray | None = None
+    accel_white_psd: np.ndarray | None = None  # the same for the accelerometers ((m/s^2)^2/s; (m/s)^2)
+    accel_velocity_var: np.ndarray | None = None
+
+    def rest_var(self, T: float) -> tuple[np.ndarray, np.ndarray]:
+        """The variances of a T-second rest's mean outputs per axis (accel (m/s^2)^2, gyro (rad/s)^2):
+        N^2 / T + 2 s^2 / T^2 where the white and bounded parts are known, else density / T."""
+        out = []
+        for psd, white, var in ((self.accel_psd, self.accel_white_psd, self.accel_velocity_var),
+                                (self.gyro_psd, self.gyro_white_psd, self.gyro_angle_var)):
+            out.append(psd / T if white is None else white / T + 2.0 * var / T**2)
+        return out[0], out[1]
+
+    @property
+    def move_psd(self) -> np.ndarray:
+        """The gyro density a move integrates (the white part)."""
+        return self.gyro_psd if self.gyro_white_psd is None else self.gyro_white_psd
+
 
 
 # The noise model of the rests: white rate noise of density N^2 (angle and velocity random walk) plus a
@@ -320,9 +343,17 @@ def events_from_data(data: list) -> list:
 def noise_to_data(n: Noise) -> dict:
     return {"gyro_psd": [float(v) for v in n.gyro_psd], "accel_psd": [float(v) for v in n.accel_psd],
             "placement_arcsec": float(n.placement_arcsec), "gyro_source": n.gyro_source,
-            "accel_source": n.accel_source, "placement_source": n.placement_source, "detail": n.detail}
+            "accel_source": n.accel_source, "placement_source": n.placement_source, "detail": n.detail,
+            "gyro_white_psd": None if n.gyro_white_psd is None else [float(v) for v in n.gyro_white_psd],
+            "gyro_angle_var": None if n.gyro_angle_var is None else [float(v) for v in n.gyro_angle_var],
+            "accel_white_psd": None if n.accel_white_psd is None else [float(v) for v in n.accel_white_psd],
+            "accel_velocity_var": None if n.accel_velocity_var is None else [float(v) for v in n.accel_velocity_var]}
 
 
 def noise_from_data(d: dict) -> Noise:
     return Noise(np.array(d["gyro_psd"], float), np.array(d["accel_psd"], float), float(d["placement_arcsec"]),
-                 str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]), dict(d["detail"]))
+                 str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]), dict(d["detail"]),
+                 None if d["gyro_white_psd"] is None else np.array(d["gyro_white_psd"], float),
+                 None if d["gyro_angle_var"] is None else np.array(d["gyro_angle_var"], float),
+                 None if d["accel_white_psd"] is None else np.array(d["accel_white_psd"], float),
+                 None if d["accel_velocity_var"] is None else np.array(d["accel_velocity_var"], float))

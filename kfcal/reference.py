@@ -28,7 +28,7 @@ class ReferenceEngine(FastEngine):
         super().__init__(*args, **kw)
         self.kf = ExtendedKalmanFilter(dim_x=state.N, dim_z=3)
 
-    def propagate(self, dtheta, dt, omega_ie_n, gyro_psd):
+    def propagate(self, dtheta, dt, omega_ie_n, gyro_psd, angle_var=None):
         kf = self.kf
         kf.x, kf.P = self.x.reshape(-1, 1).copy(), self.P.copy()
         dK, B, M = triad(self.theta_nom, "gyro")
@@ -55,6 +55,9 @@ class ReferenceEngine(FastEngine):
             Q[state.ATT, state.ATT] = W @ Ng @ W.T / params.ARCSEC**2
             kf.F, kf.Q = F, Q
             kf.predict()
+        if angle_var is not None:  # the bounded angle noise at the move's two ends (see FastEngine.propagate)
+            C0 = self.C_nom
+            kf.P[state.ATT, state.ATT] += ((C0 * angle_var) @ C0.T + (C * angle_var) @ C.T) / params.ARCSEC**2
         self.C_nom = C
         self.x, self.P = kf.x.ravel().copy(), kf.P.copy()
 

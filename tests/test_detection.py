@@ -104,3 +104,23 @@ def test_noise_of_white_noise_is_unchanged():
     np.testing.assert_allclose(np.sqrt(gyro_psd) * 180 / np.pi * 60, 0.001, rtol=0.1)
     np.testing.assert_allclose(np.sqrt(accel_psd) / params.UG, 10, rtol=0.1)
     assert max(detail["gyro_angle_noise_arcsec"]) < 0.01
+
+
+def test_a_dithered_gyro_keeps_the_filter_and_the_batch_consistent():
+    """1 arcsec of white angle noise on the gyro outputs (a dithered laser gyro's residual): the moves take
+    it at their two ends and the rest blocks by their length, so the filter's and the batch solver's
+    normalised innovations stay near their 3 degrees of freedom and the estimates within 3 sigma."""
+    from kfcal.api import DEMO_TRUTH, calibrate, simulate
+    from kfcal.models import params
+    from kfcal.sequences.simulate import SimConfig
+
+    truth = params.from_si(params.from_dict(DEMO_TRUTH))
+    log, seq, _ = simulate(None, config=SimConfig(rate_hz=100, static_s=15, seed=5, gyro_angle_noise_arcsec=1.0))
+    for method in ("filter", "batch"):
+        res = calibrate(log, seq, method=method)
+        stats = res.innovations if method == "filter" else res.residuals
+        for kind, v in stats.items():
+            assert 2.0 < v["mean_nis"] < 4.0, (method, kind, v)
+        assert res.trusted, res.health
+        assert np.abs((res.values - truth) / res.sigma).max() < 3.5
+    assert 0.7 < np.mean(res.noise["estimate"]["gyro_angle_noise_arcsec"]) < 1.3

@@ -69,7 +69,7 @@ def _move(theta, noise: Noise, seq: Sequence, q_from, q_to, move_s: float):
     C1 = position_attitude(theta, site.heading_rad, *q_to)
     dt = move_s / MOVE_STEPS
     dtheta = np.tile(log_so3(C0.T @ C1) / MOVE_STEPS, (MOVE_STEPS, 1))  # body-frame increments, rad
-    _, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.gyro_psd), MOVE_STEPS, dt, C0,
+    _, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.move_psd), MOVE_STEPS, dt, C0,
                          omega_ie_n(site.latitude_rad))
     return A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2
 
