@@ -39,3 +39,96 @@ def test_a_project_with_its_own_models_folder_imports_kfcal(tmp_path):
     cli = subprocess.run([sys.executable, "-m", "kfcal", "--help"], cwd=tmp_path, capture_output=True, text=True,
                          timeout=120)
     assert cli.returncode == 0 and "calibrate" in cli.stdout, cli.stderr
+
+
+
+LAYERS = ("models", "sequences", "kfcal", "viz")  # each may import only the ones before it
+# the one edge up: the CLI, the application's entry, attaches the optional viewer, lazily (inside the
+# functions of --rerun and `kfcal view`), so that `import kfcal` never loads it
+ALLOWED_UP = {("kfcal.cli", "viz")}
+
+
+def _modules() -> dict:
+    """Every module of the four folders by its installed name: {name: path}."""
+    out = {}
+    for top in LAYERS:
+        for f in sorted((REPO / top).rglob("*.py")):
+            rel = f.relative_to(REPO / top).with_suffix("").parts
+            out[".".join((("kfcal",) if top == "kfcal" else ("kfcal", top)) + rel).removesuffix(".__init__")] = f
+    return out
+
+
+def _imports(path: Path, module: str):
+    """(imported name, line, at module level?) for every import statement of a file, lazy ones
+    included, relative ones resolved; ``from a import b`` gives a.b (a module or a name in a)."""
+    import ast
+
+    tree = ast.parse(path.read_text())
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    top_level = {id(n) for n in tree.body}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[:len(parts) - node.level + 1] + ([base] if base else []))
+            names = [f"{base}.{a.name}" for a in node.names]
+        else:
+            continue
+        for n in names:
+            yield n, node.lineno, id(node) in top_level
+
+
+def _layer(module: str) -> str | None:
+    parts = module.split(".")
+    if parts[0] != "kfcal":
+        return None
+    return parts[1] if len(parts) > 1 and parts[1] in LAYERS else "kfcal"
+
+
+def test_layers_import_only_downward_and_by_the_kfcal_name():
+    """models <- sequences <- kfcal <- viz, read from every module's import statements (lazy ones
+    too): no edge up but the CLI's viewer, and no import of the repository's folders by their bare
+    names (installed, they exist only under kfcal)."""
+    up, bare = [], []
+    for mod, f in _modules().items():
+        for name, line, _ in _imports(f, mod):
+            where = f"{f.relative_to(REPO)}:{line}"
+            if name.split(".")[0] in ("models", "sequences", "viz"):
+                bare.append(f"{where} imports {name}")
+            to = _layer(name)
+            if to is not None and LAYERS.index(to) > LAYERS.index(_layer(mod)) and (mod, to) not in ALLOWED_UP:
+                up.append(f"{where} ({_layer(mod)}) imports {name} ({to})")
+    assert not up, up
+    assert not bare, bare
+
+
+def test_no_import_cycle_at_module_level():
+    """The module-level imports between kfcal's modules form no cycle (a package importing its own
+    modules, and a module its own package, aside)."""
+    mods = _modules()
+    edges: dict = {m: set() for m in mods}
+    for mod, f in mods.items():
+        for name, _, top_level in _imports(f, mod):
+            while name not in mods and "." in name:  # a name imported from a module: that module
+                name = name.rsplit(".", 1)[0]
+            if top_level and name in mods and not (name.startswith(mod + ".") or mod.startswith(name + ".")):
+                edges[mod].add(name)
+    state: dict = {}
+    cycles: list = []
+
+    def visit(m, path):
+        state[m] = "open"
+        for n in sorted(edges[m]):
+            if state.get(n) == "open":
+                cycles.append(path[path.index(n):] + [n])
+            elif n not in state:
+                visit(n, path + [n])
+        state[m] = "done"
+
+    for m in sorted(mods):
+        if m not in state:
+            visit(m, [m])
+    assert not cycles, cycles
