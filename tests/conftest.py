@@ -37,6 +37,16 @@ def run_cli(*args, check=True):
     return p
 
 
+def one_line_error(p, *needles):
+    """A CLI run refused as the standards want: exit 2, one line on standard error, no traceback,
+    naming each of ``needles``."""
+    assert p.returncode == 2, (p.returncode, p.stdout, p.stderr)
+    err = p.stderr.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in err, err
+
+
 @pytest.fixture(scope="session")
 def demo_truth():
     from kfcal.api import DEMO_TRUTH

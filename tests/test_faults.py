@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import run_cli
+from conftest import one_line_error, run_cli
 from kfcal.models.errors import KfcalError
 from kfcal.result import load_result
 from kfcal.models import params
@@ -39,29 +39,21 @@ def _calibrate(path, seq, out, *extra):
     return run_cli("calibrate", path, "--sequence", seq, "-o", out, *extra, check=False)
 
 
-def _one_line_error(p, *needles):
-    assert p.returncode == 2, (p.returncode, p.stdout, p.stderr)
-    err = p.stderr.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, err
-
-
 # -- unusable input: exit 2, one line naming the file and the line or time ----------------------
 
 def test_missing_and_empty(tmp_path, clean):
     d, _, _ = clean
-    _one_line_error(_calibrate(tmp_path / "none.csv", d / "sequence.toml", tmp_path / "r.json"), "none.csv", "no such file")
+    one_line_error(_calibrate(tmp_path / "none.csv", d / "sequence.toml", tmp_path / "r.json"), "none.csv", "no such file")
     (tmp_path / "e.csv").write_text("")
-    _one_line_error(_calibrate(tmp_path / "e.csv", d / "sequence.toml", tmp_path / "r.json"), "e.csv", "empty")
+    one_line_error(_calibrate(tmp_path / "e.csv", d / "sequence.toml", tmp_path / "r.json"), "e.csv", "empty")
 
 
 def test_header_problems(tmp_path, clean):
     d, lines, _ = clean
     f = _write(tmp_path / "noheader.csv", lines[1:50])
-    _one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 1", "no header")
+    one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 1", "no header")
     f = _write(tmp_path / "cols.csv", ["time,gx,gy,gz,ax,ay,az"] + lines[1:50])
-    _one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 1", "unknown columns")
+    one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 1", "unknown columns")
 
 
 def test_non_numeric_cell(tmp_path, clean):
@@ -69,7 +61,7 @@ def test_non_numeric_cell(tmp_path, clean):
     bad = list(lines)
     bad[100] = bad[100].replace(",", ",x1.2q,", 1).split(",", 1)[0] + ",x1.2q," + ",".join(bad[100].split(",")[2:])
     f = _write(tmp_path / "cell.csv", bad)
-    _one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 101", "non-numeric cell 2 'x1.2q'")
+    one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 101", "non-numeric cell 2 'x1.2q'")
 
 
 def test_time_backwards(tmp_path, clean):
@@ -77,7 +69,7 @@ def test_time_backwards(tmp_path, clean):
     bad = list(lines)
     bad[200], bad[201] = bad[201], bad[200]
     f = _write(tmp_path / "back.csv", bad)
-    _one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 202", "time runs backwards")
+    one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "line 202", "time runs backwards")
 
 
 def test_truncated_last_line(tmp_path, clean):
@@ -88,7 +80,7 @@ def test_truncated_last_line(tmp_path, clean):
     assert p.returncode == 0 and "truncated_last_line 1" in p.stdout
     assert load_result(tmp_path / "r.json").rejected["truncated_last_line"] == 1
     p = _calibrate(f, d / "sequence.toml", tmp_path / "r2.json", "--strict")
-    _one_line_error(p, f"line {len(lines)}", "truncated last line")
+    one_line_error(p, f"line {len(lines)}", "truncated last line")
 
 
 @pytest.mark.parametrize("text, needle", [
@@ -102,7 +94,7 @@ def test_truncated_last_line(tmp_path, clean):
 def test_bad_sequence_files(tmp_path, clean, text, needle):
     d, _, _ = clean
     (tmp_path / "s.toml").write_text(text)
-    _one_line_error(_calibrate(d / "log.csv", tmp_path / "s.toml", tmp_path / "r.json"), "s.toml", needle)
+    one_line_error(_calibrate(d / "log.csv", tmp_path / "s.toml", tmp_path / "r.json"), "s.toml", needle)
 
 
 # -- handled faults: counted, reported, the result within its noise -----------------------------
@@ -154,7 +146,7 @@ def test_too_many_nan_rows_fail(tmp_path, clean):
     for k in range(1, len(rows), 50):
         rows[k] = "nan," + rows[k].split(",", 1)[1]
     f = _write(tmp_path / "nans.csv", rows)
-    _one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "NaN or infinite", "line 2")
+    one_line_error(_calibrate(f, d / "sequence.toml", tmp_path / "r.json"), "NaN or infinite", "line 2")
 
 
 def test_gap_at_rest_and_while_moving(tmp_path, clean):
@@ -188,16 +180,16 @@ def test_wrong_face_and_turn_and_count(tmp_path, clean):
     s.write_text("[site]\nlatitude_deg = 45.75\ngravity_mps2 = 9.80665\n[sequence]\npositions = "
                  + json.dumps(wrong) + "\n")
     p = _calibrate(d / "log.csv", s, tmp_path / "r.json")
-    _one_line_error(p, "position 6 (2, 6)", "the gyros show", "t=")
+    one_line_error(p, "position 6 (2, 6)", "the gyros show", "t=")
     wrong = [list(p) for p in pos]
     wrong[4:8] = [[3, 1], [3, 4], [3, 6], [3, 2]]  # face 3 where the data show face 2
     s.write_text("[site]\nlatitude_deg = 45.75\ngravity_mps2 = 9.80665\n[sequence]\npositions = "
                  + json.dumps(wrong) + "\n")
-    _one_line_error(_calibrate(d / "log.csv", s, tmp_path / "r.json"), "position 5 (3, 1)",
+    one_line_error(_calibrate(d / "log.csv", s, tmp_path / "r.json"), "position 5 (3, 1)",
                     "gravity says face 2 is on the slab")
     s.write_text("[site]\nlatitude_deg = 45.75\ngravity_mps2 = 9.80665\n[sequence]\npositions = "
                  + json.dumps([list(p) for p in pos[:20]]) + "\n")
-    _one_line_error(_calibrate(d / "log.csv", s, tmp_path / "r.json"), "found 24 static intervals", "has 20",
+    one_line_error(_calibrate(d / "log.csv", s, tmp_path / "r.json"), "found 24 static intervals", "has 20",
                     "--auto-positions")
 
 

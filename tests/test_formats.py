@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import run_cli
+from conftest import one_line_error, run_cli
 from kfcal.api import simulate
 from kfcal.models import params
 from kfcal.models.errors import KfcalError
@@ -353,24 +353,16 @@ def test_sequence_file_tables_are_strict():
     assert parse_sequence(seq.to_toml(), "s2.toml").log_format.axes == ("-y", "x", "z")
 
 
-def _one_line_error(p, *needles):
-    assert p.returncode == 2, (p.returncode, p.stdout, p.stderr)
-    err = p.stderr.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, err
-
-
 def test_format_errors_through_the_cli(vendor, tmp_path):
     d, _, _, _ = vendor
     cal = ("calibrate", d / "unit.csv", "-o", tmp_path / "r.json")
     # no [log] table: the vendor's banner is not kfcal's header
-    _one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", check=False), "unit.csv, line 1",
+    one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", check=False), "unit.csv, line 1",
                     "unknown columns", "[log] table")
     # both the sequence's [log] and --log-format
     both = tmp_path / "both.toml"
     both.write_text((d / "sequence.toml").read_text() + "\n" + EXAMPLE_FORMATS["vendor"])
-    _one_line_error(run_cli(*cal, "--sequence", both, "--log-format", d / "vendor.toml", check=False),
+    one_line_error(run_cli(*cal, "--sequence", both, "--log-format", d / "vendor.toml", check=False),
                     "given twice", "both.toml", "vendor.toml")
     # the sequence's own [log] table works like --log-format
     p = run_cli("calibrate", d / "unit.csv", "--sequence", both, "-o", tmp_path / "r2.json")
@@ -378,21 +370,21 @@ def test_format_errors_through_the_cli(vendor, tmp_path):
     # a column the header does not have
     bad = tmp_path / "bad.toml"
     bad.write_text(EXAMPLE_FORMATS["vendor"].replace('"AccZ_g"]', '"AccZ"]'))
-    _one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", "--log-format", bad, check=False),
+    one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", "--log-format", bad, check=False),
                     "unit.csv, line 3", "accel z column 'AccZ' is not in the header")
     # an unknown key in a --log-format file, and another table in it
     bad.write_text(EXAMPLE_FORMATS["vendor"] + "decimal = ','\n")
-    _one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", "--log-format", bad, check=False),
+    one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", "--log-format", bad, check=False),
                     "bad.toml", "unknown key 'decimal'")
     bad.write_text(EXAMPLE_FORMATS["vendor"] + "[site]\nlatitude_deg = 3\n")
-    _one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", "--log-format", bad, check=False),
+    one_line_error(run_cli(*cal, "--sequence", d / "sequence.toml", "--log-format", bad, check=False),
                     "bad.toml", "one [log] table")
     # a numbered column that is not there
     nums = tmp_path / "nums.toml"
     nums.write_text(EXAMPLE_FORMATS["psins"].replace("[4, 5, 6]", "[4, 5, 9]"))
     imu = tmp_path / "u.imu"
     imu.write_text("% c\na\nb\nc\n1 2 3 4 5 6\n1 2 3 4 5 6\n")
-    _one_line_error(run_cli("calibrate", imu, "--sequence", d / "sequence.toml", "--log-format", nums,
+    one_line_error(run_cli("calibrate", imu, "--sequence", d / "sequence.toml", "--log-format", nums,
                             "-o", tmp_path / "r.json", check=False), "u.imu, line 5", "column 9", "6 columns")
     # a row with a missing cell, a non-numeric cell (the text status column is never parsed)
     rows = (d / "unit.csv").read_text().splitlines()
@@ -401,12 +393,12 @@ def test_format_errors_through_the_cli(vendor, tmp_path):
     rows[20] = ";".join(cells[:1] + ["abc"] + cells[2:])
     f = tmp_path / "cut.csv"
     f.write_text("\n".join(rows[:30]) + "\n")
-    _one_line_error(run_cli("calibrate", f, "--sequence", d / "sequence.toml", "--log-format", d / "vendor.toml",
+    one_line_error(run_cli("calibrate", f, "--sequence", d / "sequence.toml", "--log-format", d / "vendor.toml",
                             "-o", tmp_path / "r.json", check=False), "cut.csv, line 11", "wrong number of cells: 8",
                     "9 are expected")
     rows[10] = (d / "unit.csv").read_text().splitlines()[10]
     f.write_text("\n".join(rows[:30]) + "\n")
-    _one_line_error(run_cli("calibrate", f, "--sequence", d / "sequence.toml", "--log-format", d / "vendor.toml",
+    one_line_error(run_cli("calibrate", f, "--sequence", d / "sequence.toml", "--log-format", d / "vendor.toml",
                             "-o", tmp_path / "r.json", check=False), "cut.csv, line 21", "non-numeric cell 2 'abc'")
 
 
