@@ -65,8 +65,9 @@ def _parse(buf, out, pow10, words, delim, comment, dest, factor):
             continue
         col = 0
         while True:
-            # one cell: leading blanks (a tab is a blank unless it is the delimiter)
-            while i < n and (buf[i] == 32 or (buf[i] == 9 and delim != 9)):
+            # one cell: leading blanks (a tab is a blank unless it is the delimiter) and a quote (34: some
+            # tools quote every field)
+            while i < n and (buf[i] == 32 or buf[i] == 34 or (buf[i] == 9 and delim != 9)):
                 i += 1
             start = i
             if col >= ncells:
@@ -148,8 +149,8 @@ def _parse(buf, out, pow10, words, delim, comment, dest, factor):
                     return row, BAD_CELL, line, col + 1, start
                 out[row, d] = (-val if neg else val) * factor[col]
             col += 1
-            k = i  # the cell's end: trailing blanks, then the delimiter or the line's end
-            while i < n and (buf[i] == 32 or buf[i] == 13 or (buf[i] == 9 and delim != 9)):
+            k = i  # the cell's end: trailing blanks and a quote, then the delimiter or the line's end
+            while i < n and (buf[i] == 32 or buf[i] == 13 or buf[i] == 34 or (buf[i] == 9 and delim != 9)):
                 i += 1
             if i >= n or buf[i] == 10:
                 i += 1

@@ -39,6 +39,12 @@ AXIS_NAMES = ("x", "y", "z")
 TIME_COL, GYRO_COLS, ACCEL_COLS, TEMP_COL = 0, (1, 2, 3), (4, 5, 6), 7
 
 
+def unquote(cell: str) -> str:
+    """A header cell's name: blanks around it and a pair of double quotes around that left out."""
+    c = cell.strip()
+    return c[1:-1].strip() if len(c) >= 2 and c[0] == c[-1] == '"' else c
+
+
 @dataclass(frozen=True)
 class Triad:
     """Three columns of one sensor triad in the log's own axes (x, y, z), their unit and scale."""
@@ -146,10 +152,9 @@ class LogFormat:
                       np.array([self.gyro.is_rate] * 3 + [self.accel.is_rate] * 3))
 
     def header_cells(self, line: str) -> list[str]:
-        """The names of a header line."""
-        if self.delimiter == "whitespace":
-            return line.split()
-        return [c.strip() for c in line.split(self.delimiter)]
+        """The names of a header line (blanks and a pair of double quotes around each left out)."""
+        cells = line.split() if self.delimiter == "whitespace" else line.split(self.delimiter)
+        return [unquote(c) for c in cells]
 
     def count_cells(self, line: str) -> int:
         return len(self.header_cells(line))

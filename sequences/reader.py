@@ -13,7 +13,7 @@ from kfcal.models.errors import KfcalError
 from .clean import RowCleaner
 from .csvfast import BAD_COUNT, OK, max_rows, parse_rows
 from .filehash import file_digest
-from .formats import LogFormat, builtin_format
+from .formats import LogFormat, builtin_format, unquote
 from .imulog import HEADERS, ImuLog, SampleBuffer
 
 
@@ -72,7 +72,7 @@ def read_preamble(data: bytes, fmt: LogFormat | None, path: str, final: bool):
             pos = end
             continue
         if fmt is None:
-            cols = tuple(c.strip() for c in text.split(","))
+            cols = tuple(unquote(c) for c in text.split(","))
             form = next((fm for fm, h in HEADERS.items() if cols == h), None)
             if form is None:
                 if all(_is_number(c) for c in cols):

@@ -15,7 +15,7 @@ from kfcal.models import params
 from kfcal.models.errors import KfcalError
 from kfcal.result import load_result, load_truth
 from kfcal.sequences.formats import load_log_format, parse_log_table
-from kfcal.sequences.imulog import ImuLog
+from kfcal.sequences.imulog import HEADERS, ImuLog
 from kfcal.sequences.reader import read_log
 from kfcal.sequences.seqfile import parse_sequence
 from kfcal.sequences.simulate import EXAMPLE_FORMATS, SimConfig, example_format, write_unit_log
@@ -419,6 +419,33 @@ accel = { columns = ["ax", "ay", "az"], unit = "m/s^2" }
     log = read_log(p, fmt=fmt)
     assert len(log) == 399 and log.rate_hz == pytest.approx(100.0)
     np.testing.assert_allclose(log.gyro_rate, np.tile([1e-5, 2e-5, 3e-5], (399, 1)), rtol=1e-12)
+
+
+@pytest.mark.parametrize("table", [None, """[log]
+delimiter = ";"
+time = { column = "t", unit = "ms" }
+gyro = { columns = ["gx", "gy", "gz"], unit = "rad/s" }
+accel = { columns = ["ax", "ay", "az"], unit = "m/s^2" }
+"""])
+def test_quoted_fields_crlf_and_a_bom_read_as_the_plain_file(tmp_path, table):
+    """As a spreadsheet or a logger's export writes a file: a UTF-8 byte-order mark, CRLF line ends,
+    every field in double quotes.  The samples are the plain file's, exactly."""
+    fmt = parse_log_table(_tbl(table), "f.toml") if table else None
+    delim, scale = (";", 1e3) if table else (",", 1.0)
+    names = ["t", "gx", "gy", "gz", "ax", "ay", "az"] if table else list(HEADERS["rates"])
+    rng = np.random.default_rng(3)
+    data = np.column_stack([np.arange(500) * 0.01, rng.normal(0, 1e-4, (500, 3)), rng.normal(0, 0.1, (500, 3))])
+    data[:, 6] += 9.8
+    lines = [delim.join(names)] + [delim.join([f"{r[0] * scale:.6f}"] + [f"{v:.9e}" for v in r[1:]]) for r in data]
+    plain, odd = tmp_path / "plain.csv", tmp_path / "odd.csv"
+    plain.write_text("\n".join(lines) + "\n")
+    quoted = [delim.join(f'"{c}"' for c in ln.split(delim)) for ln in lines]
+    odd.write_bytes(b"\xef\xbb\xbf" + ("\r\n".join(quoted) + "\r\n").encode())
+    a, b = read_log(plain, fmt=fmt), read_log(odd, fmt=fmt)
+    assert len(a) == len(b) == 500 and b.dt == a.dt
+    np.testing.assert_array_equal(b.t, a.t)
+    np.testing.assert_array_equal(b.dtheta, a.dtheta)
+    np.testing.assert_array_equal(b.dvel, a.dvel)
 
 
 @settings(max_examples=120, deadline=5000, suppress_health_check=[HealthCheck.function_scoped_fixture])
