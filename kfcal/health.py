@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-HEALTH_NIS_RATIO = 2.0  # mean NIS beyond twice (or below half) its dof: the noise levels are off by more than 1.4x
+HEALTH_NIS_RATIO = 1.5  # mean NIS beyond 1.5 times (or below 1/1.5 of) its dof: the sigmas are off by more than 1.22x
 HEALTH_SIGMAS = 4.0  # ... and by more than this many standard deviations of the mean (not chance on few updates)
 HEALTH_WINDOW = 20  # updates in the sliding window of the health check
 HEALTH_WINDOW_RATIO = 3.0  # a window's mean NIS above 3 times its dof (about 11 sigma of chi2(60)/20)

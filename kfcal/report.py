@@ -1,13 +1,23 @@
-"""Reports for the README: the hexahedron against the traditional model on one simulated log.
+"""Reports for the README: the hexahedron against the traditional model on one simulated log, and
+what a drifting bias does to a calibration that treats biases as constants.
 
     python -m kfcal.report compare      # prints a markdown table
+    python -m kfcal.report drift        # bias instability against the sigmas (a few minutes)
 """
 from __future__ import annotations
 
 import sys
 
 
+import numpy as np
+
 from kfcal.models import params
+
+# first-order Gauss-Markov bias instability (gyro deg/h, accel ug) at its correlation time, s
+DRIFT_LEVELS = ((0.0, 0.0), (0.001, 1.0), (0.003, 3.0))
+DRIFT_TAU_S = 300.0
+DRIFT_SEEDS = (1, 2, 3)
+BIASES = ("Bax", "Bay", "Baz", "Bgx", "Bgy", "Bgz")
 
 
 def compare_models(seed: int = 1) -> str:
@@ -30,8 +40,41 @@ def compare_models(seed: int = 1) -> str:
     return "\n".join(lines)
 
 
+def drift(levels=DRIFT_LEVELS, seeds=DRIFT_SEEDS) -> str:
+    """The normalised errors (error / sigma) of the demo's scheme at 100 Hz with a Gauss-Markov bias
+    instability added by the simulator, by level: rms and largest for the biases and for the other
+    parameters, and the mean NIS of the rest updates (the filter treats biases as constants)."""
+    from .api import DEMO_TRUTH, calibrate, simulate
+    from kfcal.sequences.simulate import SimConfig
+
+    truth = params.from_si(params.from_dict(DEMO_TRUTH))
+    bias = np.isin(params.NAMES, BIASES)
+    lines = ["| gyro, accel bias instability | biases: rms, max error/sigma | others: rms, max | mean NIS accel, gyro | trusted |",
+             "|---|---:|---:|---:|---|"]
+    for g, a in levels:
+        z, nis, trusted = [], [], []
+        for seed in seeds:
+            log, seq, _ = simulate(None, config=SimConfig(rate_hz=100, seed=seed, gyro_bias_instability_deg_h=g,
+                                                          accel_bias_instability_ug=a,
+                                                          bias_instability_tau_s=DRIFT_TAU_S))
+            res = calibrate(log, seq)
+            z.append((res.values - truth) / res.sigma)
+            nis.append([res.innovations[k]["mean_nis"] for k in ("accel", "gyro")])
+            trusted.append(res.trusted)
+        z, nis = np.array(z), np.array(nis)
+
+        def rms_max(v):
+            return f"{np.sqrt(np.mean(v ** 2)):.2f}, {np.abs(v).max():.2f}"
+        lines.append(f"| {g:g} deg/h, {a:g} ug | {rms_max(z[:, bias])} | {rms_max(z[:, ~bias])} | "
+                     f"{nis[:, 0].mean():.2f}, {nis[:, 1].mean():.2f} | {sum(trusted)} of {len(seeds)} |")
+    lines.append(f"\n(tau = {DRIFT_TAU_S:g} s; seeds {', '.join(map(str, seeds))}; 48-rotation, 100 Hz, 30 s rests)")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     if sys.argv[1:] == ["compare"]:
         print(compare_models())
+    elif sys.argv[1:] == ["drift"]:
+        print(drift())
     else:
         print(__doc__)

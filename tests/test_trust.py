@@ -176,6 +176,26 @@ def test_overstated_and_understated_noise_are_both_flagged(tmp_path, sim, method
     assert good.trusted and good.health == {"trusted": True, "problems": []}
 
 
+
+def test_a_drifting_bias_that_the_rests_show_is_flagged():
+    """A Gauss-Markov bias instability of 3 ug (0.003 deg/h, tau 300 s) on the demo's scheme: the filter
+    treats biases as constants, so its bias sigmas are several times too small (README, "Limits").  The
+    rest innovations show it (a mean NIS of about 5 for 3, 1.5 to 2 times the dof and far beyond chance on
+    54 updates): the run is flagged, with the accelerometers named and the likely cause said."""
+    from kfcal.api import DEMO_TRUTH, calibrate, simulate
+    from kfcal.sequences.simulate import SimConfig
+
+    truth = params.from_si(params.from_dict(DEMO_TRUTH))
+    log, seq, _ = simulate(None, config=SimConfig(rate_hz=100, seed=2, gyro_bias_instability_deg_h=0.003,
+                                                  accel_bias_instability_ug=3.0, bias_instability_tau_s=300.0))
+    res = calibrate(log, seq)
+    bias = np.isin(params.NAMES, ("Bax", "Bay", "Baz"))
+    assert np.abs((res.values - truth) / res.sigma)[bias].max() > 4  # the sigmas are not true: the flag is due
+    assert not res.trusted
+    p = next(p for p in res.health["problems"] if p.get("kind") == "accel")
+    assert p["check"] == "nis_high" and 1.5 * 3 < p["mean_nis"] < 2 * 3, p
+    assert "bias instability" in p["message"]
+
 # -- 4. apply row for row, compensate, export -------------------------------------------------
 
 def _rest_means(log_path, tj, k):
