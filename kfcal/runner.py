@@ -11,7 +11,7 @@ from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.reader import read_log
 from kfcal.sequences.spikes import repair_spikes
 from kfcal.sequences.seqfile import Sequence, load_sequence
-from kfcal.sequences.matching import identify_positions, match_positions
+from kfcal.sequences.matching import drop_pauses, identify_positions, match_positions
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
@@ -83,7 +83,8 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         n = repair_spikes(log)
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
-    intervals = detect_static(log, seq.site.gravity_mps2, opts.static)
+    intervals = drop_pauses(log, seq, detect_static(log, seq.site.gravity_mps2, opts.static), opts.static,
+                            auto=opts.auto_positions)
     kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     if opts.auto_positions:
         if not intervals:

@@ -41,6 +41,7 @@ class ImuLog:
     temps: object = None  # a TemperatureTrack (per-position means that outlive released samples)
     quanta: np.ndarray | None = None  # (6,) output quanta [gyro, accel] in increments, 0: none (spikes.py)
     log_format: str = ""  # where the format came from
+    pauses: list = field(default_factory=list)  # (t0 s, t1 s, deg from the nearest position): rests in moves
 
     def __post_init__(self):
         if self.temperature is not None and self.temps is None:  # a log made in memory

@@ -15,7 +15,7 @@ from kfcal.models.rotations import exp_so3, log_so3
 from .imulog import ImuLog
 from .schemes import position_problem, turn_quarters
 from .seqfile import Sequence
-from .static import Interval, block_sums, gap_between
+from .static import Interval, StaticConfig, block_sums, gap_between, off_face_deg
 
 _RAW = (np.zeros(params.N_PARAMS), np.zeros(3))  # no compensation, no noise: (theta, gyro psd)
 
@@ -91,6 +91,71 @@ def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int
                   else f"the tumble from {seq.positions[i - 1]} to {seq.positions[i]}")
         raise KfcalError(f"position {i + 1} ({a}, {b}): the gyros show {what} since the previous position,"
                          f" the sequence expects {expect} (mismatch {err:.1f} deg)", path=log.path, time=iv.t0)
+
+
+PAUSE_ANGLE_DEG = 10.0  # a rest further than this from every position of the cube is a pause in a move
+
+
+def _candidates(seq: Sequence) -> dict:
+    """The nominal attitude C_b^n of every position the cube can take on this slab."""
+    theta0, h = np.zeros(params.N_PARAMS), seq.site.heading_rad
+    return {(a, b): position_attitude(theta0, h, a, b) for a in range(1, 7) for b in range(1, 7)
+            if position_problem(a, b) is None}
+
+
+def pause_angle(log: ImuLog, seq: Sequence, iv: Interval, prev: Interval | None = None, prev_pos=None,
+                cfg: StaticConfig | None = None, candidates: dict | None = None) -> float | None:
+    """Is rest ``iv`` a pause in a move rather than a position?  The angle (deg) to the nearest position
+    of the cube if it is further than a position can be, else None.  Gravity alone says it when it is
+    off every face (``cfg.face_angle_deg``); after rest ``prev`` at position ``prev_pos`` (no gap
+    between), the gyros' rotation since then says it when no position is within PAUSE_ANGLE_DEG (an
+    operator holding the cube half-way through a turn is on a face, 45 deg from the next heading)."""
+    cfg = cfg or StaticConfig()
+    off = off_face_deg(log, iv)
+    if off > cfg.face_angle_deg:
+        return off
+    if prev is None or prev_pos is None or gap_between(log, prev.i1, iv.i0):
+        return None
+    C_of = candidates or _candidates(seq)
+    T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
+    C_meas = exp_so3(-omega_ie_n(seq.site.latitude_rad) * T) @ C_of[tuple(prev_pos)] \
+        @ _integrate_gyro(log, prev.i1, iv.i0)
+    err = min(np.degrees(np.linalg.norm(log_so3(C.T @ C_meas))) for C in C_of.values())
+    return err if err > PAUSE_ANGLE_DEG else None
+
+
+def record_pause(pauses: list, faults: dict, iv: Interval, angle_deg: float) -> None:
+    """A pause: its times and how far from a position in ``pauses`` (a log's), counted in ``faults``."""
+    pauses.append((float(iv.t0), float(iv.t1), float(angle_deg)))
+    faults["pauses_in_moves"] = faults.get("pauses_in_moves", 0) + 1
+
+
+def drop_pauses(log: ImuLog, seq: Sequence, intervals: list[Interval], cfg: StaticConfig | None = None,
+                auto: bool = False) -> list[Interval]:
+    """The rests that are positions (:func:`pause_angle`); the pauses are recorded (:func:`record_pause`)
+    and their samples left to their moves.  The previous position is the sequence's (``auto``: the
+    nearest position to the gyros' attitude, as :func:`identify_positions` finds it)."""
+    C_of = _candidates(seq)
+    w_ie = omega_ie_n(seq.site.latitude_rad)
+    kept: list = []
+    pos = None  # the position of the last rest kept
+    for iv in intervals:
+        prev = kept[-1] if kept else None
+        ang = pause_angle(log, seq, iv, prev, pos, cfg, C_of)
+        if ang is not None:
+            record_pause(log.pauses, log.faults, iv, ang)
+            continue
+        kept.append(iv)
+        k = len(kept) - 1
+        if k == 0 or (not auto and k < len(seq.positions)):
+            pos = tuple(seq.positions[min(k, len(seq.positions) - 1)])
+        elif gap_between(log, prev.i1, iv.i0):
+            pos = None  # the chain is broken: the next rest is checked by gravity alone
+        else:
+            T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
+            C_meas = exp_so3(-w_ie * T) @ C_of[pos] @ _integrate_gyro(log, prev.i1, iv.i0)
+            pos = min(C_of, key=lambda p: np.linalg.norm(log_so3(C_of[p].T @ C_meas)))
+    return kept
 
 
 def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],

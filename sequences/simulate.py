@@ -50,6 +50,9 @@ class SimConfig:
     # seated positions; ((t_start s, t_end s, (x, y, z) ug), ...) accelerometer disturbances (a knock)
     bad_seats: tuple = ()
     accel_disturbances: tuple = ()
+    # ((position from 1, seconds), ...): the operator holds the cube still half-way through the move into
+    # that position (a tumble's half-way is 45 deg off every face)
+    pauses: tuple = ()
     # white angle noise on the gyro outputs (a dithered laser gyro's residual after dither stripping): the
     # increments jump from sample to sample by sqrt(2) times this, with no random walk of their own
     gyro_angle_noise_arcsec: float = 0.0
@@ -120,6 +123,12 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
             T = cfg.turn_s if same_face else cfg.tumble_s
             n_mov = int(round(T * cfg.rate_hz))
             tau = (np.arange(1, n_mov + 1)) / n_mov
+            n_hold = int(round(dict(cfg.pauses).get(i + 1, 0.0) * cfg.rate_hz))
+            if n_hold:  # still at the half-way attitude: each half's progress eases in and out of the hold
+                h = n_mov // 2
+                u1, u2 = np.arange(1, h + 1) / h, np.arange(1, n_mov - h + 1) / (n_mov - h)
+                tau = np.concatenate([0.5 * _smoothstep(u1), np.full(n_hold, 0.5), 0.5 + 0.5 * _smoothstep(u2)])
+                n_mov = len(tau)
             rho = log_so3(C_pos[i] @ C_pos[i - 1].T)
             s = _smoothstep(tau)
             axis = rng.normal(size=3)

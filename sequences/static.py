@@ -22,6 +22,10 @@ class StaticConfig:
     noise_sigmas: float = 6.0  # a window's deviation beyond this many sigmas of the measured noise is motion
     noise_samples: int = 20000  # the noise is measured over the log's first samples (as the spike test's)
     min_static_s: float = 3.0  # shorter rests are not positions
+    # a rest whose gravity is further than this from every face normal is a pause in a move (the operator
+    # holding the cube mid-tumble), not a position: a position's is within the cube's face errors and the
+    # accelerometers' misalignment and bias (under 0.5 deg for any navigation-grade unit)
+    face_angle_deg: float = 5.0
     trim_s: float = 0.5  # cut from each end of a rest (settling); those samples still propagate
     merge_gap_s: float = 1.0  # rests this close are one if the cube did not turn between them
     merge_angle_deg: float = 0.1
@@ -218,6 +222,12 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
             continue
         out.append(Interval(int(s2), int(e2), float(log.t[s2] - log.dt), float(log.t[e2 - 1])))
     return out
+
+
+def off_face_deg(log: ImuLog, iv: Interval) -> float:
+    """The angle (deg) between a rest's mean specific force and the nearest body axis (a face normal)."""
+    f = log.dvel[iv.i0:iv.i1].sum(axis=0)
+    return float(np.degrees(np.arccos(min(1.0, np.abs(f).max() / max(np.linalg.norm(f), 1e-300)))))
 
 
 def gap_between(log: ImuLog, i0: int, i1: int) -> bool:

@@ -335,3 +335,44 @@ def test_spike_repair_leaves_motion_kinks_alone():
     g[1400, 0] += 1e-4  # a glitch while turning
     log = ImuLog(np.arange(1, n + 1) * dt, dt, g.copy(), a.copy())
     assert repair_spikes(log) == 1 and abs(log.dtheta[1400, 0]) < 1e-6
+
+
+def test_a_pause_in_a_move_is_taken_as_part_of_it(tmp_path):
+    """The operator holds the cube still half-way through a turn (on its face, 45 deg from either heading)
+    and half-way through a tumble (45 deg off every face): neither is a position.  Both rests are left to
+    their moves, counted and reported with their times, in a whole-file run, with --auto-positions and
+    followed; the results are within 3.5 sigma of the simulator's truth, trusted, and the whole-file and
+    followed runs agree.  A wrong position (a real position of the cube, not the sequence's) stays an
+    error (test_wrong_face_and_turn_and_count)."""
+    from kfcal.api import simulate
+    from kfcal.sequences.simulate import SimConfig
+
+    d = tmp_path / "sim"
+    cfg = SimConfig(rate_hz=100, static_s=10, seed=8, pauses=((3, 6.0), (9, 7.0)))
+    _, _, tj = simulate(d, scheme="24-position", config=cfg)
+    truth = np.array([tj["parameters"][n]["value"] for n in params.NAMES])
+    auto = tmp_path / "auto.toml"
+    auto.write_text((d / "sequence.toml").read_text().split("[sequence]")[0]
+                    + "[sequence]\npositions = [[1, 2], [1, 5]]\n")  # the first two (--auto-positions)
+    runs = {"file": (d / "sequence.toml", ()), "auto": (auto, ("--auto-positions",)),
+            "followed": (d / "sequence.toml", ("--follow", "--idle-timeout", "1"))}
+    results = {}
+    for name, (seq, extra) in runs.items():
+        out = tmp_path / f"{name}.json"
+        p = run_cli("calibrate", d / "log.csv", "--sequence", seq, "-o", out, *extra)
+        res = load_result(out)
+        doc = json.loads(out.read_text())
+        assert len(res.positions) == 24 and res.trusted, (name, res.warnings)
+        assert doc["samples_rejected"]["pauses_in_moves"] == 2, (name, doc["samples_rejected"])
+        note = next((w for w in res.warnings if "pauses in their moves" in w), None)
+        assert note is not None, (name, res.warnings)
+        iv = tj["static_intervals_s"]
+        times = [tuple(float(v) for v in part.split(" s")[0].split("-")) for part in note.split(": ", 1)[1].split(", ")]
+        for (t0, t1), k in zip(times, (2, 8)):  # in the move from position k to k + 1 (from 1)
+            assert iv[k - 1][1] < t0 < t1 < iv[k][0], (times, iv[k - 1], iv[k])
+        assert "pauses_in_moves 2" in p.stdout or name == "followed"
+        assert np.abs((res.values - truth) / res.sigma).max() < 3.5, name
+        results[name] = res
+    np.testing.assert_allclose(results["auto"].values, results["file"].values, rtol=0, atol=1e-9)
+    agree = np.abs(results["followed"].values - results["file"].values) / results["file"].sigma
+    assert agree.max() < 0.05, agree.max()

@@ -18,7 +18,7 @@ import numpy as np
 from kfcal.models import params
 from kfcal.models.errors import KfcalError
 from kfcal.sequences.growing import GrowingLog
-from kfcal.sequences.matching import check_position
+from kfcal.sequences.matching import check_position, pause_angle, record_pause
 from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
 from kfcal.sequences.static import Interval, RestReference, StaticConfig, detect_static, rest_reference
@@ -94,6 +94,7 @@ class Follower:
         self.gl = GrowingLog(path, ckpt["log"]["consumed"] if ckpt is not None else 0, seq.log_format,
                              complete=fs.complete, strict=fs.strict)
         self.intervals: list = []
+        self.pauses: list = []  # rests at no position of the cube (matching.record_pause)
         self.spikes = 0
         self.reanchored: list = []
         self.search = 0  # detection looks from here on (after the last finished rest)
@@ -134,6 +135,9 @@ class Follower:
                 float, (r["gyro_threshold"], r["accel_threshold"], r["gyro_noise"], r["accel_noise"])))
             self.lim = None if st["lim"] is None else tuple(np.array(x, float) for x in st["lim"])
             self.intervals = [Interval(int(a), int(b), float(c), float(d)) for a, b, c, d in st["intervals"]]
+            self.pauses = [(float(a), float(b), float(c)) for a, b, c in st["pauses"]]
+            if self.pauses:  # the file read again recounts its faults, not the pauses found before
+                gl.log.faults["pauses_in_moves"] = len(self.pauses)
             self.of = OnlineFilter(gl.log, self.seq, noise_from_data(st["filter"]["noise"]), self.opts,
                                    self.on_update, self.on_note)
             self.of.load_data(st["filter"])
@@ -153,7 +157,8 @@ class Follower:
             "rest_rate": None if self.rest_rate is None else {**asdict(self.rest_rate), "rate": arr(self.rest_rate.rate)},
             "lim": None if self.lim is None else [arr(x) for x in self.lim],
             "repaired": self.repaired, "nb": self.nb,
-            "intervals": [[iv.i0, iv.i1, iv.t0, iv.t1] for iv in self.intervals], "filter": self.of.to_data()},
+            "intervals": [[iv.i0, iv.i1, iv.t0, iv.t1] for iv in self.intervals],
+            "pauses": [list(x) for x in self.pauses], "filter": self.of.to_data()},
             self.prior_sha)
 
     # -- a rest: its start, its blocks while it goes on, its end ----------------------------------
@@ -285,6 +290,16 @@ class Follower:
             end_raw = iv.i1 + trim
             final = ended or end_raw + look < gl.n  # else the rule may still extend or merge it
             if self.live["p"] is None:
+                k = len(self.intervals)
+                ang = pause_angle(log, seq, iv, self.intervals[-1] if k else None,
+                                  seq.positions[k - 1] if 0 < k <= len(seq.positions) else None, cfg)
+                if ang is not None:  # a pause in a move, not a position
+                    if not final:
+                        return None  # wait for its end
+                    record_pause(self.pauses, log.faults, iv, ang)  # its samples stay the move's
+                    self.search = end_raw + 1
+                    continue
+            if self.live["p"] is None:
                 if len(self.intervals) >= len(seq.positions):
                     raise KfcalError(f"more rests in the log than the {len(seq.positions)} positions of the "
                                      "sequence", path=self.path, time=iv.t0)
@@ -375,6 +390,7 @@ class Follower:
             of.events = rescale_for_time_base(of.events, self.noise_done, rho, gl.cleaner.rate_mask)
             of._merged_cache = ([], 0)  # the merged rests were of the old blocks
         log = gl.log
+        log.pauses = list(self.pauses)
         # the final passes with the noise of all rests (the batch run's), as a whole file would give
         of.log = log
         of.noise = noise_for(log, [iv for p, iv in enumerate(intervals) if p not in self.noise_done], seq,
