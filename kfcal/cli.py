@@ -510,9 +510,29 @@ def _demo(a) -> int:
     return 0
 
 
+def _parser(*args, **kw):
+    """Subcommands' parsers with kfcal's formatter (unless one asks for another)."""
+    kw.setdefault("formatter_class", _Formatter)
+    return argparse.ArgumentParser(*args, **kw)
+
+
+class _Formatter(argparse.HelpFormatter):
+    """argparse's, with the terminal's width read once: argparse makes a formatter for every option it
+    adds, and each asks the terminal (about 0.3 ms; 0.03 s of every run)."""
+    width: int | None = None
+
+    def __init__(self, prog, **kw):
+        if _Formatter.width is None:
+            import shutil
+
+            _Formatter.width = shutil.get_terminal_size().columns - 2
+        super().__init__(prog, width=kw.pop("width", None) or _Formatter.width, **kw)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="kfcal", description="SINS calibration by tumbling an imperfect cube")
-    sub = p.add_subparsers(dest="cmd", required=True)
+    p = argparse.ArgumentParser(prog="kfcal", description="SINS calibration by tumbling an imperfect cube",
+                                formatter_class=_Formatter)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_parser)
     s = sub.add_parser("simulate", help="write a simulated tumbling log with its sequence and truth")
     s.add_argument("out_dir")
     s.add_argument("--scheme", default="48-rotation", choices=["48-rotation", "24-position"])

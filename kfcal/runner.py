@@ -11,7 +11,7 @@ from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.reader import read_log
 from kfcal.sequences.spikes import repair_spikes
 from kfcal.sequences.seqfile import Sequence, load_sequence
-from kfcal.sequences.matching import drop_pauses, identify_positions, match_positions
+from kfcal.sequences.matching import Chain, drop_pauses, identify_positions, match_positions
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
@@ -83,14 +83,15 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         n = repair_spikes(log)
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
-    intervals = drop_pauses(log, seq, detect_static(log, seq.site.gravity_mps2, opts.static), opts.static,
-                            auto=opts.auto_positions)
+    rests = detect_static(log, seq.site.gravity_mps2, opts.static)
     kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
+    chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
+    intervals = drop_pauses(log, seq, rests, opts.static, auto=opts.auto_positions, chain=chain)
     if opts.auto_positions:
         if not intervals:
             raise KfcalError("no rest found in the log", path=log.path)
-        seq = replace(seq, positions=identify_positions(log, seq, intervals), scheme="auto")
-    match_positions(log, seq, intervals)
+        seq = replace(seq, positions=identify_positions(log, seq, intervals, chain=chain), scheme="auto")
+    match_positions(log, seq, intervals, chain=chain)
     plan = build_plan(log, intervals, block_length(log, opts))
     return Prepared(log, seq, intervals, plan, noise_for(log, intervals, seq))
 

@@ -28,8 +28,43 @@ def _integrate_gyro(log: ImuLog, i0: int, i1: int, sums=None) -> np.ndarray:
     return compose(sums, i1 - i0, log.dt, np.eye(3), np.zeros(3))[0]
 
 
+class Chain:
+    """What matching, identifying and the pause test share: the body rotation of each move between rests
+    from the raw gyros (the moves between ``intervals`` computed once, ahead on two threads: the kernel
+    releases the GIL; others on demand), and the nominal attitude C_b^n of every position of the cube."""
+
+    def __init__(self, log: ImuLog, seq: Sequence, intervals=()):
+        self.log = log
+        theta0, h = np.zeros(params.N_PARAMS), seq.site.heading_rad
+        self.positions = [(a, b) for a in range(1, 7) for b in range(1, 7) if position_problem(a, b) is None]
+        self.C = np.array([position_attitude(theta0, h, *p) for p in self.positions])  # (K, 3, 3)
+        self.index = {p: k for k, p in enumerate(self.positions)}
+        self.w_ie = omega_ie_n(seq.site.latitude_rad)
+        moves = [(a.i1, b.i0) for a, b in zip(intervals, intervals[1:])]
+        self._ahead = prefetch([(a, b, log.dtheta[a:b]) for a, b in moves], log.dt, *_RAW) if moves else {}
+
+    def rotation(self, i0: int, i1: int) -> np.ndarray:
+        """The body rotation over samples [i0, i1)."""
+        f = self._ahead.get((i0, i1))
+        return _integrate_gyro(self.log, i0, i1, None if f is None else f.result())
+
+    def attitude_after(self, prev: Interval, pos, iv: Interval) -> np.ndarray:
+        """C_b^n at rest ``iv`` that the gyros give after rest ``prev`` at position ``pos`` (nominal)."""
+        T = self.log.t[iv.i0 - 1] - self.log.t[prev.i1 - 1]
+        return exp_so3(-self.w_ie * T) @ self.C[self.index[tuple(pos)]] @ self.rotation(prev.i1, iv.i0)
+
+    def nearest(self, C_b_n: np.ndarray, face: int | None = None) -> tuple[tuple, float]:
+        """The position of the cube nearest to an attitude (with ``face`` on the slab, if given), and how
+        far (deg)."""
+        cos = np.clip((np.einsum("kij,ij->k", self.C, C_b_n) - 1.0) / 2.0, -1.0, 1.0)  # of C_k^T C's angle
+        if face is not None:
+            cos = np.where([p[0] == face for p in self.positions], cos, -2.0)
+        k = int(np.argmax(cos))
+        return self.positions[k], float(np.degrees(np.arccos(cos[k])))
+
+
 def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
-                    max_angle_deg: float = 10.0) -> None:
+                    max_angle_deg: float = 10.0, chain: Chain | None = None) -> None:
     """Check detected rests against the sequence; raise KfcalError naming the position on mismatch.
 
     Checks: the count; then each rest (:func:`check_position`).
@@ -39,14 +74,9 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
         detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
         raise KfcalError(f"found {len(intervals)} static intervals in the log but the sequence has {P} positions"
                          f" (static at: {detail}); --auto-positions identifies them from the data", path=log.path)
-    # the moves' gyro integrals, ahead on two threads (the kernel releases the GIL)
-    moves = [(intervals[i - 1].i1, intervals[i].i0) for i in range(1, P)]
-    ahead = prefetch([(a, b, log.dtheta[a:b]) for a, b in moves], log.dt, *_RAW)
+    chain = chain or Chain(log, seq, intervals)
     for i in range(P):
-        dC = None
-        if i:
-            a, b = moves[i - 1]
-            dC = _integrate_gyro(log, a, b, ahead[a, b].result())
+        dC = chain.rotation(intervals[i - 1].i1, intervals[i].i0) if i else None
         check_position(log, seq, intervals, i, max_angle_deg, dC)
 
 
@@ -96,15 +126,8 @@ def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int
 PAUSE_ANGLE_DEG = 10.0  # a rest further than this from every position of the cube is a pause in a move
 
 
-def _candidates(seq: Sequence) -> dict:
-    """The nominal attitude C_b^n of every position the cube can take on this slab."""
-    theta0, h = np.zeros(params.N_PARAMS), seq.site.heading_rad
-    return {(a, b): position_attitude(theta0, h, a, b) for a in range(1, 7) for b in range(1, 7)
-            if position_problem(a, b) is None}
-
-
 def pause_angle(log: ImuLog, seq: Sequence, iv: Interval, prev: Interval | None = None, prev_pos=None,
-                cfg: StaticConfig | None = None, candidates: dict | None = None) -> float | None:
+                cfg: StaticConfig | None = None, chain: Chain | None = None) -> float | None:
     """Is rest ``iv`` a pause in a move rather than a position?  The angle (deg) to the nearest position
     of the cube if it is further than a position can be, else None.  Gravity alone says it when it is
     off every face (``cfg.face_angle_deg``); after rest ``prev`` at position ``prev_pos`` (no gap
@@ -116,11 +139,8 @@ def pause_angle(log: ImuLog, seq: Sequence, iv: Interval, prev: Interval | None 
         return off
     if prev is None or prev_pos is None or gap_between(log, prev.i1, iv.i0):
         return None
-    C_of = candidates or _candidates(seq)
-    T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-    C_meas = exp_so3(-omega_ie_n(seq.site.latitude_rad) * T) @ C_of[tuple(prev_pos)] \
-        @ _integrate_gyro(log, prev.i1, iv.i0)
-    err = min(np.degrees(np.linalg.norm(log_so3(C.T @ C_meas))) for C in C_of.values())
+    chain = chain or Chain(log, seq)
+    _, err = chain.nearest(chain.attitude_after(prev, prev_pos, iv))
     return err if err > PAUSE_ANGLE_DEG else None
 
 
@@ -131,17 +151,17 @@ def record_pause(pauses: list, faults: dict, iv: Interval, angle_deg: float) -> 
 
 
 def drop_pauses(log: ImuLog, seq: Sequence, intervals: list[Interval], cfg: StaticConfig | None = None,
-                auto: bool = False) -> list[Interval]:
+                auto: bool = False, chain: Chain | None = None) -> list[Interval]:
     """The rests that are positions (:func:`pause_angle`); the pauses are recorded (:func:`record_pause`)
     and their samples left to their moves.  The previous position is the sequence's (``auto``: the
     nearest position to the gyros' attitude, as :func:`identify_positions` finds it)."""
-    C_of = _candidates(seq)
-    w_ie = omega_ie_n(seq.site.latitude_rad)
+    if chain is None:
+        chain = Chain(log, seq, intervals)
     kept: list = []
     pos = None  # the position of the last rest kept
     for iv in intervals:
         prev = kept[-1] if kept else None
-        ang = pause_angle(log, seq, iv, prev, pos, cfg, C_of)
+        ang = pause_angle(log, seq, iv, prev, pos, cfg, chain)
         if ang is not None:
             record_pause(log.pauses, log.faults, iv, ang)
             continue
@@ -152,34 +172,25 @@ def drop_pauses(log: ImuLog, seq: Sequence, intervals: list[Interval], cfg: Stat
         elif gap_between(log, prev.i1, iv.i0):
             pos = None  # the chain is broken: the next rest is checked by gravity alone
         else:
-            T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-            C_meas = exp_so3(-w_ie * T) @ C_of[pos] @ _integrate_gyro(log, prev.i1, iv.i0)
-            pos = min(C_of, key=lambda p: np.linalg.norm(log_so3(C_of[p].T @ C_meas)))
+            pos = chain.nearest(chain.attitude_after(prev, pos, iv))[0]
     return kept
 
 
 def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
-                       max_angle_deg: float = 10.0) -> list[tuple[int, int]]:
+                       max_angle_deg: float = 10.0, chain: Chain | None = None) -> list[tuple[int, int]]:
     """Each rest's position from the data, given the first: the face on the slab from gravity,
     the face on the block from the rotation the gyros show since the previous rest."""
-    theta0 = np.zeros(params.N_PARAMS)
-    h = seq.site.heading_rad
-    w_ie = omega_ie_n(seq.site.latitude_rad)
-    candidates = [(a, b) for a in range(1, 7) for b in range(1, 7) if position_problem(a, b) is None]
-    C_of = {p: position_attitude(theta0, h, *p) for p in candidates}
+    chain = chain or Chain(log, seq, intervals)
     out = [tuple(seq.positions[0])]
     for i in range(1, len(intervals)):
         prev, iv = intervals[i - 1], intervals[i]
         if gap_between(log, prev.i1, iv.i0):
             raise KfcalError(f"rest {i + 1}: samples are missing while the cube moved before it, so its position "
                              "cannot be identified from the data: list the positions", path=log.path, time=iv.t0)
-        T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-        C_meas = exp_so3(-w_ie * T) @ C_of[out[-1]] @ _integrate_gyro(log, prev.i1, iv.i0)
         f = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.array([0, iv.n]), np.zeros(6),
-                   np.full(6, np.inf))[0][0, :3] / (iv.n * log.dt)
+                       np.full(6, np.inf))[0][0, :3] / (iv.n * log.dt)
         a = face_on_slab_from_gravity(f)
-        best = min((p for p in candidates if p[0] == a), key=lambda p: np.linalg.norm(log_so3(C_of[p].T @ C_meas)))
-        err = np.degrees(np.linalg.norm(log_so3(C_of[best].T @ C_meas)))
+        best, err = chain.nearest(chain.attitude_after(prev, out[-1], iv), face=a)
         if err > max_angle_deg:
             raise KfcalError(f"rest {i + 1}: no position of the cube fits the data (gravity says face {a} is on the "
                              f"slab; the nearest position, {best}, is {err:.1f} deg off)", path=log.path, time=iv.t0)
