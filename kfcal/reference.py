@@ -11,6 +11,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from kfcal.models import params
+from kfcal.models.attitude import end_angle_noise
 from kfcal.models.rotations import exp_so3, jac_right
 from kfcal.models.sensors import MISALIGNMENT_ENTRIES, triad
 
@@ -55,9 +56,7 @@ class ReferenceEngine(FastEngine):
             Q[state.ATT, state.ATT] = W @ Ng @ W.T / params.ARCSEC**2
             kf.F, kf.Q = F, Q
             kf.predict()
-        if angle_var is not None:  # the bounded angle noise at the move's two ends (see FastEngine.propagate)
-            C0 = self.C_nom
-            kf.P[state.ATT, state.ATT] += ((C0 * angle_var) @ C0.T + (C * angle_var) @ C.T) / params.ARCSEC**2
+        kf.P[state.ATT, state.ATT] += end_angle_noise(self.C_nom, C, angle_var) / params.ARCSEC**2
         self.C_nom = C
         self.x, self.P = kf.x.ravel().copy(), kf.P.copy()
 

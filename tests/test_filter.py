@@ -49,6 +49,28 @@ def test_fast_engine_matches_filterpy_reference(short_prep, demo_truth):
         assert not np.allclose(fast.theta, tp)  # the data did move the estimate
 
 
+
+def test_fast_engine_matches_filterpy_reference_with_bounded_noise(short_prep, demo_truth):
+    """The same with a white density and a bounded angle noise (a dithered gyro): the reference engine
+    integrates the white part per sample and adds the bounded part at each move's two ends; the fast
+    engine composes the same."""
+    from dataclasses import replace
+
+    _, s0, fixed = prior("hexahedron")
+    n = short_prep.noise
+    noisy = replace(short_prep, noise=replace(n, gyro_white_psd=0.5 * n.gyro_psd,
+                                              gyro_angle_var=np.full(3, (1.0 * params.ARCSEC) ** 2),
+                                              accel_white_psd=n.accel_psd, accel_velocity_var=np.zeros(3)))
+    s = s0 * 1e-2
+    tp = demo_truth + params.to_si(s) * 0.5
+    fast, ref = _both(noisy, tp, s, fixed, demo_truth.copy())
+    plain, _ = _both(short_prep, tp, s, fixed, demo_truth.copy())
+    assert np.abs((fast.theta - ref.theta) / params.SCALE / fast.sigma).max() < 1e-7
+    d = np.sqrt(np.diag(ref.P))
+    np.testing.assert_allclose(fast.P / np.outer(d, d), ref.P / np.outer(d, d), rtol=0, atol=1e-9)
+    att = slice(0, 3)
+    assert np.diag(fast.P)[att].sum() > 1.03 * np.diag(plain.P)[att].sum()  # the angle noise is in there
+
 def test_monte_carlo_consistency():
     """Truths drawn from the prior, 30 seeded short runs: the NEES is chi-square with 36 dof."""
     nees, z2 = [], []

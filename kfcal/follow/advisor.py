@@ -48,29 +48,31 @@ def _contact(theta, noise: Noise, seq: Sequence, q):
 
 
 def _rest(theta, noise: Noise, seq: Sequence, q, rest_s: float = 1.0):
-    """(H, R) of a rest of ``rest_s`` seconds at q: its accelerometer and gyro means (white noise / rest_s)."""
+    """(H, R) of a rest of ``rest_s`` seconds at q: its accelerometer and gyro means (``noise.rest_var``,
+    as the filter's rest updates)."""
     site = seq.site
     C = position_attitude(theta, site.heading_rad, *q)
     g_n = np.array([0.0, 0.0, site.gravity_mps2])
+    var_a, var_g = noise.rest_var(rest_s)
     return _HR(RestMeasurement(
-        StaticMeasurement("accel", g_n, C, theta, np.zeros(3), np.diag(noise.accel_psd) / rest_s),
-        StaticMeasurement("gyro", omega_ie_n(site.latitude_rad), C, theta, np.zeros(3),
-                          np.diag(noise.gyro_psd) / rest_s)))
+        StaticMeasurement("accel", g_n, C, theta, np.zeros(3), np.diag(var_a)),
+        StaticMeasurement("gyro", omega_ie_n(site.latitude_rad), C, theta, np.zeros(3), np.diag(var_g))))
 
 
 def _move(theta, noise: Noise, seq: Sequence, q_from, q_to, move_s: float):
     """(A, G, Q) of the move from q_from to q_to in the filter's state units (as
     :meth:`FastEngine.propagate` applies them): a constant-rate rotation about the axis of the nominal
     relative attitude, in ``move_s`` seconds."""
-    from kfcal.models.attitude import compose, move_sums
+    from kfcal.models.attitude import compose, end_angle_noise, move_sums
 
     site = seq.site
     C0 = position_attitude(theta, site.heading_rad, *q_from)
     C1 = position_attitude(theta, site.heading_rad, *q_to)
     dt = move_s / MOVE_STEPS
     dtheta = np.tile(log_so3(C0.T @ C1) / MOVE_STEPS, (MOVE_STEPS, 1))  # body-frame increments, rad
-    _, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.move_psd), MOVE_STEPS, dt, C0,
-                         omega_ie_n(site.latitude_rad))
+    C_end, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.move_psd), MOVE_STEPS, dt, C0,
+                             omega_ie_n(site.latitude_rad))
+    Q = Q + end_angle_noise(C0, C_end, noise.gyro_angle_var)  # as FastEngine.propagate
     return A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2
 
 
