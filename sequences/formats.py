@@ -262,6 +262,17 @@ def _triad(tbl, key, header, path) -> Triad:
     return Triad(cols, unit, scale, factor, is_rate)
 
 
+def _one_column(tbl: dict, key: str, default_unit: str, units, header: bool, path, why_column: str = ""):
+    """A one-column sub-table ({ column, unit, ... }): (the sub-table, its column, its unit), checked."""
+    t = _sub(tbl, key, path)
+    if "column" not in t:
+        _err(f"{key}.column is missing{why_column}", path)
+    unit = t.get("unit", default_unit)
+    if unit not in units:
+        _err(f"{key}.unit {unit!r} is unknown (known: {', '.join(units)})", path)
+    return t, _column(t["column"], f"{key}.column", header, path), unit
+
+
 def parse_log_table(tbl, path: str, source: str | None = None) -> LogFormat:
     """Validate a [log] table (a dict from TOML); every error names ``path`` and the key."""
     if not isinstance(tbl, dict):
@@ -288,27 +299,17 @@ def parse_log_table(tbl, path: str, source: str | None = None) -> LogFormat:
     rate = _number(tbl["rate_hz"], "rate_hz", path, positive=True) if "rate_hz" in tbl else None
     time = None
     if "time" in tbl:
-        t = _sub(tbl, "time", path)
-        if "column" not in t:
-            _err("time.column is missing (leave time out when the log has no time column)", path)
-        unit = t.get("unit", "s")
-        if unit not in TIME_UNITS:
-            _err(f"time.unit {unit!r} is unknown (known: {', '.join(TIME_UNITS)})", path)
-        time = (_column(t["column"], "time.column", header, path), unit)
+        t, col, unit = _one_column(tbl, "time", "s", TIME_UNITS, header, path,
+                                   " (leave time out when the log has no time column)")
+        time = (col, unit)
     elif rate is None:
         _err("rate_hz is required when the log has no time column (time = { column = ..., unit = ... })", path)
     gyro = _triad(tbl, "gyro", header, path)
     accel = _triad(tbl, "accel", header, path)
     temp = None
     if "temperature" in tbl:
-        t = _sub(tbl, "temperature", path)
-        if "column" not in t:
-            _err("temperature.column is missing", path)
-        unit = t.get("unit", "degC")
-        if unit not in TEMPERATURE_UNITS:
-            _err(f"temperature.unit {unit!r} is unknown (known: {', '.join(TEMPERATURE_UNITS)})", path)
-        temp = (_column(t["column"], "temperature.column", header, path), unit,
-                _number(t.get("scale", 1.0), "temperature.scale", path, nonzero=True))
+        t, col, unit = _one_column(tbl, "temperature", "degC", TEMPERATURE_UNITS, header, path)
+        temp = (col, unit, _number(t.get("scale", 1.0), "temperature.scale", path, nonzero=True))
     axes = tbl.get("axes", list(AXIS_NAMES))
     if not (isinstance(axes, list) and len(axes) == 3 and all(isinstance(a, str) for a in axes)):
         _err(f"axes must list three axes of the log, e.g. [\"-y\", \"x\", \"z\"], got {axes!r}", path)
