@@ -65,15 +65,22 @@ def _parse(buf, out, pow10, words, delim, comment, dest, factor):
             continue
         col = 0
         while True:
-            # one cell: leading blanks (a tab is a blank unless it is the delimiter) and a quote (34: some
-            # tools quote every field)
-            while i < n and (buf[i] == 32 or buf[i] == 34 or (buf[i] == 9 and delim != 9)):
+            # one cell: leading blanks (a tab is a blank unless it is the delimiter)
+            while i < n and (buf[i] == 32 or (buf[i] == 9 and delim != 9)):
                 i += 1
             start = i
             if col >= ncells:
                 return row, BAD_COUNT, line, col + 1, start
             d = dest[col]
-            if d < 0:  # an ignored column: skipped to its end, never parsed (text is fine)
+            quoted = i < n and buf[i] == 34  # some tools put every field in double quotes (34)
+            if quoted:
+                i += 1
+            if d < 0 and quoted:  # a quoted text cell: to its closing quote (a delimiter inside is text)
+                while i < n and buf[i] != 34 and buf[i] != 10:
+                    i += 1
+                if i < n and buf[i] == 34:
+                    i += 1
+            elif d < 0:  # an ignored column: skipped to its end, never parsed (text is fine)
                 if ws:
                     while i < n and buf[i] != 32 and buf[i] != 9 and buf[i] != 10 and buf[i] != 13:
                         i += 1

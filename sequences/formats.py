@@ -152,9 +152,13 @@ class LogFormat:
                       np.array([self.gyro.is_rate] * 3 + [self.accel.is_rate] * 3))
 
     def header_cells(self, line: str) -> list[str]:
-        """The names of a header line (blanks and a pair of double quotes around each left out)."""
-        cells = line.split() if self.delimiter == "whitespace" else line.split(self.delimiter)
-        return [unquote(c) for c in cells]
+        """The cells of a header (or any) line: blanks and a pair of double quotes around each left out;
+        a delimiter inside quotes is part of its cell."""
+        if self.delimiter == "whitespace":
+            return [unquote(c) for c in line.split()]
+        import csv
+
+        return [unquote(c) for c in next(csv.reader([line], delimiter=self.delimiter))]
 
     def count_cells(self, line: str) -> int:
         return len(self.header_cells(line))

@@ -448,6 +448,25 @@ def test_quoted_fields_crlf_and_a_bom_read_as_the_plain_file(tmp_path, table):
     np.testing.assert_array_equal(b.dvel, a.dvel)
 
 
+def test_a_quoted_text_column_may_hold_the_delimiter(tmp_path):
+    """A logger's quoted status text with the delimiter inside ("ok; aligned") is one skipped cell, in
+    the header and the rows."""
+    fmt = parse_log_table(_tbl("""[log]
+delimiter = ";"
+time = { column = "t", unit = "s" }
+gyro = { columns = ["gx", "gy", "gz"], unit = "rad/s" }
+accel = { columns = ["ax", "ay", "az"], unit = "m/s^2" }
+"""), "f.toml")
+    rows = ['"t";"status; text";"gx";"gy";"gz";"ax";"ay";"az"']
+    rows += [f'{0.01 * k:.2f};"ok; aligned {k}";1e-5;2e-5;3e-5;0.1;0.2;9.8' for k in range(1, 300)]
+    p = tmp_path / "q.csv"
+    p.write_text("\n".join(rows) + "\n")
+    log = read_log(p, fmt=fmt)
+    assert len(log) == 299 and log.rate_hz == pytest.approx(100.0)
+    np.testing.assert_allclose(log.gyro_rate, np.tile([1e-5, 2e-5, 3e-5], (299, 1)), rtol=1e-12)
+    np.testing.assert_allclose(log.accel_rate, np.tile([0.1, 0.2, 9.8], (299, 1)), rtol=1e-12)
+
+
 @settings(max_examples=120, deadline=5000, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.binary(max_size=400) | st.text(alphabet="0123456789.-+eE\n\t naif%", max_size=400))
 def test_pulse_reader_never_crashes(tmp_path_factory, blob):
