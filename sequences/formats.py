@@ -158,7 +158,11 @@ class LogFormat:
             return [unquote(c) for c in line.split()]
         import csv
 
-        return [unquote(c) for c in next(csv.reader([line], delimiter=self.delimiter))]
+        try:
+            cells = next(csv.reader([line], delimiter=self.delimiter), [])
+        except csv.Error:  # a stray carriage return or NUL: the line split as it stands
+            cells = line.split(self.delimiter)
+        return [unquote(c) for c in cells]
 
     def count_cells(self, line: str) -> int:
         return len(self.header_cells(line))

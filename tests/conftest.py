@@ -6,6 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hypothesis import settings
+
+# the property tests draw their examples from a fixed seed: the same examples on every run and in CI
+settings.register_profile("kfcal", derandomize=True)
+settings.load_profile("kfcal")
+
 VECTORS_COPY = Path(__file__).parent / "data" / "test-vectors.json"  # a copy of ../shared/test-vectors.json
 
 

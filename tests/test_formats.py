@@ -448,6 +448,14 @@ def test_quoted_fields_crlf_and_a_bom_read_as_the_plain_file(tmp_path, table):
     np.testing.assert_array_equal(b.dvel, a.dvel)
 
 
+def test_header_cells_with_stray_control_characters():
+    """A carriage return inside a header line (found by the property test of the reader) splits as it
+    stands rather than raising from the csv module."""
+    fmt = example_format("vendor")
+    assert fmt.header_cells('a;b\rc;d') == ["a", "b\rc", "d"]
+    assert fmt.header_cells(' "x" ; y ') == ["x", "y"]
+
+
 def test_a_quoted_text_column_may_hold_the_delimiter(tmp_path):
     """A logger's quoted status text with the delimiter inside ("ok; aligned") is one skipped cell, in
     the header and the rows."""
