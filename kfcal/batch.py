@@ -24,7 +24,7 @@ from . import state
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
 from .plan import merge_rests
-from kfcal.models.attitude import compose, end_angle_noise, prefetch
+from kfcal.models.attitude import compose, prefetch
 
 ARC = params.ARCSEC
 
@@ -144,8 +144,8 @@ class BatchProblem:
         ahead = prefetch([(i0, i1, prep.log.dtheta[i0:i1]) for i0, i1, _ in self.moves], dt, th,
                          prep.noise.move_psd)
         for i0, i1, p in self.moves:
-            C_end, A, G, Q = compose(ahead[i0, i1].result(), i1 - i0, dt, C[p - 1], self.w_ie)
-            Q = Q + end_angle_noise(C[p - 1], C_end, prep.noise.gyro_angle_var)  # as the filter's moves
+            C_end, A, G, Q = compose(ahead[i0, i1].result(), i1 - i0, dt, C[p - 1], self.w_ie,
+                                     prep.noise.gyro_angle_var)  # as the filter's moves
             r = log_so3(C[p] @ C_end.T) / ARC
             Jm = jac_left_inv(r * ARC) @ dC[p] - jac_right_inv(r * ARC) @ (A @ dC[p - 1])
             Gs = G * scale_g

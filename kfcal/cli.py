@@ -81,7 +81,7 @@ def _calibrate(a) -> int:
     emit = json_emitter() if a.json_events else None
     say = (lambda *x, **k: None) if quiet else print
     # a first run compiles the kernels: say so (standard error, not with --quiet), the later ones beside
-    kernels.start(kernels.stages_for(a.method), say=None if a.quiet else kernels.announce)
+    kernels.start(say=None if a.quiet else kernels.announce)  # every run's stages (a batch run filters too)
     say(f"reading {a.log}", flush=True)
     if a.json_events:
         emit({"event": "start", "log": a.log})
@@ -106,7 +106,7 @@ def _calibrate(a) -> int:
         if a.follow or a.early_stop:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
             # result as --follow --early-stop on that file
-            from .follow import EarlyStop, FollowSettings, Follower
+            from .follow import FollowSettings, Follower
 
             if opts.prior is not None:
                 opts.prior.check_site(seq.site)

@@ -19,7 +19,7 @@ from kfcal.models.contact import position_attitude
 from . import chi2, kernels, state
 from .measurements import ContactMeasurement
 from .plan import Noise, Plan
-from kfcal.models.attitude import compose, end_angle_noise, move_sums, prefetch
+from kfcal.models.attitude import compose, move_sums, prefetch
 from .restupdate import rest_update, rest_update_args, update_with_S
 
 _REST_ARGS = rest_update_args()
@@ -103,8 +103,7 @@ class FastEngine:
         attitude at its two ends); ``sums``: the move's :func:`move_sums` at theta_nom, if computed ahead."""
         if sums is None:
             sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd)
-        C_end, A, G, Q = compose(sums, dtheta.shape[0], dt, self.C_nom, omega_ie_n)
-        Q = Q + end_angle_noise(self.C_nom, C_end, angle_var)
+        C_end, A, G, Q = compose(sums, dtheta.shape[0], dt, self.C_nom, omega_ie_n, angle_var)
         _transition(self.x, self.P, A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2, state.GYRO.start)
         self.C_nom = C_end
 

@@ -60,12 +60,6 @@ RUN_STAGES = ("read", "detect", "propagate", "update")  # a whole-file filter ru
 AHEAD = ("propagate", "update")  # compiled by the helper: not needed before the rests are found
 
 
-def stages_for(method: str = "filter") -> tuple:
-    """The stages of a run by ``method``: all of them (the batch solver takes the filter's outlier
-    decisions and noise levels, so a batch run runs the filter too)."""
-    return RUN_STAGES
-
-
 def announce(line: str) -> None:
     """The CLI's ``say`` for :func:`start`: standard error (standard output may be a JSON stream)."""
     print(line, file=sys.stderr, flush=True)

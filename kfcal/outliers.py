@@ -29,9 +29,6 @@ def within_rests(events: list, noise, dt: float) -> Outliers:
     """Rest blocks that disagree with the other blocks of their rest (worst first, repeated)."""
     out = Outliers()
     gate = chi2.isf(GATE_PROBABILITY, 6)
-    def mean_var(T):  # of the mean outputs over T seconds, per channel [accel, gyro]
-        return np.concatenate(noise.rest_var(T))
-
     by_pos: dict = {}
     for ev in events:
         if ev[0] == "static":
@@ -43,7 +40,8 @@ def within_rests(events: list, noise, dt: float) -> Outliers:
             T = np.array([b.n * dt for b in kept])
             tot, Ttot = (z * T[:, None]).sum(axis=0), T.sum()
             others = (tot[None, :] - z * T[:, None]) / (Ttot - T)[:, None]  # the mean of the other blocks
-            var = np.array([mean_var(Tj) + mean_var(Ttot - Tj) for Tj in T])
+            # the variance of the means over the block and over the others, per channel [accel, gyro]
+            var = np.hstack(noise.rest_var(T[:, None])) + np.hstack(noise.rest_var((Ttot - T)[:, None]))
             nis = np.sum((z - others) ** 2 / var, axis=1)
             j = int(np.argmax(nis))
             if nis[j] <= gate:

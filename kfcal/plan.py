@@ -36,18 +36,25 @@ class Plan:
     unused_samples: int = 0
 
 
+def _robust(x: np.ndarray, quanta=None) -> tuple[np.ndarray, np.ndarray]:
+    """(median, robust sigma) per column of x (m, 6) [accel, gyro]: 1.4826 median absolute deviations,
+    at least the outputs' quantum (``quanta`` [gyro, accel]: a pulse channel that is mostly one value has
+    a median deviation of zero); inf where it is still zero."""
+    med = np.median(x, axis=0)
+    mad = np.median(np.abs(x - med), axis=0) * 1.4826
+    if quanta is not None:
+        mad = np.maximum(mad, np.concatenate([quanta[3:], quanta[:3]]))
+    return med, np.where(mad > 0, mad, np.inf)
+
+
 def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray, quanta=None) -> tuple[np.ndarray, np.ndarray]:
     """(median, SPIKE_SIGMAS robust sigmas) of a rest's samples, per channel [dvel, dtheta]
     (statistics on <= 1000 samples: the 8-sigma limit to within about 5 %).  ``quanta``: the outputs'
     quanta [gyro, accel] (:func:`kfcal.sequences.spikes.output_quanta`): a channel's robust sigma is at
     least its quantum (a pulse channel that is mostly one value has a median deviation of zero)."""
     k = max(1, len(dvel) // 1000)
-    sub = np.vstack([dvel[::k].T, dtheta[::k].T])  # one (6, m) array: two medians for the six channels
-    med = np.median(sub, axis=1)
-    mad = np.median(np.abs(sub - med[:, None]), axis=1) * 1.4826
-    if quanta is not None:
-        mad = np.maximum(mad, np.concatenate([quanta[3:], quanta[:3]]))
-    return med, SPIKE_SIGMAS * np.where(mad > 0, mad, np.inf)
+    med, sigma = _robust(np.hstack([dvel[::k], dtheta[::k]]), quanta)
+    return med, SPIKE_SIGMAS * sigma
 
 
 def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blocks_from: int | None = None,
@@ -214,11 +221,8 @@ def noise_terms(log: ImuLog, iv: Interval) -> np.ndarray:
         return out
     x = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, nb * m + 1, m),
                    np.zeros(6), np.full(6, np.inf))[0]
-    med = np.median(x, axis=0)
-    mad = np.median(np.abs(x - med), axis=0) * 1.4826
-    if log.quanta is not None:
-        mad = np.maximum(mad, np.concatenate([log.quanta[3:], log.quanta[:3]]))
-    x = np.where(np.abs(x - med) > NOISE_CLIP * np.where(mad > 0, mad, np.inf), med, x)
+    med, sigma = _robust(x, log.quanta)
+    x = np.where(np.abs(x - med) > NOISE_CLIP * sigma, med, x)
     # a Hann taper: the bounded part's spectrum rises as u^2, and a plain window's sidelobes would leak it
     # into the low frequencies that tell the white part; the two lowest bins (the mean's) are left out
     w = np.sin(np.pi * (np.arange(nb) + 0.5) / nb) ** 2
@@ -340,20 +344,17 @@ def events_from_data(data: list) -> list:
     return out
 
 
+_BOUNDED_PARTS = ("gyro_white_psd", "gyro_angle_var", "accel_white_psd", "accel_velocity_var")  # optional arrays
+
+
 def noise_to_data(n: Noise) -> dict:
     return {"gyro_psd": [float(v) for v in n.gyro_psd], "accel_psd": [float(v) for v in n.accel_psd],
             "placement_arcsec": float(n.placement_arcsec), "gyro_source": n.gyro_source,
             "accel_source": n.accel_source, "placement_source": n.placement_source, "detail": n.detail,
-            "gyro_white_psd": None if n.gyro_white_psd is None else [float(v) for v in n.gyro_white_psd],
-            "gyro_angle_var": None if n.gyro_angle_var is None else [float(v) for v in n.gyro_angle_var],
-            "accel_white_psd": None if n.accel_white_psd is None else [float(v) for v in n.accel_white_psd],
-            "accel_velocity_var": None if n.accel_velocity_var is None else [float(v) for v in n.accel_velocity_var]}
+            **{k: None if getattr(n, k) is None else [float(v) for v in getattr(n, k)] for k in _BOUNDED_PARTS}}
 
 
 def noise_from_data(d: dict) -> Noise:
     return Noise(np.array(d["gyro_psd"], float), np.array(d["accel_psd"], float), float(d["placement_arcsec"]),
                  str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]), dict(d["detail"]),
-                 None if d["gyro_white_psd"] is None else np.array(d["gyro_white_psd"], float),
-                 None if d["gyro_angle_var"] is None else np.array(d["gyro_angle_var"], float),
-                 None if d["accel_white_psd"] is None else np.array(d["accel_white_psd"], float),
-                 None if d["accel_velocity_var"] is None else np.array(d["accel_velocity_var"], float))
+                 **{k: None if d[k] is None else np.array(d[k], float) for k in _BOUNDED_PARTS})

@@ -56,7 +56,8 @@ class ReferenceEngine(FastEngine):
             Q[state.ATT, state.ATT] = W @ Ng @ W.T / params.ARCSEC**2
             kf.F, kf.Q = F, Q
             kf.predict()
-        kf.P[state.ATT, state.ATT] += end_angle_noise(self.C_nom, C, angle_var) / params.ARCSEC**2
+        if angle_var is not None:
+            kf.P[state.ATT, state.ATT] += end_angle_noise(self.C_nom, C, angle_var) / params.ARCSEC**2
         self.C_nom = C
         self.x, self.P = kf.x.ravel().copy(), kf.P.copy()
 

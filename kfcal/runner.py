@@ -177,6 +177,7 @@ class OnlineFilter:
         self.interrupted = False
         self.sigma_history: list = []  # sigma (display units) after each position
         self.stats = RunStats()
+        self._recovering = False  # inside _recover (a second loss there is an error)
         self.eng = self._engine()
 
     def to_data(self) -> dict:
@@ -230,7 +231,7 @@ class OnlineFilter:
         model on a cube with large face errors), linearised where the early positions pulled it, far
         off.  Take the damped batch solution of the data so far as the linearisation point and run them
         again about it; if that fails too, the model cannot be fitted (an error, not a traceback)."""
-        if getattr(self, "_recovering", False):
+        if self._recovering:
             raise KfcalError(f"the {self.opts.model} model cannot be fitted to this log: the filter's covariance "
                              "lost its positive definiteness even about the batch solution")
         self._recovering = True

@@ -104,23 +104,26 @@ def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.nda
     return _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl, MISALIGNMENT_TABLE)
 
 
-def end_angle_noise(C0: np.ndarray, C_end: np.ndarray, angle_var: np.ndarray | None) -> np.ndarray:
+def end_angle_noise(C0: np.ndarray, C_end: np.ndarray, angle_var: np.ndarray) -> np.ndarray:
     """The attitude noise (rad^2, in n) that the gyros' bounded angle noise (a dither residual,
-    quantization: ``angle_var`` rad^2 per body axis, None: none) adds to a move whatever its length: it
-    enters at the move's two ends, C_b^n = C0 at the start and C_end at the end."""
-    if angle_var is None:
-        return np.zeros((3, 3))
+    quantization: ``angle_var`` rad^2 per body axis) adds to a move whatever its length: it enters at
+    the move's two ends, C_b^n = C0 at the start and C_end at the end."""
     return (C0 * angle_var) @ C0.T + (C_end * angle_var) @ C_end.T
 
 
-def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarray):
+def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarray,
+            angle_var: np.ndarray | None = None):
     """(C_end, A, G, Q) of a move of n samples from :func:`move_sums`, starting at C_b^n = C0:
-    A = Exp(-omega_ie^n T); L = A C0 maps the kernel's body-frame results into n at the move's end."""
+    A = Exp(-omega_ie^n T); L = A C0 maps the kernel's body-frame results into n at the move's end.
+    ``angle_var``: the gyros' bounded angle noise, rad^2 per body axis (:func:`end_angle_noise`), if any."""
     R, Gb, Qa = sums
     A = exp_so3(-np.asarray(omega_ie_n, dtype=float) * (n * dt))
     L = A @ np.asarray(C0, dtype=float)
+    C_end = L @ R
     Q = L @ Qa @ L.T
-    return L @ R, A, L @ Gb, 0.5 * (Q + Q.T)
+    if angle_var is not None:
+        Q = Q + end_angle_noise(C0, C_end, angle_var)
+    return C_end, A, L @ Gb, 0.5 * (Q + Q.T)
 
 
 def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.ndarray, omega_ie_n: np.ndarray,

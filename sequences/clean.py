@@ -165,7 +165,6 @@ class RowCleaner:
         self.gaps: list = []  # (sample index after the gap, missing seconds)
         self.first_bad_line: int | None = None
         self.pending: list = []  # (rows, first line) held by push() until the sample interval is known
-        self.parse_scale = None  # once dt is known, rates are scaled to increments as they are parsed
         self.tick = 0.0  # the clock's resolution (0: none seen)
         self.spread = 0.0  # the largest deviation of the first steps from the interval (the clock's rounding)
         self.coarse = False  # equal consecutive stamps accepted

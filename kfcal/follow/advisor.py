@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from kfcal.models import params
+from kfcal.models.attitude import compose, move_sums
 from kfcal.models.contact import position_attitude
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.rotations import log_so3
@@ -47,7 +48,7 @@ def _contact(theta, noise: Noise, seq: Sequence, q):
     return _HR(ContactMeasurement(C, theta, site.heading_rad, *q, max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)))
 
 
-def _rest(theta, noise: Noise, seq: Sequence, q, rest_s: float = 1.0):
+def _rest(theta, noise: Noise, seq: Sequence, q, rest_s: float):
     """(H, R) of a rest of ``rest_s`` seconds at q: its accelerometer and gyro means (``noise.rest_var``,
     as the filter's rest updates)."""
     site = seq.site
@@ -63,16 +64,13 @@ def _move(theta, noise: Noise, seq: Sequence, q_from, q_to, move_s: float):
     """(A, G, Q) of the move from q_from to q_to in the filter's state units (as
     :meth:`FastEngine.propagate` applies them): a constant-rate rotation about the axis of the nominal
     relative attitude, in ``move_s`` seconds."""
-    from kfcal.models.attitude import compose, end_angle_noise, move_sums
-
     site = seq.site
     C0 = position_attitude(theta, site.heading_rad, *q_from)
     C1 = position_attitude(theta, site.heading_rad, *q_to)
     dt = move_s / MOVE_STEPS
     dtheta = np.tile(log_so3(C0.T @ C1) / MOVE_STEPS, (MOVE_STEPS, 1))  # body-frame increments, rad
-    C_end, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.move_psd), MOVE_STEPS, dt, C0,
-                             omega_ie_n(site.latitude_rad))
-    Q = Q + end_angle_noise(C0, C_end, noise.gyro_angle_var)  # as FastEngine.propagate
+    _, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.move_psd), MOVE_STEPS, dt, C0,
+                         omega_ie_n(site.latitude_rad), noise.gyro_angle_var)  # as FastEngine.propagate
     return A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2
 
 
@@ -122,8 +120,8 @@ class Ahead:
 
     def __init__(self, eng, noise: Noise, seq: Sequence, done: int, move_s: float, resting: bool = False):
         theta = eng.theta
-        self.P0, self.seq, self.done, self.move_s = eng.P, seq, done, move_s
-        self.steps = []  # per position j >= done: (move (A, G, Q) and contact (H, R), or None; rest (H, R) of 1 s)
+        self.P0, self.seq, self.done, self.move_s, self.noise, self.theta = eng.P, seq, done, move_s, noise, theta
+        self.steps = []  # per position j >= done: (move (A, G, Q) and contact (H, R), or None; rest H)
         moves, contacts, rests = {}, {}, {}  # a sequence comes back to the same positions and moves
         for j in range(done, len(seq.positions)):
             p, q = tuple(seq.positions[j - 1]), tuple(seq.positions[j])
@@ -135,18 +133,20 @@ class Ahead:
                     contacts[q] = _contact(theta, noise, seq, q)
                 arrive = (moves[p, q], contacts[q])
             if q not in rests:
-                rests[q] = _rest(theta, noise, seq, q)
+                rests[q] = _rest(theta, noise, seq, q, 1.0)[0]  # H (its R depends on the rest's length)
             self.steps.append((q, arrive, rests[q]))
 
     def project(self, rest_s: float):
         """The positions still to do with rests of ``rest_s`` s: yields (position, its time from now, s,
         the parameters' sigmas after it, display units) for each in turn."""
         P, t = self.P0, 0.0
-        for q, arrive, (H, R1) in self.steps:
+        # a rest's R (display units) depends on its length, not on the position
+        R = _rest(self.theta, self.noise, self.seq, self.steps[0][0], rest_s)[1] if self.steps else None
+        for q, arrive, H in self.steps:
             if arrive is not None:
                 P = _update(_propagate(P, arrive[0]), *arrive[1])
                 t += self.move_s
-            P = _update(P, H, R1 / rest_s)
+            P = _update(P, H, R)
             t += rest_s
             yield q, t, _sigma(P)
 
@@ -171,14 +171,6 @@ class Ahead:
         idx = [params.INDEX[n] for n in (st["open"] if st else [])]
         excess = float(np.sum(np.log(hist[-1][idx] / tgt[idx]))) if idx else 0.0
         return {"positions": None, "seconds": t, "at": None, "excess": excess}
-
-
-def predict_stop(eng, noise: Noise, seq: Sequence, rule, history: list, fixed: np.ndarray, done: int,
-                 rest_s: float, move_s: float, resting: bool = False) -> dict:
-    """When the early-stop ``rule`` would be met if the sequence went on at this pace (rests of
-    ``rest_s`` s, moves of ``move_s`` s), from the filter's state ``eng`` after ``done`` positions
-    (see :class:`Ahead` and :meth:`Ahead.run`)."""
-    return Ahead(eng, noise, seq, done, move_s, resting).run(rule, history, fixed, rest_s)
 
 
 def best_rest(ahead: Ahead, rule, history: list, fixed: np.ndarray, grid=REST_GRID_S) -> tuple[float, dict]:

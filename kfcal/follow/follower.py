@@ -131,8 +131,7 @@ class Follower:
             self.reanchored = [int(p) for p in st["reanchored"]]
             self.nb = None if st["nb"] is None else int(st["nb"])
             r = st["rest_rate"]
-            self.rest_rate = None if r is None else RestReference(np.array(r["rate"], float), *map(
-                float, (r["gyro_threshold"], r["accel_threshold"], r["gyro_noise"], r["accel_noise"])))
+            self.rest_rate = None if r is None else RestReference(**{**r, "rate": np.array(r["rate"], float)})
             self.lim = None if st["lim"] is None else tuple(np.array(x, float) for x in st["lim"])
             self.intervals = [Interval(int(a), int(b), float(c), float(d)) for a, b, c, d in st["intervals"]]
             self.pauses = [(float(a), float(b), float(c)) for a, b, c in st["pauses"]]
@@ -299,7 +298,6 @@ class Follower:
                     record_pause(self.pauses, log.faults, iv, ang)  # its samples stay the move's
                     self.search = end_raw + 1
                     continue
-            if self.live["p"] is None:
                 if len(self.intervals) >= len(seq.positions):
                     raise KfcalError(f"more rests in the log than the {len(seq.positions)} positions of the "
                                      "sequence", path=self.path, time=iv.t0)

@@ -7,7 +7,7 @@ from the same fields: :meth:`Guidance.markdown` in the viewer,
 ``on_event`` and ``--json-events``.  :class:`Guide` keeps what a run's
 guidance needs between those moments (the rule, the predictions of the
 current position); the predictions are the advisor's
-(:func:`~kfcal.follow.advisor.rest_needed`, :func:`~kfcal.follow.advisor.predict_stop`).
+(:class:`~kfcal.follow.advisor.Ahead` and :func:`~kfcal.follow.advisor.best_rest`).
 """
 from __future__ import annotations
 
