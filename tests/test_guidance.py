@@ -196,3 +196,31 @@ def test_follow_on_a_terminal_rewrites_one_status_line(tmp_path):
     status = [ln for ln in lines if "pos " in ln and "/24 " in ln]
     assert all(ln.count("\r\x1b[K") >= 1 for ln in status)  # never a plain guidance line on a terminal
     assert any(ln.rsplit("\r\x1b[K", 1)[-1].endswith("early-stop rule met: stop tumbling") for ln in lines)
+
+
+@pytest.mark.parametrize("rest_s", [5.0, 30.0, 120.0])
+def test_the_advisors_rest_is_the_filters_rest_update(rest_s):
+    """A rest projected by the advisor (Ahead) against the filter's own rest update (the numba kernel,
+    through kfcal.design.rest_update) from the same covariance, with a large bounded noise (a dither
+    residual, pulses) whose share of a rest's variance falls as 1/T^2: the sigmas agree."""
+    from kfcal import state
+    from kfcal.design import fork, rest_update
+    from kfcal.follow.advisor import Ahead
+    from kfcal.models.contact import position_attitude
+    from kfcal.plan import Noise
+    from kfcal.runner import make_engine, prior
+    from kfcal.sequences.schemes import preset_positions
+    from kfcal.sequences.seqfile import Sequence, Site
+
+    seq = Sequence(Site(45.75, 9.80665), preset_positions("24-position"))
+    theta0, sigma0, fixed = prior("hexahedron")
+    eng = make_engine("fast", theta0, sigma0, fixed, theta_lin=theta0)
+    eng.C_nom = position_attitude(theta0, seq.site.heading_rad, *seq.positions[0])
+    noise = Noise(np.full(3, 1e-12), np.full(3, 1e-9), 1.0, gyro_white_psd=np.full(3, (0.001 * np.pi / 180 / 60) ** 2),
+                  gyro_angle_var=np.full(3, (0.5 * params.ARCSEC) ** 2),
+                  accel_white_psd=np.full(3, (10 * params.UG) ** 2), accel_velocity_var=np.full(3, (20 * params.UG) ** 2))
+    _, _, projected = next(Ahead(eng, noise, seq, 0, 10.0, resting=True).project(rest_s))
+    e = fork(eng)
+    rest_update(e, seq.site, noise, rest_s)
+    filt = np.sqrt(np.diag(e.P)[state.PAR])
+    np.testing.assert_allclose(projected, filt, rtol=1e-6)
