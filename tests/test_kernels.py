@@ -154,3 +154,21 @@ def test_missing_kernels_are_told_without_compiling(tmp_path):
     quiet = subprocess.run(args + ["--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert loud.returncode == quiet.returncode == 2
     assert LINE in loud.stderr and LINE not in quiet.stderr + quiet.stdout
+
+
+def test_kernels_load_without_scipy_and_numba_still_types_blas(tmp_path):
+    """numba's start imports scipy.linalg for one check (kfcal.blascheck answers it from whether scipy
+    is installed): loading a kernel imports no scipy.linalg, and a kernel that does call a BLAS
+    (np.dot of two vectors, here a user's own) still compiles to numpy's value."""
+    code = ("import sys, numpy as np, kfcal\n"
+            "from kfcal.sequences.csvfast import parse_rows\n"
+            "rows = parse_rows(b'1,2,3,4,5,6,7\\n')[0]\n"
+            "before = 'scipy.linalg' in sys.modules\n"
+            "import numba, numba.np.arraymath as am\n"
+            "dot = numba.njit(lambda a, b: np.dot(a, b))\n"
+            "a, b = np.arange(5.0), np.linspace(1, 2, 5)\n"
+            "print(before, am._HAVE_BLAS, dot(a, b) == a @ b, rows.sum())\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "c")}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["False", "True", "True", "28.0"]
