@@ -46,7 +46,7 @@ class Kernel:
 # for the estimate and the follow warm-up; the compile times are those of `kfcal bench --kernels` on the
 # bench machine (2-core Xeon VM), numba 0.68.
 STAGES: dict[str, tuple[Kernel, ...]] = {
-    "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.3),  # _word and _lower inlined into it
+    "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.3),
              Kernel("kfcal.sequences.csvfast", "_count_nl", 0.1, always=False),  # files over 8 MB only
              Kernel("kfcal.sequences.clean", "_scan", 0.45)),
     # doubled copies by a loop: a slice assignment would compile numba 0.68's message for a shape

@@ -19,23 +19,7 @@ OK, BAD_CELL, BAD_COUNT = 0, 1, 2
 _POW10 = np.array([10.0**k for k in range(23)])
 
 
-@numba.njit(cache=True, nogil=True, inline="always")  # inlined: no compile of its own per literal argument
-def _lower(c):
-    return c + 32 if 65 <= c <= 90 else c
-
-
-_WORDS = np.frombuffer(b"naninfinity", dtype=np.uint8)  # "nan" is [0:3], "inf" [3:6], "infinity" [3:11]
-
-
-@numba.njit(cache=True, nogil=True, inline="always")  # inlined: its literal bounds would compile it thrice
-def _word(buf, i, n, words, a, b):
-    """Does buf[i:] start with the lower-case ASCII word words[a:b] (case-insensitive)?"""
-    if i + b - a > n:
-        return False
-    for k in range(b - a):
-        if _lower(buf[i + k]) != words[a + k]:
-            return False
-    return True
+_WORDS = np.frombuffer(b"naninfinity", dtype=np.uint8)  # "nan" is [0:3], "infinity" [3:11] ("inf" its start)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -43,93 +27,105 @@ def _parse(buf, out, pow10, words, delim, comment, dest, factor):
     """Parse rows of buf into out: input cell c of a row goes to out[row, dest[c]] times factor[c], or is
     skipped unparsed when dest[c] < 0 (a text column).  ``delim``: the delimiter byte, or 32 for runs of
     blanks; lines whose first non-blank byte is ``comment`` (-1: none) and blank lines are skipped.
-    Every row must have len(dest) cells.  Returns (rows, status, line, cell, byte offset)."""
+    Every row must have len(dest) cells.  Returns (rows, status, line, cell, byte offset).
+
+    Written for a short compile (numba's compile time grows with the operations it types): each byte
+    is read once into ``c``, and the end of buf reads as a line end (10)."""
     n = buf.shape[0]
     ncells = dest.shape[0]
     ws = delim == 32
+    tab = 9 if delim != 9 else 32  # a tab is a blank unless it is the delimiter
     i = 0
     row = 0
     line = 0
     while i < n:
         line += 1
         j = i  # blank lines (and \r) and comment lines are skipped
-        while j < n and (buf[j] == 32 or buf[j] == 9 or buf[j] == 13):
+        c = buf[j]
+        while c == 32 or c == 9 or c == 13:
             j += 1
-        if j >= n or buf[j] == 10:
-            i = j + 1
-            continue
-        if buf[j] == comment:
-            while j < n and buf[j] != 10:
+            c = buf[j] if j < n else 10
+        if c == 10 or c == comment:
+            while c != 10:
                 j += 1
+                c = buf[j] if j < n else 10
             i = j + 1
             continue
+        c = buf[i]
         col = 0
         while True:
-            # one cell: leading blanks (a tab is a blank unless it is the delimiter)
-            while i < n and (buf[i] == 32 or (buf[i] == 9 and delim != 9)):
+            while c == 32 or c == tab:  # one cell: leading blanks
                 i += 1
+                c = buf[i] if i < n else 10
             start = i
             if col >= ncells:
                 return row, BAD_COUNT, line, col + 1, start
             d = dest[col]
-            quoted = i < n and buf[i] == 34  # some tools put every field in double quotes (34)
+            quoted = c == 34  # some tools put every field in double quotes (34)
             if quoted:
                 i += 1
-            if d < 0 and quoted:  # a quoted text cell: to its closing quote (a delimiter inside is text)
-                while i < n and buf[i] != 34 and buf[i] != 10:
+                c = buf[i] if i < n else 10
+            if d < 0:  # a text column: skipped, never parsed; a quoted one to its closing quote
+                while c != 10 and (c != 34 if quoted else (c != 32 and c != 9 and c != 13 if ws else c != delim)):
                     i += 1
-                if i < n and buf[i] == 34:
+                    c = buf[i] if i < n else 10
+                if quoted and c == 34:
                     i += 1
-            elif d < 0:  # an ignored column: skipped to its end, never parsed (text is fine)
-                if ws:
-                    while i < n and buf[i] != 32 and buf[i] != 9 and buf[i] != 10 and buf[i] != 13:
-                        i += 1
-                else:
-                    while i < n and buf[i] != delim and buf[i] != 10:
-                        i += 1
+                    c = buf[i] if i < n else 10
             else:
-                neg = False
-                if i < n and (buf[i] == 45 or buf[i] == 43):
-                    neg = buf[i] == 45
+                neg = c == 45
+                if neg or c == 43:
                     i += 1
+                    c = buf[i] if i < n else 10
                 m = 0
                 nd = 0  # significant digits kept in m
                 e10 = 0
                 seen = False
-                while i < n and 48 <= buf[i] <= 57:
+                while 48 <= c <= 57:  # the digits: the hot loop
                     seen = True
                     if nd < 19:
-                        if m or buf[i] != 48:
-                            m = m * 10 + (buf[i] - 48)
-                            nd += 1 if m else 0
+                        if m or c != 48:
+                            m = m * 10 + (c - 48)
+                            nd += 1
                     else:
                         e10 += 1
                     i += 1
-                if i < n and buf[i] == 46:
+                    if i >= n:
+                        break
+                    c = buf[i]
+                c = buf[i] if i < n else 10
+                if c == 46:
                     i += 1
-                    while i < n and 48 <= buf[i] <= 57:
+                    c = buf[i] if i < n else 10
+                    while 48 <= c <= 57:
                         seen = True
                         if nd < 19:
-                            m = m * 10 + (buf[i] - 48)
-                            if m:
+                            if m or c != 48:
+                                m = m * 10 + (c - 48)
                                 nd += 1
                             e10 -= 1
                         i += 1
+                        if i >= n:
+                            break
+                        c = buf[i]
+                    c = buf[i] if i < n else 10
                 val = 0.0
                 if seen:
-                    if i < n and (buf[i] == 101 or buf[i] == 69):
+                    if c == 101 or c == 69:
                         i += 1
-                        eneg = False
-                        if i < n and (buf[i] == 45 or buf[i] == 43):
-                            eneg = buf[i] == 45
+                        c = buf[i] if i < n else 10
+                        eneg = c == 45
+                        if eneg or c == 43:
                             i += 1
+                            c = buf[i] if i < n else 10
                         ex = 0
                         eseen = False
-                        while i < n and 48 <= buf[i] <= 57:
+                        while 48 <= c <= 57:
                             eseen = True
                             if ex < 100000:
-                                ex = ex * 10 + (buf[i] - 48)
+                                ex = ex * 10 + (c - 48)
                             i += 1
+                            c = buf[i] if i < n else 10
                         if not eseen:
                             return row, BAD_CELL, line, col + 1, start
                         e10 += -ex if eneg else ex
@@ -143,32 +139,33 @@ def _parse(buf, out, pow10, words, delim, comment, dest, factor):
                             val = val * 10.0 ** e10
                         else:
                             val = (val / 1e22) * 10.0 ** (e10 + 22)
-                elif _word(buf, i, n, words, 0, 3):
-                    val = np.nan
-                    i += 3
-                elif _word(buf, i, n, words, 3, 11):
-                    val = np.inf
-                    i += 8
-                elif _word(buf, i, n, words, 3, 6):
-                    val = np.inf
-                    i += 3
-                else:
-                    return row, BAD_CELL, line, col + 1, start
+                else:  # nan, inf or infinity, in any case ((c | 32) lowers a letter, and no other byte to one)
+                    a = 0 if (c | 32) == 110 else 3
+                    w = 0
+                    while w < 8 - 5 * (a == 0) and (c | 32) == words[a + w]:
+                        w += 1
+                        c = buf[i + w] if i + w < n else 10
+                    if w != 3 and w != 8:
+                        return row, BAD_CELL, line, col + 1, start
+                    val = np.nan if a == 0 else np.inf
+                    i += w
                 out[row, d] = (-val if neg else val) * factor[col]
             col += 1
             k = i  # the cell's end: trailing blanks and a quote, then the delimiter or the line's end
-            while i < n and (buf[i] == 32 or buf[i] == 13 or buf[i] == 34 or (buf[i] == 9 and delim != 9)):
+            while c == 32 or c == 13 or c == 34 or c == tab:
                 i += 1
-            if i >= n or buf[i] == 10:
+                c = buf[i] if i < n else 10
+            if c == 10:
                 i += 1
                 break
             if ws:
                 if i == k:  # a number runs into other characters
                     return row, BAD_CELL, line, col, start
-            elif buf[i] != delim:
+            elif c != delim:
                 return row, BAD_CELL, line, col, start
             else:
                 i += 1
+                c = buf[i] if i < n else 10
         if col != ncells:
             return row, BAD_COUNT, line, col, i
         row += 1
