@@ -41,21 +41,30 @@ def _private_dir(path: str) -> bool:
     return own and not os.path.islink(path) and not st.st_mode & 0o022 and os.access(path, os.W_OK)
 
 
+def package_dirs(subs=("kfcal.models", "kfcal.sequences")) -> list[str]:
+    """The folders of kfcal's modules (by default those with kernels): kfcal.models and kfcal.sequences
+    are subfolders once installed, beside kfcal/ in a source tree (package-dir)."""
+    from importlib.util import find_spec
+
+    dirs = [os.path.dirname(os.path.abspath(__file__))]  # kfcal/
+    for sub in subs:
+        spec = find_spec(sub)
+        dirs += list(spec.submodule_search_locations or []) if spec else []
+    return dirs
+
+
+def tree_writable(dirs=None) -> bool:
+    """Can this process write kfcal's ``__pycache__`` folders (a source tree, an install of the user's own)?"""
+    return all(_writable(d) for d in (package_dirs() if dirs is None else dirs))
+
+
 def kernel_cache_dir() -> str | None:
     """Where the compiled kernels are kept: None for numba's default, beside the code (the package
     folders are writable: a source tree, an install of the user's own); else a per-user folder
     (``~/.cache/kfcal/numba`` on Linux), else a private folder in the temporary directory."""
     if os.environ.get(CACHE_ENV):
         return os.environ[CACHE_ENV]
-    from importlib.util import find_spec
-
-    # the folders of the modules with kernels: kfcal.models and kfcal.sequences are subfolders once
-    # installed, beside kfcal/ in a source tree (package-dir)
-    dirs = [os.path.dirname(os.path.abspath(__file__))]  # kfcal/
-    for sub in ("kfcal.models", "kfcal.sequences"):
-        spec = find_spec(sub)
-        dirs += list(spec.submodule_search_locations or []) if spec else []
-    if all(_writable(d) for d in dirs):
+    if tree_writable():
         return None
     base = _user_cache_home()
     if base and _private_dir(os.path.join(base, "kfcal", "numba")):

@@ -8,7 +8,6 @@ from __future__ import annotations
 import mmap
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 HEADERS = {
@@ -205,12 +204,3 @@ class SampleBuffer:
         return ImuLog(t, cleaner.dt, g, a, form, path, digest, cleaner.faults, cleaner.gaps,
                       self.rows[:self.n, 7] if self.width > 7 else None, cleaner.time_base, cleaner.temps,
                       getattr(cleaner, "quanta", None), source)
-
-
-@numba.njit(cache=True, nogil=True)
-def doubled(a):
-    """a copied into an array twice as long (the numba kernels that collect indices or runs)."""
-    out = np.empty(2 * a.shape[0], a.dtype)
-    for i in range(a.shape[0]):  # a loop, not out[:n] = a: numba 0.68 compiles a slice assignment's
-        out[i] = a[i]  # shape-mismatch message (1.8 s on a first run) for the first kernel that has one
-    return out

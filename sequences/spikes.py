@@ -4,7 +4,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .imulog import ImuLog, doubled
+from .imulog import ImuLog
 
 SPIKE_K = 20.0  # a sample this many robust sigmas off its neighbours' fit is a glitch
 SPIKE_STAT_SAMPLES = 20000  # the robust sigma of the spike test comes from the log's first samples
@@ -81,16 +81,13 @@ def repair_spikes(log: ImuLog, i0: int = 0, i1: int | None = None, limits=None) 
 def _flag(g, a, lim_g, lim_a, lo, hi):
     """Indices in [lo, hi) of samples that are glitches on some channel of g or a (see repair_spikes).
     Both triads in one pass: the samples are read once (this is memory-bound)."""
-    hit = np.empty(16, np.int64)
+    hit = np.empty(max(hi - lo, 0), np.int64)  # room for every sample: pages never written cost no memory
     nh = 0
     for k in range(lo, hi):
         glitch = False
-        for j in range(3):
-            glitch = _glitch(g, k, j, lim_g[j]) or glitch
-            glitch = _glitch(a, k, j, lim_a[j]) or glitch
+        for c in range(6):  # one call site, so that the inlined test compiles once (not six times)
+            glitch = _glitch(g if c < 3 else a, k, c % 3, lim_g[c] if c < 3 else lim_a[c - 3]) or glitch
         if glitch:
-            if nh == hit.shape[0]:
-                hit = doubled(hit)
             hit[nh] = k
             nh += 1
     return hit[:nh]

@@ -10,7 +10,7 @@ import numpy as np
 
 from kfcal.models.earth import OMEGA_IE  # the resting rate differs between positions by up to twice it
 
-from .imulog import ImuLog, doubled
+from .imulog import ImuLog
 
 
 @dataclass
@@ -53,7 +53,7 @@ def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
     are kept running: one pass, no N-long temporaries.
     """
     n = dtheta.shape[0]
-    runs = np.empty(64, np.int64)
+    runs = np.empty(n + 2, np.int64)  # room for every run: pages never written cost no memory
     k = 0
     sg = np.zeros(3)
     sa = np.zeros(3)
@@ -87,8 +87,6 @@ def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
         if still and start < 0:
             start = i
         elif not still and start >= 0:
-            if k + 2 > runs.shape[0]:
-                runs = doubled(runs)
             runs[k] = start
             runs[k + 1] = i
             k += 2

@@ -6,6 +6,7 @@ import shutil
 import stat
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -16,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LINE = "compiling kernels, first run only"
 
 
-def _install(dest: Path) -> Path:
+def _install(dest: Path, *pip_args: str) -> Path:
     """A non-editable install of the project into dest/site (built from a copy: the clone is left as it is)."""
     src = dest / "src"
     src.mkdir()
@@ -26,7 +27,7 @@ def _install(dest: Path) -> Path:
         shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
     site = dest / "site"
     p = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(site),
-                        str(src)], capture_output=True, text=True, timeout=600)
+                        *pip_args, str(src)], capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout + p.stderr
     assert (site / "kfcal" / "models" / "attitude.py").exists()
     return site
@@ -172,3 +173,40 @@ def test_kernels_load_without_scipy_and_numba_still_types_blas(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split() == ["False", "True", "True", "28.0"]
+
+
+def _fresh_bytecode(py: Path) -> bool:
+    """Is there bytecode for py that Python would load (its header's source time and size match)?"""
+    import importlib.util
+
+    pyc = Path(importlib.util.cache_from_source(str(py)))
+    if not pyc.exists():
+        return False
+    head = pyc.read_bytes()[:16]
+    st = py.stat()
+    return int.from_bytes(head[8:12], "little") == int(st.st_mtime) & 0xFFFFFFFF and \
+        int.from_bytes(head[12:16], "little") == st.st_size & 0xFFFFFFFF
+
+
+def test_a_first_run_leaves_kfcals_bytecode_where_python_writes_none(tmp_path):
+    """An install with no bytecode (editable, or pip --no-compile) run where PYTHONDONTWRITEBYTECODE is set
+    compiled kfcal's sources in every run; the first run's helper writes them once, beside the kernels."""
+    from kfcal.kernels import _cpus
+
+    if _cpus() < 2:
+        pytest.skip("one core: no helper process")
+    site = _install(tmp_path, "--no-compile")
+    sources = sorted((site / "kfcal").rglob("*.py"))
+    assert len(sources) > 40 and not any(_fresh_bytecode(p) for p in sources)
+    data = tmp_path / "data"
+    run_cli("simulate", data, "--scheme", "24-position", "--static", "6", "--rate", "50", "--seed", "4")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(PYTHONPATH=str(site), PYTHONDONTWRITEBYTECODE="1", PYTHONWARNINGS="ignore")
+    p = subprocess.run([sys.executable, "-m", "kfcal", "calibrate", str(data / "log.csv"), "--sequence",
+                        str(data / "sequence.toml"), "-o", str(tmp_path / "r.json")],
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
+    assert p.returncode == 0 and LINE in p.stderr, p.stdout + p.stderr
+    deadline = time.time() + 120  # the helper may finish after the run: it is left to do so
+    while not all(_fresh_bytecode(py) for py in sources) and time.time() < deadline:
+        time.sleep(0.5)
+    assert [str(py) for py in sources if not _fresh_bytecode(py)] == []
