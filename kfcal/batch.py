@@ -178,6 +178,14 @@ class BatchSolution:
     problem: BatchProblem
 
 
+def gauss_newton_step(J: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The least-squares step -(J^T J)^-1 J^T r, by the normal equations with the columns scaled to unit
+    norm (numpy's lstsq, an SVD, takes ten times as long; the covariance inverts J^T J anyway)."""
+    JtJ = J.T @ J
+    d = 1.0 / np.sqrt(np.diag(JtJ))
+    return -d * np.linalg.solve(JtJ * np.outer(d, d), d * (J.T @ r))
+
+
 def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, steps: int | None = None,
                    prior_cov=None) -> BatchSolution:
     """:func:`solve_batch` with the residuals and Jacobian at the solution (for the outlier tests).
@@ -202,7 +210,7 @@ def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, st
         x = u0
         for _ in range(steps):
             r, J = both(x)
-            dx = -np.linalg.lstsq(J, r, rcond=None)[0]
+            dx = gauss_newton_step(J, r)
             x, r = x + dx, r + J @ dx
         sol = SimpleNamespace(x=x, nfev=steps, status=1, success=True, message=f"{steps} Gauss-Newton step(s)")
     else:

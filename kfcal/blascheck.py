@@ -7,7 +7,6 @@ Installed by ``import kfcal``; if numba's modules change, the hook does nothing.
 from __future__ import annotations
 
 import importlib
-import importlib.abc
 import importlib.util
 import sys
 
@@ -20,7 +19,7 @@ def _blas_found() -> None:
         raise ImportError("scipy is required for linear algebra")
 
 
-class _Hook(importlib.abc.MetaPathFinder):
+class _Hook:  # a meta path finder (importlib.abc itself costs 9 ms to import)
     """Runs ``numba.np.arraymath``'s module code with ``numba.np.linalg.ensure_blas`` swapped for
     :func:`_blas_found` (arraymath binds it at import and calls it once there)."""
 

@@ -58,12 +58,13 @@ def _calibrate(a) -> int:
     from kfcal.sequences.filehash import file_digest
 
     digest = None if (a.follow or a.early_stop) else file_digest(a.log)  # hashed beside the imports
+    from . import kernels
+
+    kernels.start_early()  # a first run's helper process: it compiles beside the imports too
     from kfcal.sequences.reader import read_log
     from kfcal.sequences.seqfile import load_sequence, with_log_format
 
-    from . import kernels
     from .api import calibrate
-    from .follow.earlystop import EarlyStop
     from .progress import Progress, StatusLine, Tee, json_emitter
     from .runner import STOP, Options
 
@@ -87,10 +88,14 @@ def _calibrate(a) -> int:
         emit({"event": "start", "log": a.log})
     viewer = None
 
-    def make_viewer(rule):
-        """The viewer, its sigma / target series against ``rule``'s targets."""
+    def make_viewer(rule=None):
+        """The viewer, its sigma / target series against ``rule``'s targets (default: the sequence's)."""
         if not want_viewer:
             return None
+        if rule is None:
+            from .follow.earlystop import EarlyStop  # kfcal.follow is not imported by a plain run (17 ms)
+
+            rule = EarlyStop.for_sequence(seq)
         try:
             from kfcal.viz.rerun_stream import RerunStream
         except ImportError:
@@ -107,6 +112,7 @@ def _calibrate(a) -> int:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
             # result as --follow --early-stop on that file
             from .follow import FollowSettings, Follower
+            from .follow.earlystop import EarlyStop
 
             if opts.prior is not None:
                 opts.prior.check_site(seq.site)
@@ -114,7 +120,7 @@ def _calibrate(a) -> int:
             fs = FollowSettings(idle_s=IDLE_TIMEOUT_S if a.idle_timeout is None else a.idle_timeout,
                                 early_stop=es, checkpoint=a.checkpoint, resume=a.resume, complete=not a.follow,
                                 strict=a.strict)
-            viewer = make_viewer(es or EarlyStop.for_sequence(seq))
+            viewer = make_viewer(es)
             status = None if emit or quiet else StatusLine(sys.stdout)
             try:
                 res = Follower(a.log, seq, opts, fs, viewer,
@@ -124,7 +130,7 @@ def _calibrate(a) -> int:
                     status.close()
         else:
             log = read_log(a.log, strict=a.strict, digest=digest, fmt=seq.log_format)
-            viewer = make_viewer(EarlyStop.for_sequence(seq))
+            viewer = make_viewer()
             prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \
                 Progress(len(log), len(seq.positions))
             v = Tee(viewer, prog) if (viewer or prog) else None

@@ -39,7 +39,6 @@ class Kernel:
     module: str  # where the numba function is (imported on demand)
     name: str
     compile_s: float  # CPU seconds to compile it and what it alone calls (`kfcal bench --kernels`, bench machine)
-    always: bool = True  # every run of its stage calls it (else it is left out of "missing")
 
 
 # In the order a run meets them.  The reader's and the detector's kernels (kfcal.sequences) are listed
@@ -47,17 +46,16 @@ class Kernel:
 # bench machine (2-core Xeon VM), numba 0.68.
 STAGES: dict[str, tuple[Kernel, ...]] = {
     "read": (Kernel("kfcal.sequences.csvfast", "_parse", 1.3),
-             Kernel("kfcal.sequences.csvfast", "_count_nl", 0.1, always=False),  # files over 8 MB only
              Kernel("kfcal.sequences.clean", "_scan", 0.45)),
     # no kernel has a slice assignment: numba 0.68 compiles its message for a shape mismatch (1.8 s) in
     # the first kernel that has one
-    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.45),
-               Kernel("kfcal.sequences.static", "_still_runs", 0.45), Kernel("kfcal.sequences.static", "block_sums", 0.3)),
-    "propagate": (Kernel("kfcal.models.attitude", "_kernel", 1.2),),
-    "update": (Kernel("kfcal.restupdate", "rest_update", 1.05), Kernel("kfcal.restupdate", "kalman_update", 0.5)),
+    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.45), Kernel("kfcal.sequences.static", "_still_runs", 0.4)),
+    # the positions' matching: the moves' rotations and the rests' block sums
+    "match": (Kernel("kfcal.models.attitude", "_kernel", 1.1), Kernel("kfcal.sequences.static", "block_sums", 0.4)),
+    "update": (Kernel("kfcal.restupdate", "rest_update", 1.0), Kernel("kfcal.restupdate", "kalman_update", 0.55)),
 }
-RUN_STAGES = ("read", "detect", "propagate", "update")  # a whole-file filter run
-AHEAD = ("propagate", "update")  # compiled by the helper: not needed before the rests are found
+RUN_STAGES = ("read", "detect", "match", "update")  # a whole-file filter run
+AHEAD = ("match", "update")  # compiled by the helper: not needed before the rests are found
 
 
 def announce(line: str) -> None:
@@ -94,7 +92,7 @@ def missing(stages) -> list[Kernel]:
     compile on their first call)."""
     if not _jit_enabled():
         return []
-    return [k for s in stages for k in STAGES[s] if k.always and is_cached(_dispatcher(k)) is False]
+    return [k for s in stages for k in STAGES[s] if is_cached(_dispatcher(k)) is False]
 
 
 def estimate_s(here: list[Kernel], helper: list[Kernel]) -> float:
@@ -136,9 +134,9 @@ class _Helper:
         if not self.done[stage].wait(HELPER_TIMEOUT_S):
             self.stop()  # this process compiles what it still needs, as without a helper
 
-    def stop(self) -> None:
+    def stop(self, force: bool = False) -> None:
         """Stop it unless its kernels are done: then it is writing bytecode, which it finishes alone."""
-        if self.proc.poll() is None and not all(e.is_set() for e in self.done.values()):
+        if self.proc.poll() is None and (force or not all(e.is_set() for e in self.done.values())):
             self.proc.terminate()  # numba writes its cache files whole (written aside, then renamed)
             self.proc.wait()
 
@@ -147,22 +145,79 @@ _helper: _Helper | None = None
 _announced = False
 
 
+# -- the stamp: a first run told apart before numba is imported -----------------------------------
+
+STAMP_NAME = "kfcal-kernels.stamp"
+
+
+def _stamp() -> str:
+    """What the compiled kernels depend on, read without importing numba: Python, and the kernels'
+    modules' and numba's files (an edit or an upgrade changes them)."""
+    from importlib.util import find_spec
+
+    parts = [sys.version]
+    for mod in sorted({k.module for ks in STAGES.values() for k in ks}) + ["numba"]:
+        spec = find_spec(mod)
+        st = os.stat(spec.origin) if spec is not None and spec.origin else None
+        parts.append(f"{mod} {st.st_mtime_ns} {st.st_size}" if st else f"{mod} -")
+    return "\n".join(parts) + "\n"
+
+
+def _stamp_path() -> str:
+    """Beside the kernels: the cache folder, or (numba's default, beside the code) kfcal's __pycache__."""
+    from .cachedir import kernel_cache_dir
+
+    return os.path.join(kernel_cache_dir() or os.path.join(os.path.dirname(__file__), "__pycache__"), STAMP_NAME)
+
+
+def write_stamp() -> None:
+    """After the helper compiled its stages: later runs are not first runs (written aside, then renamed)."""
+    path = _stamp_path()
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path + f".{os.getpid()}", "w") as f:
+            f.write(_stamp())
+        os.replace(path + f".{os.getpid()}", path)
+    except OSError:
+        pass  # only the next run's early start is lost
+
+
+def start_early(stages=RUN_STAGES, ahead=AHEAD) -> None:
+    """Before the heavy imports of a run (numba, 0.35 s): on what looks like a first run (no stamp of
+    these kernels' compile), start the helper on the ``ahead`` stages now rather than after them.
+    :func:`start` then tells what is missing for sure (and stops the helper if nothing is)."""
+    global _helper
+    if not USE_HELPER or _helper is not None or _cpus() < 2 or os.environ.get("NUMBA_DISABLE_JIT", "0") != "0":
+        return
+    try:
+        with open(_stamp_path()) as f:
+            if f.read() == _stamp():
+                return
+    except OSError:
+        pass
+    _helper = _Helper(tuple(s for s in ahead if s in stages))
+
+
 def start(stages=RUN_STAGES, ahead=AHEAD, say=None) -> list[Kernel]:
     """At the start of a run: if kernels of ``stages`` are not compiled yet, say so once
     (``say(line)``) and compile those of the ``ahead`` stages in a helper process (given a second
-    core).  Returns the kernels that were missing.  :func:`ready` waits for a stage of the helper's."""
+    core; it may have started already, :func:`start_early`).  Returns the kernels that were missing.
+    :func:`ready` waits for a stage of the helper's."""
     global _helper, _announced
     todo = missing(stages)
+    later = [k for s in ahead if s in stages for k in STAGES[s] if k in todo]
+    if not later and _helper is not None:  # started early, and nothing for it to compile
+        _helper.stop(force=True)
+        _helper = None
     if not todo:
         return []
-    later = [k for s in ahead if s in stages for k in STAGES[s] if k in todo]
-    use_helper = USE_HELPER and bool(later) and _cpus() > 1 and _helper is None
+    use_helper = USE_HELPER and bool(later) and _cpus() > 1
     here = [k for k in todo if not use_helper or k not in later]
     if say is not None and not _announced:
         n = estimate_s(here, later if use_helper else [])
         say(f"compiling kernels, first run only, about {max(1, round(n))} s")
         _announced = True
-    if use_helper:
+    if use_helper and _helper is None:
         _helper = _Helper(tuple(s for s in ahead if s in stages and any(k in later for k in STAGES[s])))
     return todo
 
@@ -202,21 +257,23 @@ def _warm_detect():
     import numpy as np
 
     from kfcal.sequences.spikes import repair_spikes
-    from kfcal.sequences.static import _still_runs, block_sums
+    from kfcal.sequences.static import _still_runs
 
     log = _log()
     _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
-    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
     repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
 
 
-def _warm_propagate():
+def _warm_match():
     import numpy as np
 
     from kfcal.models.attitude import move_sums
     from kfcal.models.params import N_PARAMS
+    from kfcal.sequences.static import block_sums
 
-    move_sums(_log().dtheta[:2], 0.01, np.zeros(N_PARAMS), np.zeros(3))
+    log = _log()
+    move_sums(log.dtheta[:2], 0.01, np.zeros(N_PARAMS), np.zeros(3))
+    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
 
 
 def _warm_update():
@@ -231,7 +288,7 @@ def _warm_update():
     update_with_S(np.zeros(n), np.eye(n), np.ones((3, 2)), np.arange(2), np.zeros(3), np.eye(3))
 
 
-WARM_UPS = {"read": _warm_read, "detect": _warm_detect, "propagate": _warm_propagate, "update": _warm_update}
+WARM_UPS = {"read": _warm_read, "detect": _warm_detect, "match": _warm_match, "update": _warm_update}
 
 
 def warm_up(stages, say=None) -> float:
@@ -266,4 +323,5 @@ if __name__ == "__main__":  # the helper: python -m kfcal.kernels STAGE...
     for _s in sys.argv[1:]:
         WARM_UPS[_s]()
         print(_s, flush=True)
+    write_stamp()
     write_bytecode()

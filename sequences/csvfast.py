@@ -100,8 +100,8 @@ def _parse(buf, out, pow10, words, delim, comment, dest, factor):
                     while 48 <= c <= 57:
                         seen = True
                         if nd < 19:
-                            if m or c != 48:
-                                m = m * 10 + (c - 48)
+                            m = m * 10 + (c - 48)
+                            if m:
                                 nd += 1
                             e10 -= 1
                         i += 1
@@ -175,15 +175,6 @@ def _parse(buf, out, pow10, words, delim, comment, dest, factor):
 PARALLEL_BYTES = 8 << 20  # above this, two threads parse the two halves (the parser releases the GIL)
 
 
-@numba.njit(cache=True, nogil=True)
-def _count_nl(buf):
-    n = 0
-    for c in buf:
-        if c == 10:
-            n += 1
-    return n
-
-
 def max_rows(nbytes: int, ncells: int = 7) -> int:
     """The most rows (complete or partly written) that nbytes can hold: a cell takes at least one
     character and its delimiter or line end ("0,0,0,0,0,0,0\n")."""
@@ -221,7 +212,9 @@ def parse_rows(body, layout=None, out: np.ndarray | None = None, factor: np.ndar
         return out[:rows], status, line, cell, off
     nl = np.flatnonzero(buf[n // 2:n // 2 + (1 << 20)] == 10)
     cut = n // 2 + int(nl[0]) + 1 if nl.size else n
-    b_at = _count_nl(buf[:cut])  # the first half has at most this many rows: the second's go after
+    # the first half has at most as many rows as line ends: the second's go after (bytes.count is a
+    # memchr loop, as fast as a kernel and no compile)
+    b_at = buf[:cut].tobytes().count(b"\n")
     res = [None, None]
 
     def run(k, b, o):

@@ -85,8 +85,10 @@ def _flag(g, a, lim_g, lim_a, lo, hi):
     nh = 0
     for k in range(lo, hi):
         glitch = False
-        for c in range(6):  # one call site, so that the inlined test compiles once (not six times)
-            glitch = _glitch(g if c < 3 else a, k, c % 3, lim_g[c] if c < 3 else lim_a[c - 3]) or glitch
+        for t in range(2):  # one call site: the inlined test compiles once, not twice
+            x, lim = (g, lim_g) if t == 0 else (a, lim_a)
+            for j in range(3):
+                glitch = _glitch(x, k, j, lim[j]) or glitch
         if glitch:
             hit[nh] = k
             nh += 1

@@ -37,4 +37,4 @@ def test_bench_start_rows_and_kernel_costs(tmp_path):
     assert set(STAGES) <= set(comp["stages"]) and all(comp["stages"][s] > 0 for s in STAGES)
     for s, ks in STAGES.items():
         for k in ks:
-            assert not k.always or comp["kernels"].get(f"{k.module}.{k.name}", 0) > 0, (k, comp["kernels"])
+            assert comp["kernels"].get(f"{k.module}.{k.name}", 0) > 0, (k, comp["kernels"])

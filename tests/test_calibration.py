@@ -128,3 +128,16 @@ def test_placement_repeatability_is_estimated(tmp_path):
     z = (res.values - truth) / res.sigma
     assert np.abs(z).max() < 3, dict(zip(params.NAMES, np.round(z, 2)))
     assert any(p["kind"] == "placement" for p in res.linearization)
+
+
+def test_gauss_newton_step_equals_the_least_squares_solution():
+    """The outlier tests' batch step by the scaled normal equations is numpy's least-squares solution,
+    also with columns scaled over ten decades (as the parameters' units and priors make them)."""
+    from kfcal.batch import gauss_newton_step
+
+    rng = np.random.default_rng(7)
+    for scale in (np.ones(40), 10.0 ** rng.uniform(-5, 5, 40)):
+        J1 = rng.normal(size=(400, 40))  # J = J1 diag(scale): the solution is that of J1 over scale
+        r = rng.normal(size=400)
+        want = -np.linalg.lstsq(J1, r, rcond=None)[0] / scale
+        np.testing.assert_allclose(gauss_newton_step(J1 * scale, r) * scale, want * scale, rtol=1e-10)

@@ -76,7 +76,7 @@ def test_read_only_install_compiles_once_into_the_user_cache(tmp_path):
     kernels = [Path(f).name.split(".py3")[0] for f in cache if f.endswith(".nbc")]
     from kfcal.kernels import RUN_STAGES, STAGES
 
-    want = {f"{k.module.rsplit('.', 1)[1]}.{k.name}" for s in RUN_STAGES for k in STAGES[s] if k.always}
+    want = {f"{k.module.rsplit('.', 1)[1]}.{k.name}" for s in RUN_STAGES for k in STAGES[s]}
     assert want <= {k.rsplit("-", 1)[0] for k in kernels}, (want, kernels)  # every kernel a run calls, cached
     # one compiled signature a kernel: what the helper process compiled ahead is what the run called
     assert sorted(kernels) == sorted(set(kernels)), kernels
@@ -145,7 +145,7 @@ def test_missing_kernels_are_told_without_compiling(tmp_path):
     n, compiled = map(int, p.stdout.split())
     from kfcal.kernels import STAGES
 
-    assert n == sum(k.always for v in STAGES.values() for k in v) and compiled == 0
+    assert n == sum(len(v) for v in STAGES.values()) and compiled == 0
     # a run that fails at once (no such log) has already told what it will compile, unless --quiet
     seq = tmp_path / "s.toml"
     seq.write_text('[site]\nlatitude_deg = 45.0\n\n[sequence]\nscheme = "24-position"\n')
