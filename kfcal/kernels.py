@@ -49,13 +49,13 @@ STAGES: dict[str, tuple[Kernel, ...]] = {
              Kernel("kfcal.sequences.clean", "_scan", 0.45)),
     # no kernel has a slice assignment: numba 0.68 compiles its message for a shape mismatch (1.8 s) in
     # the first kernel that has one
-    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.45), Kernel("kfcal.sequences.static", "_still_runs", 0.4)),
-    # the positions' matching: the moves' rotations and the rests' block sums
-    "match": (Kernel("kfcal.models.attitude", "_kernel", 1.1), Kernel("kfcal.sequences.static", "block_sums", 0.4)),
+    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.45), Kernel("kfcal.sequences.static", "_still_runs", 0.4),
+               Kernel("kfcal.sequences.static", "block_sums", 0.4)),
+    "propagate": (Kernel("kfcal.models.attitude", "_kernel", 1.1),),
     "update": (Kernel("kfcal.restupdate", "rest_update", 1.0), Kernel("kfcal.restupdate", "kalman_update", 0.55)),
 }
-RUN_STAGES = ("read", "detect", "match", "update")  # a whole-file filter run
-AHEAD = ("match", "update")  # compiled by the helper: not needed before the rests are found
+RUN_STAGES = ("read", "detect", "propagate", "update")  # a whole-file filter run
+AHEAD = ("propagate", "update")  # compiled by the helper: not needed before the rests are found
 
 
 def announce(line: str) -> None:
@@ -257,23 +257,21 @@ def _warm_detect():
     import numpy as np
 
     from kfcal.sequences.spikes import repair_spikes
-    from kfcal.sequences.static import _still_runs
+    from kfcal.sequences.static import _still_runs, block_sums
 
     log = _log()
     _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
+    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
     repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
 
 
-def _warm_match():
+def _warm_propagate():
     import numpy as np
 
     from kfcal.models.attitude import move_sums
     from kfcal.models.params import N_PARAMS
-    from kfcal.sequences.static import block_sums
 
-    log = _log()
-    move_sums(log.dtheta[:2], 0.01, np.zeros(N_PARAMS), np.zeros(3))
-    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
+    move_sums(_log().dtheta[:2], 0.01, np.zeros(N_PARAMS), np.zeros(3))
 
 
 def _warm_update():
@@ -288,7 +286,7 @@ def _warm_update():
     update_with_S(np.zeros(n), np.eye(n), np.ones((3, 2)), np.arange(2), np.zeros(3), np.eye(3))
 
 
-WARM_UPS = {"read": _warm_read, "detect": _warm_detect, "match": _warm_match, "update": _warm_update}
+WARM_UPS = {"read": _warm_read, "detect": _warm_detect, "propagate": _warm_propagate, "update": _warm_update}
 
 
 def warm_up(stages, say=None) -> float:

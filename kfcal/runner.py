@@ -84,7 +84,7 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
     rests = detect_static(log, seq.site.gravity_mps2, opts.static)
-    kernels.ready("match")  # the moves' kernel and the block sums (a first run's helper may be compiling them)
+    kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
     intervals = drop_pauses(log, seq, rests, opts.static, auto=opts.auto_positions, chain=chain)
     if opts.auto_positions:
