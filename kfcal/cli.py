@@ -7,6 +7,7 @@ EXIT_INTERRUPTED (Ctrl-C or SIGTERM; the result so far was written).
 from __future__ import annotations
 
 import argparse
+import gc
 import signal
 import sys
 from pathlib import Path
@@ -53,8 +54,18 @@ def _simulate(a) -> int:
     return 0
 
 
+def _started() -> None:
+    """The end of a run's start-up: the collector back on (see :func:`_calibrate`), the objects made so
+    far (modules, numba's registries) frozen, so that its full collections do not walk them again."""
+    gc.freeze()
+    gc.enable()
+
+
 def _calibrate(a) -> int:
     _check_modes(a)
+    # the imports and numba's start (its registries, at the first kernel) make about a million objects:
+    # collecting as they come costs 0.1 s of a 1.2 s run; on again once the log is read (_started)
+    gc.disable()
     from kfcal.sequences.filehash import file_digest
 
     digest = None if (a.follow or a.early_stop) else file_digest(a.log)  # hashed beside the imports
@@ -122,6 +133,7 @@ def _calibrate(a) -> int:
                                 strict=a.strict)
             viewer = make_viewer(es)
             status = None if emit or quiet else StatusLine(sys.stdout)
+            _started()
             try:
                 res = Follower(a.log, seq, opts, fs, viewer,
                                on_event=emit or (None if quiet else _event_printer(status))).run()
@@ -130,6 +142,7 @@ def _calibrate(a) -> int:
                     status.close()
         else:
             log = read_log(a.log, strict=a.strict, digest=digest, fmt=seq.log_format)
+            _started()
             viewer = make_viewer()
             prog = None if quiet or a.method == "batch" or not sys.stderr.isatty() else \
                 Progress(len(log), len(seq.positions))
@@ -681,6 +694,8 @@ def main(argv=None) -> int:
         return EXIT_INTERRUPTED
     except BrokenPipeError:
         return 0
+    finally:
+        gc.enable()  # off during a run's start-up (_calibrate), which an error may cut short
 
 
 if __name__ == "__main__":

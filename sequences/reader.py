@@ -155,22 +155,23 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
         # rows are only backed by memory when written: a generous estimate costs nothing
         out = SampleBuffer(int(rows_est * 1.1) + max_rows(READ_CHUNK, layout.ncells), layout.width)
         row0 = 0  # data rows so far (the sample count of a log without a time column)
-        keep = fill - off
-        buf[:keep] = buf[off:fill].copy()
-        fill, eof = keep, False
+        start, eof = off, False  # the data not parsed yet are buf[start:fill]
         while True:
             if not eof and fill < len(buf):
                 r = f.readinto(mv[fill:])
                 eof = r == 0
                 fill += r
             last = _last_newline(buf, fill)
-            if last < 0:
+            if last < start:
                 if eof:
                     break
-                if fill == len(buf):
+                if start:  # room for the rest of the line: the data to the front
+                    buf[:fill - start] = buf[start:fill].copy()
+                    fill, start = fill - start, 0
+                elif fill == len(buf):
                     _fail(f"a line longer than {READ_CHUNK >> 20} MB", spath, lines + 1)
                 continue
-            body = buf[:last + 1]
+            body = buf[start:last + 1]  # whole lines (the first chunk's after the lines before the data)
             dest = out.reserve(max_rows(len(body), layout.ncells))
             parsed, status, line, cell, _ = parse_rows(body, layout, dest, factor())
             nrows = len(parsed)
@@ -184,11 +185,11 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
             lines += line
             keep = fill - (last + 1)
             buf[:keep] = buf[last + 1:fill].copy()
-            fill = keep
+            fill, start = keep, 0
             if eof and fill == 0:
                 break
-        if fill and bytes(mv[:fill]).strip():  # a last line without its newline may have been cut while written
-            last_line = bytes(mv[:fill])
+        if fill > start and bytes(mv[start:fill]).strip():  # a last line without its newline: cut while written?
+            last_line = bytes(mv[start:fill])
             dest = out.reserve(1)
             parsed, status, _, _, _ = parse_rows(last_line + b"\n", layout, dest, factor())
             if status == OK and len(parsed) == 1:
