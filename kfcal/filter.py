@@ -88,7 +88,7 @@ class FastEngine:
         wide prior, which would cost ten digits of the covariance.
         """
         self.C_nom = contact.C_nom.copy()
-        Ht = contact.H(np.zeros(state.N))[:, state.PAR]  # H_phi = -I at the contact attitude
+        Ht = contact.linearize()[1][:, state.PAR]  # H at x = 0 (the geometry remembered); H_phi = -I here
         a, p = state.ATT, state.PAR
         self.x[a] = Ht @ self.x[p] 
         self.P[a, :] = Ht @ self.P[p, :]

@@ -5,7 +5,6 @@ import numpy as np
 
 from .cube import contact_C_b_s
 from .params import FACE_SLICE, N_PARAMS, SLICES
-from .rotations import vee
 from .slab import C_s_n, C_s_n_left_jacobian
 
 
@@ -19,8 +18,8 @@ def position_attitude_jacobian(theta: np.ndarray, heading_rad: float, face_on_sl
     C_sn = C_s_n(theta, heading_rad)
     C_bs, dC_bs = contact_C_b_s(theta, face_on_slab, face_on_block, with_jacobian=True)
     Gamma = np.zeros((3, N_PARAMS))
-    for k in range(9):
-        # left perturbation in s, rotated into n
-        Gamma[:, FACE_SLICE.start + k] = C_sn @ vee(dC_bs[k] @ C_bs.T)
+    M = dC_bs @ C_bs.T  # (9, 3, 3): each face error's left perturbation in s, rotated into n below (vee of each)
+    Gamma[:, FACE_SLICE] = C_sn @ (0.5 * np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0],
+                                                   M[:, 1, 0] - M[:, 0, 1]]))
     Gamma[:, SLICES["slab"]] = C_s_n_left_jacobian(theta, heading_rad)
     return C_sn @ C_bs, Gamma
