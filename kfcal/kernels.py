@@ -11,7 +11,10 @@ and later runs load the kernels in a fraction of a second.  This module
 - tells which are not in the cache, without compiling anything (:func:`missing`);
 - compiles a run's later stages (propagation and updates) in a helper process on another core while
   this one reads the log and compiles the reader's kernels (:func:`start`, :func:`ready`): the
-  helper writes them into the cache, and this process loads them from there when it needs them;
+  helper writes them into the cache, and this process loads them from there when it needs them.  On
+  what looks like a first run (no stamp of a compile beside the kernels, :func:`start_early`) the
+  helper starts before this process imports numba; it also writes kfcal's bytecode
+  (:func:`write_bytecode`);
 - warms up given stages now (:func:`warm_up`: following a log, whose first update must not be late),
   by calls with the argument types of a run, so that exactly the signatures a run uses compile.
 
@@ -28,8 +31,8 @@ import sys
 import time
 from dataclasses import dataclass
 
-COMPILE_START_S = 0.5  # numba's own start on its first compile in a process (typing registries), s
-HELPER_START_S = 0.8  # a helper process's start: Python, numpy, numba and the kernels' modules, s
+COMPILE_START_S = 0.4  # numba's own start on its first compile in a process (typing registries), s
+HELPER_START_S = 0.5  # a helper process's start beyond this one's (it starts before the heavy imports), s
 HELPER_TIMEOUT_S = 120.0  # longest wait for the helper; then this process compiles what it still needs
 USE_HELPER = True  # False: compile everything in this process (the bench's per-kernel costs)
 
