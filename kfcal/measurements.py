@@ -11,7 +11,7 @@ import numpy as np
 
 from kfcal.models import params
 from kfcal.models.contact import position_attitude, position_attitude_jacobian
-from kfcal.models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3, skew
+from kfcal.models.rotations import I3, exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3, skew
 from kfcal.models.sensors import forward, forward_jacobian, triad
 
 from . import state
@@ -70,7 +70,7 @@ class ContactMeasurement:
         on the same faces: about a fixed linearisation point it is the same)."""
         Cc, Gamma = _contact_geometry(self.theta_nom, *self.args)
         r = log_so3(Cc @ self.C_nom.T)
-        return r / ARCSEC, self._H(r, Gamma, np.eye(3))
+        return r / ARCSEC, self._H(r, Gamma, I3)
 
     def H(self, x):
         C, theta = _true_of(x, self.C_nom, self.theta_nom)
@@ -108,7 +108,7 @@ class StaticMeasurement:
 
     def linearize(self):
         """(h(0), H(0)): the update's linearisation at the nominal, without the general x path."""
-        return self._hH(self.C_nom, self.theta_nom, np.eye(3))
+        return self._hH(self.C_nom, self.theta_nom, I3)
 
     def H(self, x):
         C, theta = _true_of(x, self.C_nom, self.theta_nom)

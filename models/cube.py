@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .params import FACE_SLICE
-from .rotations import skew
+from .rotations import I3, skew
 
 OPPOSITE = {1: 6, 6: 1, 2: 4, 4: 2, 3: 5, 5: 3}
 NOMINAL_NORMALS = np.array(
@@ -53,7 +53,7 @@ def face_normals(face_errors: np.ndarray) -> np.ndarray:
 def _unit_and_jacobian(v: np.ndarray):
     n = np.linalg.norm(v)
     u = v / n
-    return u, (np.eye(3) - np.outer(u, u)) / n
+    return u, (I3 - np.outer(u, u)) / n
 
 
 def contact_C_b_s(theta: np.ndarray, face_on_slab: int, face_on_block: int, with_jacobian: bool = False):

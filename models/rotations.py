@@ -42,12 +42,16 @@ def so3_coeffs(th2: float):
     return a, b, c
 
 
+I3 = np.eye(3)  # read-only: the identity where one is added (np.eye costs more than the sum)
+I3.flags.writeable = False
+
+
 def exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrix of rotation vector phi (rad), Rodrigues' formula."""
     phi = np.asarray(phi, dtype=float)
     a, b, _ = so3_coeffs(float(phi @ phi))
     K = skew(phi)
-    return np.eye(3) + a * K + b * (K @ K)
+    return I3 + a * K + b * (K @ K)
 
 
 def log_so3(C: np.ndarray) -> np.ndarray:
@@ -61,7 +65,7 @@ def log_so3(C: np.ndarray) -> np.ndarray:
     if np.pi - t > 1e-6:
         return w * (t / sin_t)
     # near pi: axis from the symmetric part (C + I)/2 = axis axis^T (approx.)
-    B = 0.5 * (C + np.eye(3))
+    B = 0.5 * (C + I3)
     k = int(np.argmax(np.diag(B)))
     axis = B[:, k] / np.sqrt(max(B[k, k], 1e-300))
     if axis @ w < 0.0:
@@ -74,7 +78,7 @@ def jac_left(phi: np.ndarray) -> np.ndarray:
     phi = np.asarray(phi, dtype=float)
     _, b, c = so3_coeffs(float(phi @ phi))
     K = skew(phi)
-    return np.eye(3) + b * K + c * (K @ K)
+    return I3 + b * K + c * (K @ K)
 
 
 def jac_right(phi: np.ndarray) -> np.ndarray:
@@ -92,7 +96,7 @@ def jac_left_inv(phi: np.ndarray) -> np.ndarray:
     else:
         th = np.sqrt(th2)
         d = (1.0 - th * np.sin(th) / (2.0 * (1.0 - np.cos(th)))) / th2
-    return np.eye(3) - 0.5 * K + d * (K @ K)
+    return I3 - 0.5 * K + d * (K @ K)
 
 
 def jac_right_inv(phi: np.ndarray) -> np.ndarray:
