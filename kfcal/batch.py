@@ -131,12 +131,11 @@ class BatchProblem:
             for sensor, ref, z, var in (("accel", self.g_n, blk.accel_mean, var_a),
                                         ("gyro", self.w_ie, blk.gyro_mean, var_g)):
                 m = StaticMeasurement(sensor, ref, C[blk.position], th, z, np.diag(var))
-                x0 = np.zeros(state.N)
                 w = 1.0 / np.sqrt(np.diag(m.R))
-                H = m.H(x0)
+                h, H = m.linearize()  # at the block's attitude and th (x = 0)
                 Jb = H[:, state.ATT] @ dC[blk.position]
                 Jb[:, :nf] += H[:, state.PAR][:, self.free]
-                rows_r.append((m.h(x0) - m.z) * w)
+                rows_r.append((h - m.z) * w)
                 rows_J.append(Jb * w[:, None])
         # moves: integrated gyro against the geometry
         scale_g = params.SCALE[params.GYRO_TRIAD] / ARC
