@@ -212,9 +212,9 @@ def parse_rows(body, layout=None, out: np.ndarray | None = None, factor: np.ndar
         return out[:rows], status, line, cell, off
     nl = np.flatnonzero(buf[n // 2:n // 2 + (1 << 20)] == 10)
     cut = n // 2 + int(nl[0]) + 1 if nl.size else n
-    # the first half has at most as many rows as line ends: the second's go after (numpy counts them as
-    # fast as a kernel would, with no compile)
-    b_at = int(np.count_nonzero(buf[:cut] == 10))
+    # the first half has at most as many rows as line ends: the second's go after (counted by numpy in
+    # 1 MB pieces, whose temporaries are reused: as fast as a kernel, and no compile)
+    b_at = sum(int(np.count_nonzero(buf[i:min(i + (1 << 20), cut)] == 10)) for i in range(0, cut, 1 << 20))
     res = [None, None]
 
     def run(k, b, o):
