@@ -115,10 +115,10 @@ def _cpus() -> int:
 class _Helper:
     """The helper process: it compiles its stages in order and prints each one's name when done."""
 
-    def __init__(self, stages: tuple):
+    def __init__(self, stages: tuple, early: bool = False):
         import threading
 
-        self.stages = stages
+        self.stages, self.early = stages, early  # early: started before it was known to be needed
         self.done = {s: threading.Event() for s in stages}
         self.proc = subprocess.Popen([sys.executable, "-m", "kfcal.kernels", *stages], stdin=subprocess.DEVNULL,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
@@ -198,7 +198,7 @@ def start_early(stages=RUN_STAGES, ahead=AHEAD) -> None:
                 return
     except OSError:
         pass
-    _helper = _Helper(tuple(s for s in ahead if s in stages))
+    _helper = _Helper(tuple(s for s in ahead if s in stages), early=True)
 
 
 def start(stages=RUN_STAGES, ahead=AHEAD, say=None) -> list[Kernel]:
@@ -207,11 +207,11 @@ def start(stages=RUN_STAGES, ahead=AHEAD, say=None) -> list[Kernel]:
     core; it may have started already, :func:`start_early`).  Returns the kernels that were missing.
     :func:`ready` waits for a stage of the helper's."""
     global _helper, _announced
-    todo = missing(stages)
-    later = [k for s in ahead if s in stages for k in STAGES[s] if k in todo]
-    if not later and _helper is not None:  # started early, and nothing for it to compile
+    if _helper is not None and _helper.early and not missing(_helper.stages):  # nothing for it to compile
         _helper.stop(force=True)
         _helper = None
+    todo = missing(stages)
+    later = [k for s in ahead if s in stages for k in STAGES[s] if k in todo]
     if not todo:
         return []
     use_helper = USE_HELPER and bool(later) and _cpus() > 1

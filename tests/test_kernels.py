@@ -210,3 +210,35 @@ def test_a_first_run_leaves_kfcals_bytecode_where_python_writes_none(tmp_path):
     while not all(_fresh_bytecode(py) for py in sources) and time.time() < deadline:
         time.sleep(0.5)
     assert [str(py) for py in sources if not _fresh_bytecode(py)] == []
+
+
+def test_a_first_run_starts_its_helper_before_numba_and_a_later_one_none(tmp_path):
+    """No stamp of a compile beside the kernels: the helper starts before numba is imported, compiles
+    its stages and leaves the stamp; with the stamp, no helper starts; a changed kernel module (another
+    stamp) is a first run again."""
+    from kfcal.kernels import _cpus
+
+    if _cpus() < 2:
+        pytest.skip("one core: no helper process")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    first = ("import sys, kfcal.kernels as k\n"
+             "k.start_early()\n"
+             "print(k._helper is not None and k._helper.early, 'numba' in sys.modules)\n"
+             "k.start(k.AHEAD)\n"
+             "[k.ready(s) for s in k.AHEAD]\n"
+             "k._helper.proc.wait(120)\n"
+             "print(k._helper.proc.returncode)\n")
+    p = subprocess.run([sys.executable, "-c", first], capture_output=True, text=True, env=env, cwd=tmp_path,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["True", "False", "0"], p.stdout
+    assert (tmp_path / "cache" / "kfcal-kernels.stamp").exists()
+    later = "import kfcal.kernels as k\nk.start_early()\nprint(k._helper is None, k.missing(k.AHEAD) == [])\n"
+    p = subprocess.run([sys.executable, "-c", later], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert p.stdout.split() == ["True", "True"], p.stdout + p.stderr
+    stamp = tmp_path / "cache" / "kfcal-kernels.stamp"
+    stamp.write_text(stamp.read_text().replace("kfcal.restupdate ", "kfcal.restupdate 0"))
+    again = "import kfcal.kernels as k\nk.start_early()\nprint(k._helper is not None)\nk.start(k.AHEAD)\n" \
+            "print(k._helper is None)\n"
+    p = subprocess.run([sys.executable, "-c", again], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert p.stdout.split() == ["True", "True"], p.stdout + p.stderr  # started, then stopped: nothing to do
