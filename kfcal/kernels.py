@@ -174,13 +174,14 @@ def _stamp_path() -> str:
 
 
 def write_stamp() -> None:
-    """After the helper compiled its stages: later runs are not first runs (written aside, then renamed)."""
+    """After the helper compiled its stages: later runs are not first runs."""
+    from kfcal.sequences.writer import atomic_open
+
     path = _stamp_path()
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(path + f".{os.getpid()}", "w") as f:
+        with atomic_open(path) as f:
             f.write(_stamp())
-        os.replace(path + f".{os.getpid()}", path)
     except OSError:
         pass  # only the next run's early start is lost
 
