@@ -5,13 +5,14 @@ The library API (imported lazily, so that ``import kfcal`` stays light):
 ``KfcalError`` (the one user-facing error type); a log being written: :mod:`kfcal.follow`
 (``Follower``, ``follow``).
 """
-from . import blascheck
+from . import aot, blascheck
 from .cachedir import CACHE_ENV, kernel_cache_dir, set_kernel_cache
 
 __version__ = "0.1.0"
 
 set_kernel_cache()  # before numba is first imported: every module with kernels is under kfcal
 blascheck.install()  # numba's start without importing scipy (0.1 s)
+aot.select()  # the kernels built ahead of time, when current: numba is then not imported at all
 
 _LAZY = {"calibrate": "kfcal.api", "simulate": "kfcal.api",
          "load_result": "kfcal.result", "CalibrationResult": "kfcal.result", "KfcalError": "kfcal.models.errors"}

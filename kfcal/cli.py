@@ -696,6 +696,20 @@ def main(argv=None) -> int:
         return 0
     finally:
         gc.enable()  # off during a run's start-up (_calibrate), which an error may cut short
+        _build_ahead(a)
+
+
+def _build_ahead(a) -> None:
+    """After a run that had to start numba: build the kernels ahead of time, in the background
+    (:mod:`kfcal.aot`), so that later runs start without numba."""
+    if "numba" not in sys.modules:
+        return
+    from . import aot
+
+    if aot.wanted() and aot.spawn_build() is not None and not (getattr(a, "quiet", False)
+                                                                or getattr(a, "json_events", False)):
+        print(f"kfcal: building the kernels ahead of time in the background (once, about {aot.BUILD_S:.0f} s): "
+              "later runs start faster", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -66,6 +66,12 @@ def announce(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+def import_all() -> None:
+    """Import every module with kernels (their definitions: :data:`kfcal.models.jit.KERNELS`)."""
+    for m in sorted({k.module for ks in STAGES.values() for k in ks}):
+        importlib.import_module(m)
+
+
 def _dispatcher(k: Kernel):
     return getattr(importlib.import_module(k.module), k.name)
 
@@ -91,11 +97,13 @@ def is_cached(disp) -> bool | None:
 
 
 def missing(stages) -> list[Kernel]:
-    """The kernels of these stages that a run surely calls and that are not in the cache (they would
-    compile on their first call)."""
-    if not _jit_enabled():
+    """The kernels of these stages that a run surely calls and that are neither built ahead of time
+    (:mod:`kfcal.aot`) nor in numba's cache (they would compile on their first call)."""
+    disps = [(k, _dispatcher(k)) for s in stages for k in STAGES[s]]
+    jitted = [(k, d) for k, d in disps if not hasattr(d, "definition")]  # a built kernel has its definition
+    if not jitted or not _jit_enabled():
         return []
-    return [k for s in stages for k in STAGES[s] if is_cached(_dispatcher(k)) is False]
+    return [k for k, d in jitted if is_cached(d) is False]
 
 
 def estimate_s(here: list[Kernel], helper: list[Kernel]) -> float:
@@ -191,7 +199,10 @@ def start_early(stages=RUN_STAGES, ahead=AHEAD) -> None:
     these kernels' compile), start the helper on the ``ahead`` stages now rather than after them.
     :func:`start` then tells what is missing for sure (and stops the helper if nothing is)."""
     global _helper
-    if not USE_HELPER or _helper is not None or _cpus() < 2 or os.environ.get("NUMBA_DISABLE_JIT", "0") != "0":
+    from kfcal.models import jit
+
+    if (not USE_HELPER or _helper is not None or _cpus() < 2 or jit.AOT_PATH
+            or os.environ.get("NUMBA_DISABLE_JIT", "0") != "0"):
         return
     try:
         with open(_stamp_path()) as f:

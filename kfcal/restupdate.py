@@ -13,11 +13,11 @@ run), and it runs as fast for these sizes (m <= 6 rows).
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numpy.linalg import LinAlgError
 
 from kfcal.models import params
+from kfcal.models.jit import kernel
 from kfcal.models.sensors import MISALIGNMENT_TABLE
 
 from . import state
@@ -32,7 +32,7 @@ assert state.ATT == slice(0, 3) and max(ACCEL_COL0, GYRO_COL0) + 12 == REST_COLS
 REST_PARTS = np.array([[0, 6], [0, 3], [3, 3]])  # (first row, rows) of a rest's update, its accel and gyro means
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel("f8[::1] f8[:, ::1] f8[::1] f8[:, ::1] f8[:, ::1] f8 i8[:, ::1]", cache=True, nogil=True)
 def kalman_update(x, P, y, S, PHt, gate, parts):
     """The Joseph-form update of x, P (in place) by a measurement of innovation y (m), innovation
     covariance S = H P H^T + R (m, m, symmetric) and PHt = P H^T (n, m), unless its NIS exceeds ``gate``.
@@ -103,7 +103,8 @@ def kalman_update(x, P, y, S, PHt, gate, parts):
     return nis, True, part_nis
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel("f8[::1] f8[:, ::1] f8[:, ::1] f8[::1] f8[::1] f8[::1] f8[::1] f8[::1] f8 f8[:, ::1] f8 f8 f8 f8 i8[:, ::1]",
+        cache=True, nogil=True)
 def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, arcsec, parts):
     """In place on x, P if accepted. Returns (nis, nis_accel, nis_gyro, accepted).
 

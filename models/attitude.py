@@ -11,16 +11,16 @@ composing them with it (:func:`compose`) is a few 3 x 3 products.
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from .jit import helper, kernel
 from .rotations import exp_so3, so3_coeffs
 from .sensors import MISALIGNMENT_TABLE, triad
 
-_coeffs = numba.njit(cache=True, inline="always")(so3_coeffs)  # the same series as models.rotations
+_coeffs = helper(so3_coeffs, cache=True, inline="always")  # the same series as models.rotations
 
 
-@numba.njit(cache=True, fastmath=False, nogil=True)
+@kernel("f8[:, :] f8 f8[::1] f8[::1] f8[:, ::1] f8[:, ::1] f8[:, ::1]", cache=True, fastmath=False, nogil=True)
 def _kernel(dtheta, dt, dK, B, Minv, Nl, mis):
     """Integrate compensated increments; return (R, Gb, Qa), all in the body frame at the block's start.
 

@@ -10,10 +10,11 @@ the stamps show of the clock (its resolution, the jitter about the fit, equal st
 from __future__ import annotations
 
 import math
-import numba
+
 import numpy as np
 
 from kfcal.models.errors import KfcalError
+from kfcal.models.jit import kernel
 
 from .imulog import SampleBuffer
 
@@ -443,7 +444,7 @@ class RowCleaner:
         return 1.0 if abs(rho - 1.0) <= RESCALE_TOL else rho
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel("f8[:, ::1] f8 i8[::1] f8 f8[::1] f8[::1] f8", cache=True, nogil=True)
 def _scan(rows, prev_t, breaks, dt_ref, open_, closed, t0):
     """One pass over parsed rows [t, 6 outputs, ...]: are the seven cells all finite, the smallest and
     largest time step (prev_t: the time before the first row, NaN if none; a single row with no previous

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import threading
 
-import numba
 import numpy as np
+
+from kfcal.models.jit import kernel
 
 OK, BAD_CELL, BAD_COUNT = 0, 1, 2
 
@@ -22,7 +23,7 @@ _POW10 = np.array([10.0**k for k in range(23)])
 _WORDS = np.frombuffer(b"naninfinity", dtype=np.uint8)  # "nan" is [0:3], "infinity" [3:11] ("inf" its start)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel("u1[::1] f8[:, ::1] f8[::1] u1[::1] i8 i8 i8[::1] f8[::1]", cache=True, nogil=True)
 def _parse(buf, out, pow10, words, delim, comment, dest, factor):
     """Parse rows of buf into out: input cell c of a row goes to out[row, dest[c]] times factor[c], or is
     skipped unparsed when dest[c] < 0 (a text column).  ``delim``: the delimiter byte, or 32 for runs of

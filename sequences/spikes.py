@@ -1,8 +1,9 @@
 """Isolated one-sample glitches of the outputs: found and replaced by the cubic through their neighbours."""
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from kfcal.models.jit import helper, kernel
 
 from .imulog import ImuLog
 
@@ -77,7 +78,7 @@ def repair_spikes(log: ImuLog, i0: int = 0, i1: int | None = None, limits=None) 
     return int(k.size)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel("f8[:, :] f8[:, :] f8[::1] f8[::1] i8 i8", cache=True, nogil=True)
 def _flag(g, a, lim_g, lim_a, lo, hi):
     """Indices in [lo, hi) of samples that are glitches on some channel of g or a (see repair_spikes).
     Both triads in one pass: the samples are read once (this is memory-bound)."""
@@ -95,7 +96,7 @@ def _flag(g, a, lim_g, lim_a, lo, hi):
     return hit[:nh]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@helper(cache=True, nogil=True, inline="always")
 def _glitch(x, k, j, lim):
     """Is x[k, j] a one-sample glitch: off the cubic through its neighbours by more than lim, four
     times the curvature either side, with a spike's second differences?"""

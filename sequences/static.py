@@ -4,11 +4,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
-
 from kfcal.models.earth import OMEGA_IE  # the resting rate differs between positions by up to twice it
+from kfcal.models.jit import kernel
 
 from .imulog import ImuLog
 
@@ -44,7 +43,7 @@ class Interval:
         return self.i1 - self.i0
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel("f8[:, :] f8[:, :] f8 i8 f8[::1] f8 f8 f8", cache=True, nogil=True)
 def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
     """Runs of samples at rest, as flat [start, end, start, end, ...] (end exclusive).
 
@@ -94,7 +93,7 @@ def _still_runs(dtheta, dvel, dt, w, rest_rate, thr_g, gravity, thr_a):
     return runs[:k]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel("f8[:, :] f8[:, :] i8[::1] f8[::1] f8[::1]", cache=True, nogil=True)
 def block_sums(dvel, dtheta, edges, med, lim):
     """Sums of [dvel, dtheta] over blocks edges[j]..edges[j+1] and their counts, leaving out samples
     off the median by more than lim on any channel (spikes).  One pass, no temporaries."""

@@ -1,7 +1,13 @@
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+# The suite runs numba's kernels (its cache) in this process and in every command it starts: a run
+# would otherwise start a background build of the kernels ahead of time (kfcal.aot) that changes
+# which code later tests run, when.  tests/test_aot.py turns it on and checks both agree.
+os.environ["KFCAL_AOT"] = "0"
 
 import numpy as np
 import pytest

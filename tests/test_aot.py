@@ -1,0 +1,133 @@
+"""The kernels built ahead of time (kfcal.aot, kfcal.models.jit): a first run builds them in the
+background, the next run loads them without numba and gives the same result to the last bit;
+arguments of other types go to numba; a stale or failed build is not used."""
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import run_cli
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the ahead-of-time build is POSIX-only")
+
+
+def _env(cache: Path, aot: str = "1") -> dict:
+    return {**os.environ, "NUMBA_CACHE_DIR": str(cache), "KFCAL_AOT": aot, "PYTHONWARNINGS": "ignore"}
+
+
+def _py(code: str, env: dict, cwd: Path) -> str:
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=cwd, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return p.stdout
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """A user's first run with an empty kernel cache (numba compiles), and the build it starts."""
+    tmp = tmp_path_factory.mktemp("aot")
+    data, cache = tmp / "data", tmp / "cache"
+    run_cli("simulate", data, "--scheme", "24-position", "--static", "6", "--rate", "50", "--seed", "4")
+    cmd = [sys.executable, "-m", "kfcal", "calibrate", str(data / "log.csv"), "--sequence", str(data / "sequence.toml")]
+    first = subprocess.run(cmd + ["-o", str(tmp / "jit.json")], capture_output=True, text=True, env=_env(cache),
+                           cwd=tmp, timeout=600)
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert "building the kernels ahead of time in the background" in first.stderr
+    code = f"import kfcal.aot as a; print(a.wait_for_build(300, {str(cache)!r}), a.current({str(cache)!r}))"
+    deadline = time.time() + 300
+    while True:  # the builder starts as the run ends: until it holds its lock, no build is running
+        ok, path = _py(code, _env(cache), tmp).split()
+        if path != "None" or time.time() > deadline or (cache / "kfcal-aot.failed").exists():
+            break
+        time.sleep(0.5)
+    assert path != "None", (cache / "kfcal-aot.failed").read_text() if (cache / "kfcal-aot.failed").exists() else ""
+    return {"tmp": tmp, "data": data, "cache": cache, "cmd": cmd, "module": Path(path)}
+
+
+def test_the_next_run_loads_the_built_kernels_without_numba_and_agrees_to_the_bit(built):
+    tmp, cache = built["tmp"], built["cache"]
+    second = subprocess.run([sys.executable, "-X", "importtime", *built["cmd"][1:], "-o", str(tmp / "aot.json")],
+                            capture_output=True, text=True, env=_env(cache), cwd=tmp, timeout=600)
+    assert second.returncode == 0, second.stdout + second.stderr
+    imported = {line.rsplit("|", 1)[-1].strip() for line in second.stderr.splitlines() if line.startswith("import time:")}
+    assert "kfcal.sequences.csvfast" in imported and not {m for m in imported if m.split(".")[0] in ("numba", "llvmlite")}
+    assert "compiling kernels" not in second.stderr and "building the kernels" not in second.stderr
+    r_jit, r_aot = (json.loads((tmp / f).read_text()) for f in ("jit.json", "aot.json"))
+    assert set(r_aot) == set(r_jit) and "covariance" in r_aot
+    assert [k for k in r_aot if r_aot[k] != r_jit[k]] == []  # estimates, sigmas, positions, health, log
+
+
+def test_arguments_of_other_types_go_to_numba(built):
+    """The built code trusts its argument types; a call with others is numba's compile of the same source."""
+    code = """
+import sys
+import numpy as np
+from kfcal.sequences.static import block_sums
+from kfcal.models import jit
+rng = np.random.default_rng(1)
+dv, dth = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+edges, med, lim = np.array([0, 20, 50]), np.zeros(6), np.full(6, 1.5)
+a = block_sums(dv, dth, edges, med, lim)
+print(jit.aot_loaded(), 'numba' in sys.modules)
+b = block_sums(dv, dth, np.array([0, 0, 20, 20, 50, 50])[::2], med, lim)   # edges not contiguous
+c = block_sums(dv.astype(np.float32), dth, edges, med, lim)                   # another element type
+print('numba' in sys.modules, all(np.array_equal(x, y) for x, y in zip(a, b)))
+print(all(np.allclose(x, y, rtol=1e-6) for x, y in zip(a, c)))
+"""
+    assert _py(code, _env(built["cache"]), built["tmp"]).split() == ["True", "False", "True", "True", "True"]
+
+
+def test_a_stale_or_failed_build_is_not_used(built, tmp_path):
+    """The manifest names the files the module was built from: one of them changed, the module is not
+    loaded; a failed build is not retried while its sources are the same."""
+    import shutil
+
+    from kfcal import aot
+
+    d = tmp_path / "copy"
+    shutil.copytree(built["cache"], d, ignore=shutil.ignore_patterns("*.lock"))
+    assert aot.current(str(d)) == str(d / built["module"].name)
+    m = json.loads((d / aot.MANIFEST).read_text())
+    f0 = next(iter(m["files"]))
+    m["files"][f0][0] += 1  # as if that file had been edited since the build
+    (d / aot.MANIFEST).write_text(json.dumps(m))
+    assert aot.current(str(d)) is None
+    m["files"][f0][0] -= 1
+    (d / aot.MANIFEST).write_text(json.dumps(m))
+    assert aot.current(str(d)) is not None
+    # a failure, recorded with the sources it was for
+    (d / aot.FAILED).write_text("CompileError: no compiler\n" + json.dumps(m) + "\n")
+    assert aot.failed(str(d)) == "CompileError: no compiler"
+    m["files"][f0][1] += 1
+    (d / aot.FAILED).write_text("CompileError: no compiler\n" + json.dumps(m) + "\n")
+    assert aot.failed(str(d)) is None  # its sources changed: worth another try
+    p = subprocess.run([sys.executable, "-c", "import kfcal.models.jit as j; print(j.AOT_PATH)"], capture_output=True,
+                       text=True, env=_env(d, aot="0"), cwd=tmp_path)
+    assert p.stdout.strip() == "None"  # KFCAL_AOT=0: not loaded
+
+
+def test_a_build_without_a_compiler_fails_once_and_runs_go_on(tmp_path):
+    """No C compiler: the build records why and is not started again; runs keep numba's kernels."""
+    cache = tmp_path / "cache"
+    env = {**_env(cache), "CC": str(tmp_path / "no-such-compiler")}
+    p = subprocess.run([sys.executable, "-c", "import kfcal.aot as a, sys; sys.exit(a._main())"],
+                       capture_output=True, text=True, env={**env, "KFCAL_AOT": "0"}, cwd=tmp_path, timeout=600)
+    assert p.returncode == 1
+    why = _py("import kfcal.aot as a; print(a.failed())", env, tmp_path)
+    assert "compiler" in why.lower(), why
+    code = ("import numba, kfcal.aot as a; from kfcal.sequences.static import block_sums\n"
+            "print(a.wanted(), a.current())")
+    assert _py(code, env, tmp_path).split() == ["False", "None"]
+
+
+def test_kernel_argument_types_are_read_as_written():
+    from kfcal.models.jit import parse_types
+
+    assert parse_types("u1[::1] f8[:, ::1] f8[:, :] i8 f8") == (("u1", 1, True), ("f8", 2, True), ("f8", 2, False),
+                                                                ("i8", 0, False), ("f8", 0, False))
+    for bad in ("f4", "u1", "c16[:]"):
+        with pytest.raises(ValueError):
+            parse_types(bad)
