@@ -110,6 +110,23 @@ def _numba_types(types: tuple):
     return tuple(elem[t] if ndim == 0 else nt.Array(elem[t], ndim, "C" if c else "A") for t, ndim, c in types)
 
 
+def _release_gil() -> None:
+    """pycc's wrappers hold the GIL; every kernel is ``nogil`` (the reader parses in threads), so the
+    builder's pycc compiles with numba's flag for it, as numba's own wrappers of these kernels."""
+    import numba.pycc.compiler as pc
+    from kfcal.models import jit
+
+    if not all(k.opts.get("nogil") for k in jit.KERNELS):
+        return
+
+    class Flags(pc.Flags):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.release_gil = True
+
+    pc.Flags = Flags
+
+
 def build(d: str | None = None) -> str:
     """Build the module into ``d`` (default :func:`folder`) and write its manifest; returns its path.
     One build at a time per folder (a lock); another process's finished build is kept."""
@@ -135,10 +152,12 @@ def build(d: str | None = None) -> str:
 
         if not external_compiler_works():  # before the compiles: a missing compiler fails at once
             raise RuntimeError("no working C compiler (an extension module needs one, and Python's headers)")
+        _release_gil()
         tmp = tempfile.mkdtemp(prefix="kfcal-aot-", dir=d)
         try:
             cc = CC(jit.AOT_NAME)
             cc.output_dir, cc.verbose = tmp, False
+            cc.target_cpu = "host"
             for k in jit.KERNELS:
                 disp = k.jit()
                 args = _numba_types(k.types)

@@ -20,8 +20,11 @@ the same moves).  Then (unless --no-latency) the follow latency; then (unless --
 runs per second of a small Monte Carlo study on one and two Dask workers, and plan --optimize's time.  Then (unless --no-startup) the start of a run
 that a new user feels, on the demo's log (``kfcal simulate``: 200 Hz, 370 k samples):
 ``kfcal calibrate`` in a new process, cold (an empty kernel cache each time: the first run after
-an install, which compiles the numba kernels) and warm (the kernels loaded from the cache), and
-what each kernel costs to compile, by stage (``--kernels`` alone prints only that).
+an install, which compiles the numba kernels), the background build of the kernels ahead of time
+that it starts (aot_build, from the run's end), and warm (start_warm: the built kernels, a user's
+later runs; start_warm_numba: numba's cached kernels, KFCAL_AOT=0), and what each kernel costs to
+compile, by stage (``--kernels`` alone prints only the start rows and that).
+Every case runs with the kernels built ahead of time (built first if they are not).
 """
 from __future__ import annotations
 
@@ -237,20 +240,46 @@ def _study_rows(repeat: int) -> list:
 
 def _startup(d: Path, repeat: int) -> list[dict]:
     """``kfcal calibrate`` of d's log in a new process, cold and warm, ``repeat`` times each: every
-    cold run with an empty kernel cache of its own, then a warm run on the cache it filled."""
+    cold run with an empty kernel cache of its own (numba compiles; the run then starts the build of
+    the kernels ahead of time, which is waited for and timed), then warm runs on that cache: with the
+    built kernels (what a user's later runs do) and with numba's cached ones (KFCAL_AOT=0)."""
+    from . import aot
+
     cmd = [sys.executable, "-m", "kfcal", "calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"),
            "-o", str(d / "r.json"), "--quiet"]
-    times: dict = {"start_cold": [], "start_warm": []}
+    times: dict = {"start_cold": [], "aot_build": [], "start_warm": [], "start_warm_numba": []}
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as cache:
             env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONWARNINGS": "ignore"}
-            for what in times:
+            t = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True, env=env)
+            times["start_cold"].append(time.perf_counter() - t)
+            if aot.enabled():
+                t = time.perf_counter()  # the build starts as the cold run ends
+                while aot.current(cache) is None and aot.failed(cache) is None and time.perf_counter() - t < 600:
+                    time.sleep(0.1)
+                if aot.current(cache) is None:
+                    raise RuntimeError(f"the kernels' ahead-of-time build failed: {aot.failed(cache)}")
+                times["aot_build"].append(time.perf_counter() - t)
+            for what, extra in (("start_warm_numba", {aot.ENV: "0"}), ("start_warm", {})):
                 t = time.perf_counter()
-                subprocess.run(cmd, check=True, capture_output=True, env=env)
+                subprocess.run(cmd, check=True, capture_output=True, env={**env, **extra})
                 times[what].append(time.perf_counter() - t)
     n = json.loads((d / "r.json").read_text())["log"]["samples"]
     return [{"what": w, "samples": n, "median_s": statistics.median(v), "samples_per_s": n / statistics.median(v),
-             "runs_s": v} for w, v in times.items()]
+             "runs_s": v} for w, v in times.items() if v]
+
+
+def ensure_built(env: dict) -> None:
+    """Before measuring runs: the kernels built ahead of time, as a user's runs have them after their
+    first (else the first measured run would start the build beside the others)."""
+    from . import aot
+
+    if aot.enabled() and aot.current() is None and aot.failed() is None:
+        print("building the kernels ahead of time (once) ...", flush=True)
+        subprocess.run([sys.executable, "-c", "import kfcal.aot as m; m._main()"], env={**env, aot.ENV: "0"})
+        if aot.failed():
+            print(f"  failed ({aot.failed()}): the runs below use numba's kernels")
 
 
 def _kernel_costs(d: Path) -> dict:
@@ -401,6 +430,7 @@ def main(argv=None) -> int:
         print(_make_log(float(a.make[0]), float(a.make[1]), Path(a.make[2]), a.make_formats))
         return 0
     rows = []
+    ensure_built(os.environ)
     print(f"{'what':18s} {'rate Hz':>8s} {'samples':>10s} {'median s':>9s} {'samples/s':>11s} {'peak MB':>8s}")
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     if a.kernels:
@@ -480,7 +510,7 @@ def _startup_rows(repeat: int, env: dict, log_dir: str | None = None) -> list:
             subprocess.run([sys.executable, "-m", "kfcal", "simulate", td], check=True, capture_output=True, env=env)
         out = []
         for what in ("startup", "compile"):
-            run_env = env if what == "startup" else {**env, "NUMBA_CACHE_DIR": str(Path(td) / "cache")}
+            run_env = env if what == "startup" else {**env, "NUMBA_CACHE_DIR": str(Path(td) / "cache"), "KFCAL_AOT": "0"}
             p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, d, "--repeat", str(repeat)],
                                capture_output=True, text=True, env=run_env)
             if p.returncode:
