@@ -10,7 +10,7 @@ of that is unchanged: an edit or an upgrade falls back to numba (whose own cache
 kernels) and the next run builds the module again.
 
 The build needs a C compiler and Python's headers (as any extension module); without them it fails
-once, leaves the reason in ``kfcal-aot.failed`` and runs keep numba's kernels.  ``KFCAL_AOT=0``
+once, leaves the reason in ``kfcal-aot-*.failed`` and runs keep numba's kernels.  ``KFCAL_AOT=0``
 turns the module off (neither loaded nor built), as does ``NUMBA_DISABLE_JIT=1``.
 """
 from __future__ import annotations
@@ -21,11 +21,26 @@ import sys
 import time
 
 ENV = "KFCAL_AOT"
-MANIFEST = "kfcal-aot.json"
-FAILED = "kfcal-aot.failed"
 LOCK = "kfcal-aot.lock"
 BUILD_S = 15.0  # wall seconds of a build on the bench machine (one core), for the line that says so
 FORMAT = 1  # the manifest's layout
+
+
+def _key() -> str:
+    """This environment's (Python prefix and kfcal's folder): environments sharing a cache folder (a
+    per-user one) keep a manifest each instead of rebuilding over each other's."""
+    import zlib
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    return f"{zlib.crc32(f'{sys.prefix}|{here}'.encode()):08x}"
+
+
+def manifest_name() -> str:
+    return f"kfcal-aot-{_key()}.json"
+
+
+def failed_name() -> str:
+    return f"kfcal-aot-{_key()}.failed"
 
 
 def enabled() -> bool:
@@ -57,7 +72,7 @@ def _sources() -> dict:
 
 def _read_manifest(d: str) -> dict | None:
     try:
-        with open(os.path.join(d, MANIFEST), encoding="utf-8") as f:
+        with open(os.path.join(d, manifest_name()), encoding="utf-8") as f:
             m = json.load(f)
     except (OSError, ValueError):
         return None
@@ -96,7 +111,7 @@ def failed(d: str | None = None) -> str | None:
     """Why the last build failed (None: it did not, or its sources changed since: an upgrade or an
     edit is worth another try; the same sources are not)."""
     try:
-        with open(os.path.join(d or folder(), FAILED), encoding="utf-8") as f:
+        with open(os.path.join(d or folder(), failed_name()), encoding="utf-8") as f:
             why, _, m = f.read().partition("\n")
         return why if _unchanged(json.loads(m)) else None
     except (OSError, ValueError, AttributeError):
@@ -171,7 +186,7 @@ def build(d: str | None = None) -> str:
         old = _read_manifest(d)
         from kfcal.sequences.writer import atomic_open
 
-        with atomic_open(os.path.join(d, MANIFEST)) as f:
+        with atomic_open(os.path.join(d, manifest_name())) as f:
             json.dump({"format": FORMAT, "module": name, "python": sys.version, "platform": sys.platform,
                        "files": _sources()}, f, indent=1)
         if old and old.get("module") != name:  # the module it replaces (a process may have it loaded:
@@ -180,7 +195,7 @@ def build(d: str | None = None) -> str:
             except OSError:
                 pass
         try:
-            os.remove(os.path.join(d, FAILED))
+            os.remove(os.path.join(d, failed_name()))
         except OSError:
             pass
         return os.path.join(d, name)
@@ -250,7 +265,7 @@ def _main() -> int:
 
         try:
             m = {"format": FORMAT, "python": sys.version, "platform": sys.platform, "files": _sources()}
-            with atomic_open(os.path.join(d, FAILED)) as f:
+            with atomic_open(os.path.join(d, failed_name())) as f:
                 f.write(f"{type(e).__name__}: {e}".replace("\n", " ") + "\n" + json.dumps(m) + "\n")
         except OSError:
             pass

@@ -261,7 +261,7 @@ def _startup(d: Path, repeat: int) -> list[dict]:
                 if aot.current(cache) is None:
                     raise RuntimeError(f"the kernels' ahead-of-time build failed: {aot.failed(cache)}")
                 times["aot_build"].append(time.perf_counter() - t)
-            for what, extra in (("start_warm_numba", {aot.ENV: "0"}), ("start_warm", {})):
+            for what, extra in (("start_warm_numba", {aot.ENV: "0"}),) * aot.enabled() + (("start_warm", {}),):
                 t = time.perf_counter()
                 subprocess.run(cmd, check=True, capture_output=True, env={**env, **extra})
                 times[what].append(time.perf_counter() - t)
@@ -430,7 +430,6 @@ def main(argv=None) -> int:
         print(_make_log(float(a.make[0]), float(a.make[1]), Path(a.make[2]), a.make_formats))
         return 0
     rows = []
-    ensure_built(os.environ)
     print(f"{'what':18s} {'rate Hz':>8s} {'samples':>10s} {'median s':>9s} {'samples/s':>11s} {'peak MB':>8s}")
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     if a.kernels:
@@ -439,6 +438,7 @@ def main(argv=None) -> int:
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1))
         return 0
+    ensure_built(env)
     # the grid, then the speed issue's headline log (1 kHz, 48 rotations with 30 s rests: 1.9 M samples,
     # end to end against the filterpy loop side by side), then --follow's memory on two log lengths
     cases = [(rate, n, a.what) for rate in a.rates for n in a.sizes]

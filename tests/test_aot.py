@@ -11,12 +11,13 @@ from pathlib import Path
 import pytest
 
 from conftest import run_cli
+from kfcal import aot
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the ahead-of-time build is POSIX-only")
 
 
-def _env(cache: Path, aot: str = "1") -> dict:
-    return {**os.environ, "NUMBA_CACHE_DIR": str(cache), "KFCAL_AOT": aot, "PYTHONWARNINGS": "ignore"}
+def _env(cache: Path, on: str = "1") -> dict:
+    return {**os.environ, "NUMBA_CACHE_DIR": str(cache), "KFCAL_AOT": on, "PYTHONWARNINGS": "ignore"}
 
 
 def _py(code: str, env: dict, cwd: Path) -> str:
@@ -40,10 +41,10 @@ def built(tmp_path_factory):
     deadline = time.time() + 300
     while True:  # the builder starts as the run ends: until it holds its lock, no build is running
         ok, path = _py(code, _env(cache), tmp).split()
-        if path != "None" or time.time() > deadline or (cache / "kfcal-aot.failed").exists():
+        if path != "None" or time.time() > deadline or (cache / aot.failed_name()).exists():
             break
         time.sleep(0.5)
-    assert path != "None", (cache / "kfcal-aot.failed").read_text() if (cache / "kfcal-aot.failed").exists() else ""
+    assert path != "None", (cache / aot.failed_name()).read_text() if (cache / aot.failed_name()).exists() else ""
     return {"tmp": tmp, "data": data, "cache": cache, "cmd": cmd, "module": Path(path)}
 
 
@@ -85,27 +86,25 @@ def test_a_stale_or_failed_build_is_not_used(built, tmp_path):
     loaded; a failed build is not retried while its sources are the same."""
     import shutil
 
-    from kfcal import aot
-
     d = tmp_path / "copy"
     shutil.copytree(built["cache"], d, ignore=shutil.ignore_patterns("*.lock"))
     assert aot.current(str(d)) == str(d / built["module"].name)
-    m = json.loads((d / aot.MANIFEST).read_text())
+    m = json.loads((d / aot.manifest_name()).read_text())
     f0 = next(iter(m["files"]))
     m["files"][f0][0] += 1  # as if that file had been edited since the build
-    (d / aot.MANIFEST).write_text(json.dumps(m))
+    (d / aot.manifest_name()).write_text(json.dumps(m))
     assert aot.current(str(d)) is None
     m["files"][f0][0] -= 1
-    (d / aot.MANIFEST).write_text(json.dumps(m))
+    (d / aot.manifest_name()).write_text(json.dumps(m))
     assert aot.current(str(d)) is not None
     # a failure, recorded with the sources it was for
-    (d / aot.FAILED).write_text("CompileError: no compiler\n" + json.dumps(m) + "\n")
+    (d / aot.failed_name()).write_text("CompileError: no compiler\n" + json.dumps(m) + "\n")
     assert aot.failed(str(d)) == "CompileError: no compiler"
     m["files"][f0][1] += 1
-    (d / aot.FAILED).write_text("CompileError: no compiler\n" + json.dumps(m) + "\n")
+    (d / aot.failed_name()).write_text("CompileError: no compiler\n" + json.dumps(m) + "\n")
     assert aot.failed(str(d)) is None  # its sources changed: worth another try
     p = subprocess.run([sys.executable, "-c", "import kfcal.models.jit as j; print(j.AOT_PATH)"], capture_output=True,
-                       text=True, env=_env(d, aot="0"), cwd=tmp_path)
+                       text=True, env=_env(d, on="0"), cwd=tmp_path)
     assert p.stdout.strip() == "None"  # KFCAL_AOT=0: not loaded
 
 

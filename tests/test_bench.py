@@ -1,5 +1,8 @@
 """The benchmark script runs as a user runs it (timings are its output, not asserted here)."""
 import json
+import os
+import subprocess
+import sys
 
 from conftest import run_cli
 
@@ -28,11 +31,17 @@ def test_bench_start_rows_and_kernel_costs(tmp_path):
     d = tmp_path / "log"
     run_cli("simulate", d, "--scheme", "24-position", "--static", "6", "--rate", "50", "--seed", "3")
     out = tmp_path / "start.json"
-    p = run_cli("bench", "--kernels", "--startup-log", d, "--repeat", "1", "--json", out)
+    # with the ahead-of-time build on (a user's default; the suite runs with it off)
+    p = subprocess.run([sys.executable, "-m", "kfcal", "bench", "--kernels", "--startup-log", str(d), "--repeat", "1",
+                        "--json", str(out)], capture_output=True, text=True, env={**os.environ, "KFCAL_AOT": "1"},
+                       timeout=900)
+    assert p.returncode == 0, p.stdout + p.stderr
     rows = {r["what"]: r for r in json.loads(out.read_text())}
-    assert set(rows) == {"start_cold", "start_warm", "compile"}, p.stdout
+    assert set(rows) == {"start_cold", "aot_build", "start_warm", "start_warm_numba", "compile"}, p.stdout
     assert rows["start_cold"]["samples"] == rows["start_warm"]["samples"] > 10000
     assert rows["start_cold"]["median_s"] > rows["start_warm"]["median_s"] > 0  # the cold one compiles
+    assert rows["start_cold"]["median_s"] > rows["start_warm_numba"]["median_s"] > 0
+    assert rows["aot_build"]["median_s"] > 0
     comp = rows["compile"]
     assert set(STAGES) <= set(comp["stages"]) and all(comp["stages"][s] > 0 for s in STAGES)
     for s, ks in STAGES.items():
