@@ -175,10 +175,9 @@ def _stamp() -> str:
 
 
 def _stamp_path() -> str:
-    """Beside the kernels: the cache folder, or (numba's default, beside the code) kfcal's __pycache__."""
-    from .cachedir import kernel_cache_dir
+    from .aot import folder
 
-    return os.path.join(kernel_cache_dir() or os.path.join(os.path.dirname(__file__), "__pycache__"), STAMP_NAME)
+    return os.path.join(folder(), STAMP_NAME)  # beside the kernels
 
 
 def write_stamp() -> None:

@@ -26,6 +26,15 @@ def _py(code: str, env: dict, cwd: Path) -> str:
     return p.stdout
 
 
+def _imported(stderr: str) -> set:
+    """The modules a ``python -X importtime`` process imported."""
+    return {line.rsplit("|", 1)[-1].strip() for line in stderr.splitlines() if line.startswith("import time:")}
+
+
+def _numba(modules: set) -> set:
+    return {m for m in modules if m.split(".")[0] in ("numba", "llvmlite")}
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """A user's first run with an empty kernel cache (numba compiles), and the build it starts."""
@@ -53,8 +62,8 @@ def test_the_next_run_loads_the_built_kernels_without_numba_and_agrees_to_the_bi
     second = subprocess.run([sys.executable, "-X", "importtime", *built["cmd"][1:], "-o", str(tmp / "aot.json")],
                             capture_output=True, text=True, env=_env(cache), cwd=tmp, timeout=600)
     assert second.returncode == 0, second.stdout + second.stderr
-    imported = {line.rsplit("|", 1)[-1].strip() for line in second.stderr.splitlines() if line.startswith("import time:")}
-    assert "kfcal.sequences.csvfast" in imported and not {m for m in imported if m.split(".")[0] in ("numba", "llvmlite")}
+    imported = _imported(second.stderr)
+    assert "kfcal.sequences.csvfast" in imported and not _numba(imported)
     assert "compiling kernels" not in second.stderr and "building the kernels" not in second.stderr
     r_jit, r_aot = (json.loads((tmp / f).read_text()) for f in ("jit.json", "aot.json"))
     assert set(r_aot) == set(r_jit) and "covariance" in r_aot
@@ -130,3 +139,14 @@ def test_kernel_argument_types_are_read_as_written():
     for bad in ("f4", "u1", "c16[:]"):
         with pytest.raises(ValueError):
             parse_types(bad)
+
+
+def test_a_followed_run_and_the_other_commands_need_no_numba_either(built):
+    """--early-stop follows the file (the follower's warm-up calls every kernel with a run's types):
+    the built kernels serve it, nothing falls back to numba."""
+    tmp, data = built["tmp"], built["data"]
+    for args in (["--early-stop", "-o", str(tmp / "es.json")], ["--method", "batch", "-o", str(tmp / "b.json")]):
+        p = subprocess.run([sys.executable, "-X", "importtime", *built["cmd"][1:], *args], capture_output=True,
+                           text=True, env=_env(built["cache"]), cwd=tmp, timeout=600)
+        assert p.returncode == 0, p.stdout + p.stderr
+        assert "kfcal.sequences.csvfast" in _imported(p.stderr) and not _numba(_imported(p.stderr)), args
