@@ -54,7 +54,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     log_ = prep.log
     if log_.time_base.get("warning"):
         warnings.append("time base: " + log_.time_base["warning"])
-    log_info = {"path": log_.path, "sha256": log_.digest, "samples": len(log_), "rate_hz": log_.rate_hz,
+    log_info = {"path": log_.path, "sha256": log_.sha256(), "samples": len(log_), "rate_hz": log_.rate_hz,
                 "form": log_.form, "format": log_.log_format or "in memory", "time_base": log_.time_base}
     trange = log_.temperature_range()
     if trange is not None:

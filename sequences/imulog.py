@@ -41,6 +41,7 @@ class ImuLog:
     quanta: np.ndarray | None = None  # (6,) output quanta [gyro, accel] in increments, 0: none (spikes.py)
     log_format: str = ""  # where the format came from
     pauses: list = field(default_factory=list)  # (t0 s, t1 s, deg from the nearest position): rests in moves
+    digest_future: object = field(default=None, repr=False, compare=False)  # the hash still running (filehash)
 
     def __post_init__(self):
         if self.temperature is not None and self.temps is None:  # a log made in memory
@@ -51,6 +52,23 @@ class ImuLog:
 
     def __len__(self) -> int:
         return len(self.t)
+
+    def sha256(self) -> str:
+        """The file's SHA-256 (hex; "" for a log made in memory), waiting for its hash if that is still
+        running: it runs beside the filter, at low priority (:func:`kfcal.sequences.filehash.file_digest`)."""
+        if self.digest_future is not None:
+            try:
+                self.digest = self.digest_future.result()
+            except OSError as e:
+                from kfcal.models.errors import KfcalError
+
+                raise KfcalError(f"cannot read: {e.strerror}", path=self.path) from None
+            self.digest_future = None
+        return self.digest
+
+    def __getstate__(self):  # a Future does not pickle: its digest does
+        self.sha256()
+        return self.__dict__
 
     @property
     def rate_hz(self) -> float:
@@ -198,9 +216,11 @@ class SampleBuffer:
         r = self.rows[:self.n]
         return r[:, 0], r[:, 1:4], r[:, 4:7]
 
-    def log(self, cleaner, form: str, path: str, digest: str, source: str = "") -> ImuLog:
-        """An ImuLog of the rows (views), with what the cleaner knows of them."""
+    def log(self, cleaner, form: str, path: str, digest, source: str = "") -> ImuLog:
+        """An ImuLog of the rows (views), with what the cleaner knows of them; ``digest``: the file's
+        SHA-256 (hex) or a Future of it."""
         t, g, a = self.arrays()
-        return ImuLog(t, cleaner.dt, g, a, form, path, digest, cleaner.faults, cleaner.gaps,
+        done = isinstance(digest, str)
+        return ImuLog(t, cleaner.dt, g, a, form, path, digest if done else "", cleaner.faults, cleaner.gaps,
                       self.rows[:self.n, 7] if self.width > 7 else None, cleaner.time_base, cleaner.temps,
-                      getattr(cleaner, "quanta", None), source)
+                      getattr(cleaner, "quanta", None), source, digest_future=None if done else digest)

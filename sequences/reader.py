@@ -201,19 +201,15 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
             else:
                 cleaner.faults["truncated_last_line"] = 1
         out.commit(cleaner.clean_into(out.reserve(0)[:0], lines + 1, out, final=True))
-        try:
-            sha = digest.result()
-        except OSError as e:
-            _fail(f"cannot read: {e.strerror}", spath)
     if out.n == 0:
         _fail("the file has a header but no samples" if fmt.header else "the file has no samples", spath,
               lines + 1)
     if out.n < 2:
         _fail("fewer than two valid samples", spath)
-    return finish_log(out, cleaner, fmt, spath, sha)
+    return finish_log(out, cleaner, fmt, spath, digest)  # the hash may still run: ImuLog.sha256
 
 
-def finish_log(out: SampleBuffer, cleaner: RowCleaner, fmt: LogFormat, path: str, sha: str) -> ImuLog:
+def finish_log(out: SampleBuffer, cleaner: RowCleaner, fmt: LogFormat, path: str, sha) -> ImuLog:
     """The read samples as a log: the final time base applied (rates rescaled to it), the outputs'
     quanta found."""
     from .spikes import output_quanta

@@ -1,4 +1,6 @@
 """Schemes, sequence files, log readers, static detection and matching."""
+import hashlib
+
 import numpy as np
 import pytest
 
@@ -84,7 +86,7 @@ def test_csv_roundtrip_both_forms(tmp_path, short_sim, form):
     assert back.form == form and len(back) == len(log)
     np.testing.assert_allclose(back.dtheta, log.dtheta, rtol=1e-12, atol=1e-20)
     np.testing.assert_allclose(back.dvel, log.dvel, rtol=1e-12, atol=1e-20)
-    assert back.digest and not back.faults
+    assert back.sha256() == hashlib.sha256(f.read_bytes()).hexdigest() and not back.faults
 
 
 def test_static_detection_matches_truth(short_sim):
