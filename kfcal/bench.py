@@ -258,10 +258,14 @@ def _startup(d: Path, repeat: int) -> list[dict]:
                 t = time.perf_counter()  # the build starts as the cold run ends
                 while aot.current(cache) is None and aot.failed(cache) is None and time.perf_counter() - t < 600:
                     time.sleep(0.1)
-                if aot.current(cache) is None:
-                    raise RuntimeError(f"the kernels' ahead-of-time build failed: {aot.failed(cache)}")
-                times["aot_build"].append(time.perf_counter() - t)
-            for what, extra in (("start_warm_numba", {aot.ENV: "0"}),) * aot.enabled() + (("start_warm", {}),):
+                built = aot.current(cache) is not None
+                if built:
+                    times["aot_build"].append(time.perf_counter() - t)
+                else:  # start_warm is numba's then
+                    print(f"the kernels' ahead-of-time build failed: {aot.failed(cache)}", file=sys.stderr)
+            else:
+                built = False
+            for what, extra in (("start_warm_numba", {aot.ENV: "0"}),) * built + (("start_warm", {}),):
                 t = time.perf_counter()
                 subprocess.run(cmd, check=True, capture_output=True, env={**env, **extra})
                 times[what].append(time.perf_counter() - t)

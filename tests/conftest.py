@@ -69,3 +69,13 @@ def demo_truth():
 
 def rng(seed=0):
     return np.random.default_rng(seed)
+
+
+def can_build_extensions() -> bool:
+    """A C compiler and Python's headers: what the kernels' ahead-of-time build needs (kfcal.aot)."""
+    import shutil
+    import sysconfig
+
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    return shutil.which(cc) is not None and Path(sysconfig.get_paths()["include"], "Python.h").exists()
+

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from conftest import can_build_extensions, run_cli
 from kfcal import aot
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the ahead-of-time build is POSIX-only")
@@ -37,6 +37,8 @@ def _numba(modules: set) -> set:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
+    if not can_build_extensions():
+        pytest.skip("no C compiler or Python headers here: runs keep numba's kernels")
     """A user's first run with an empty kernel cache (numba compiles), and the build it starts."""
     tmp = tmp_path_factory.mktemp("aot")
     data, cache = tmp / "data", tmp / "cache"

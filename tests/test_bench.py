@@ -4,7 +4,7 @@ import os
 import subprocess
 import sys
 
-from conftest import run_cli
+from conftest import can_build_extensions, run_cli
 
 
 def test_bench_runs_and_reports_each_case(tmp_path):
@@ -37,11 +37,13 @@ def test_bench_start_rows_and_kernel_costs(tmp_path):
                        timeout=900)
     assert p.returncode == 0, p.stdout + p.stderr
     rows = {r["what"]: r for r in json.loads(out.read_text())}
-    assert set(rows) == {"start_cold", "aot_build", "start_warm", "start_warm_numba", "compile"}, p.stdout
+    built = {"aot_build", "start_warm_numba"} if can_build_extensions() else set()  # else the build fails: said
+    assert set(rows) == {"start_cold", "start_warm", "compile"} | built, p.stdout
     assert rows["start_cold"]["samples"] == rows["start_warm"]["samples"] > 10000
     assert rows["start_cold"]["median_s"] > rows["start_warm"]["median_s"] > 0  # the cold one compiles
-    assert rows["start_cold"]["median_s"] > rows["start_warm_numba"]["median_s"] > 0
-    assert rows["aot_build"]["median_s"] > 0
+    if built:
+        assert rows["start_cold"]["median_s"] > rows["start_warm_numba"]["median_s"] > 0
+        assert rows["aot_build"]["median_s"] > 0
     comp = rows["compile"]
     assert set(STAGES) <= set(comp["stages"]) and all(comp["stages"][s] > 0 for s in STAGES)
     for s, ks in STAGES.items():
