@@ -233,22 +233,26 @@ def spawn_build():
     import subprocess
 
     try:
-        return subprocess.Popen([sys.executable, "-c", "import kfcal.aot as m; m._main()"], stdin=subprocess.DEVNULL,
+        return subprocess.Popen(builder_command(), stdin=subprocess.DEVNULL,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
                                 env={**os.environ, ENV: "0"})  # the builder runs numba's kernels
     except OSError:
         return None
 
 
-def wait_for_build(timeout_s: float = 300.0, d: str | None = None) -> bool:
-    """Wait while a build holds the lock; True when none is running any more."""
+def wait_for(d: str | None = None, timeout_s: float = 600.0) -> str | None:
+    """After a build was started: wait until its module is current (returns its path) or it failed,
+    or ``timeout_s`` passed (None)."""
     d = d or folder()
     t_end = time.monotonic() + timeout_s
-    while _building(d):
-        if time.monotonic() > t_end:
-            return False
-        time.sleep(0.2)
-    return True
+    while (path := current(d)) is None and failed(d) is None and time.monotonic() < t_end:
+        time.sleep(0.1)
+    return path
+
+
+def builder_command() -> list:
+    """The builder's command line (:func:`_main`)."""
+    return [sys.executable, "-c", "import kfcal.aot as m, sys; sys.exit(m._main())"]
 
 
 def _main() -> int:

@@ -256,9 +256,7 @@ def _startup(d: Path, repeat: int) -> list[dict]:
             times["start_cold"].append(time.perf_counter() - t)
             if aot.enabled():
                 t = time.perf_counter()  # the build starts as the cold run ends
-                while aot.current(cache) is None and aot.failed(cache) is None and time.perf_counter() - t < 600:
-                    time.sleep(0.1)
-                built = aot.current(cache) is not None
+                built = aot.wait_for(cache) is not None
                 if built:
                     times["aot_build"].append(time.perf_counter() - t)
                 else:  # start_warm is numba's then
@@ -281,7 +279,7 @@ def ensure_built(env: dict) -> None:
 
     if aot.enabled() and aot.current() is None and aot.failed() is None:
         print("building the kernels ahead of time (once) ...", flush=True)
-        subprocess.run([sys.executable, "-c", "import kfcal.aot as m; m._main()"], env={**env, aot.ENV: "0"})
+        subprocess.run(aot.builder_command(), env={**env, aot.ENV: "0"})
         if aot.failed():
             print(f"  failed ({aot.failed()}): the runs below use numba's kernels")
 

@@ -5,7 +5,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -37,9 +36,9 @@ def _numba(modules: set) -> set:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
+    """A user's first run with an empty kernel cache (numba compiles), and the build it starts."""
     if not can_build_extensions():
         pytest.skip("no C compiler or Python headers here: runs keep numba's kernels")
-    """A user's first run with an empty kernel cache (numba compiles), and the build it starts."""
     tmp = tmp_path_factory.mktemp("aot")
     data, cache = tmp / "data", tmp / "cache"
     run_cli("simulate", data, "--scheme", "24-position", "--static", "6", "--rate", "50", "--seed", "4")
@@ -48,14 +47,8 @@ def built(tmp_path_factory):
                            cwd=tmp, timeout=600)
     assert first.returncode == 0, first.stdout + first.stderr
     assert "building the kernels ahead of time in the background" in first.stderr
-    code = f"import kfcal.aot as a; print(a.wait_for_build(300, {str(cache)!r}), a.current({str(cache)!r}))"
-    deadline = time.time() + 300
-    while True:  # the builder starts as the run ends: until it holds its lock, no build is running
-        ok, path = _py(code, _env(cache), tmp).split()
-        if path != "None" or time.time() > deadline or (cache / aot.failed_name()).exists():
-            break
-        time.sleep(0.5)
-    assert path != "None", (cache / aot.failed_name()).read_text() if (cache / aot.failed_name()).exists() else ""
+    path = aot.wait_for(str(cache), 300)  # the builder starts as the run ends
+    assert path is not None, aot.failed(str(cache))
     return {"tmp": tmp, "data": data, "cache": cache, "cmd": cmd, "module": Path(path)}
 
 
@@ -123,8 +116,8 @@ def test_a_build_without_a_compiler_fails_once_and_runs_go_on(tmp_path):
     """No C compiler: the build records why and is not started again; runs keep numba's kernels."""
     cache = tmp_path / "cache"
     env = {**_env(cache), "CC": str(tmp_path / "no-such-compiler")}
-    p = subprocess.run([sys.executable, "-c", "import kfcal.aot as a, sys; sys.exit(a._main())"],
-                       capture_output=True, text=True, env={**env, "KFCAL_AOT": "0"}, cwd=tmp_path, timeout=600)
+    p = subprocess.run(aot.builder_command(), capture_output=True, text=True, env={**env, "KFCAL_AOT": "0"},
+                       cwd=tmp_path, timeout=600)
     assert p.returncode == 1
     why = _py("import kfcal.aot as a; print(a.failed())", env, tmp_path)
     assert "compiler" in why.lower(), why
@@ -144,11 +137,13 @@ def test_kernel_argument_types_are_read_as_written():
 
 
 def test_a_followed_run_and_the_other_commands_need_no_numba_either(built):
-    """--early-stop follows the file (the follower's warm-up calls every kernel with a run's types):
-    the built kernels serve it, nothing falls back to numba."""
-    tmp, data = built["tmp"], built["data"]
-    for args in (["--early-stop", "-o", str(tmp / "es.json")], ["--method", "batch", "-o", str(tmp / "b.json")]):
-        p = subprocess.run([sys.executable, "-X", "importtime", *built["cmd"][1:], *args], capture_output=True,
-                           text=True, env=_env(built["cache"]), cwd=tmp, timeout=600)
+    """--early-stop follows the file (the follower's warm-up calls every kernel with a run's types),
+    the batch solver, and apply (the reader's raw rows): the built kernels serve them all."""
+    tmp, data, calibrate = built["tmp"], built["data"], built["cmd"][1:]
+    for args in ([*calibrate, "--early-stop", "-o", str(tmp / "es.json")],
+                 [*calibrate, "--method", "batch", "-o", str(tmp / "b.json")],
+                 ["-m", "kfcal", "apply", str(tmp / "jit.json"), str(data / "log.csv"), "-o", str(tmp / "c.csv")]):
+        p = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True, text=True,
+                           env=_env(built["cache"]), cwd=tmp, timeout=600)
         assert p.returncode == 0, p.stdout + p.stderr
         assert "kfcal.sequences.csvfast" in _imported(p.stderr) and not _numba(_imported(p.stderr)), args

@@ -1,10 +1,7 @@
 """The benchmark script runs as a user runs it (timings are its output, not asserted here)."""
 import json
-import os
-import subprocess
-import sys
 
-from conftest import can_build_extensions, run_cli
+from conftest import run_cli
 
 
 def test_bench_runs_and_reports_each_case(tmp_path):
@@ -31,19 +28,13 @@ def test_bench_start_rows_and_kernel_costs(tmp_path):
     d = tmp_path / "log"
     run_cli("simulate", d, "--scheme", "24-position", "--static", "6", "--rate", "50", "--seed", "3")
     out = tmp_path / "start.json"
-    # with the ahead-of-time build on (a user's default; the suite runs with it off)
-    p = subprocess.run([sys.executable, "-m", "kfcal", "bench", "--kernels", "--startup-log", str(d), "--repeat", "1",
-                        "--json", str(out)], capture_output=True, text=True, env={**os.environ, "KFCAL_AOT": "1"},
-                       timeout=900)
-    assert p.returncode == 0, p.stdout + p.stderr
+    # the suite runs with the ahead-of-time build off (tests/conftest.py): its rows are the README's
+    # measurements; tests/test_aot.py checks the build and what it gives
+    p = run_cli("bench", "--kernels", "--startup-log", d, "--repeat", "1", "--json", out)
     rows = {r["what"]: r for r in json.loads(out.read_text())}
-    built = {"aot_build", "start_warm_numba"} if can_build_extensions() else set()  # else the build fails: said
-    assert set(rows) == {"start_cold", "start_warm", "compile"} | built, p.stdout
+    assert set(rows) == {"start_cold", "start_warm", "compile"}, p.stdout
     assert rows["start_cold"]["samples"] == rows["start_warm"]["samples"] > 10000
     assert rows["start_cold"]["median_s"] > rows["start_warm"]["median_s"] > 0  # the cold one compiles
-    if built:
-        assert rows["start_cold"]["median_s"] > rows["start_warm_numba"]["median_s"] > 0
-        assert rows["aot_build"]["median_s"] > 0
     comp = rows["compile"]
     assert set(STAGES) <= set(comp["stages"]) and all(comp["stages"][s] > 0 for s in STAGES)
     for s, ks in STAGES.items():
