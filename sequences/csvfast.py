@@ -20,7 +20,9 @@ OK, BAD_CELL, BAD_COUNT = 0, 1, 2
 _POW10 = np.array([10.0**k for k in range(23)])
 
 
-_WORDS = np.frombuffer(b"naninfinity", dtype=np.uint8)  # "nan" is [0:3], "infinity" [3:11] ("inf" its start)
+# "nan" is [0:3], "infinity" [3:11] ("inf" its start); writable, as kfcal.aot's build types it (a
+# read-only one is another signature to numba: the build would compile the parser once more)
+_WORDS = np.frombuffer(b"naninfinity", dtype=np.uint8).copy()
 
 
 @kernel("u1[::1] f8[:, ::1] f8[::1] u1[::1] i8 i8 i8[::1] f8[::1]", cache=True, nogil=True)
