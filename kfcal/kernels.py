@@ -52,13 +52,16 @@ STAGES: dict[str, tuple[Kernel, ...]] = {
              Kernel("kfcal.sequences.clean", "_scan", 0.45)),
     # no kernel has a slice assignment: numba 0.68 compiles its message for a shape mismatch (1.8 s) in
     # the first kernel that has one
-    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.45), Kernel("kfcal.sequences.static", "_still_runs", 0.4),
-               Kernel("kfcal.sequences.static", "block_sums", 0.4)),
+    "detect": (Kernel("kfcal.sequences.spikes", "_flag", 0.45), Kernel("kfcal.sequences.static", "_still_runs", 0.4)),
     "propagate": (Kernel("kfcal.models.attitude", "_kernel", 1.1),),
+    "blocks": (Kernel("kfcal.sequences.static", "block_sums", 0.4),),
     "update": (Kernel("kfcal.restupdate", "rest_update", 1.0), Kernel("kfcal.restupdate", "kalman_update", 0.55)),
 }
-RUN_STAGES = ("read", "detect", "propagate", "update")  # a whole-file filter run
-AHEAD = ("propagate", "update")  # compiled by the helper: not needed before the rests are found
+RUN_STAGES = ("read", "detect", "propagate", "blocks", "update")  # a whole-file filter run
+# compiled by the helper, in this order: not needed before the rests are found.  The rest blocks' sums
+# (matching, the plan) are the helper's too: the two halves of a first run then take about as long
+# (`kfcal bench --kernels`, 20:21: read and detect 3.3 s of CPU here, the helper's three 3.3 s)
+AHEAD = ("propagate", "blocks", "update")
 
 
 def announce(line: str) -> None:
@@ -271,12 +274,20 @@ def _warm_detect():
     import numpy as np
 
     from kfcal.sequences.spikes import repair_spikes
-    from kfcal.sequences.static import _still_runs, block_sums
+    from kfcal.sequences.static import _still_runs
 
     log = _log()
     _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
-    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
     repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
+
+
+def _warm_blocks():
+    import numpy as np
+
+    from kfcal.sequences.static import block_sums
+
+    log = _log()
+    block_sums(log.dvel, log.dtheta, np.array([0, 10]), np.zeros(6), np.ones(6))
 
 
 def _warm_propagate():
@@ -300,7 +311,8 @@ def _warm_update():
     update_with_S(np.zeros(n), np.eye(n), np.ones((3, 2)), np.arange(2), np.zeros(3), np.eye(3))
 
 
-WARM_UPS = {"read": _warm_read, "detect": _warm_detect, "propagate": _warm_propagate, "update": _warm_update}
+WARM_UPS = {"read": _warm_read, "detect": _warm_detect, "propagate": _warm_propagate, "blocks": _warm_blocks,
+            "update": _warm_update}
 
 
 def warm_up(stages, say=None) -> float:

@@ -86,6 +86,7 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
     rests = detect_static(log, seq.site.gravity_mps2, opts.static)
     kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
+    kernels.ready("blocks")  # the rests' sums, the helper's next
     intervals = drop_pauses(log, seq, rests, opts.static, auto=opts.auto_positions, chain=chain)
     if opts.auto_positions:
         if not intervals:
