@@ -264,7 +264,7 @@ def _main() -> int:
     d = folder()
     try:
         build(d)
-    except BaseException as e:  # recorded, not retried for these sources (see failed)
+    except Exception as e:  # recorded, not retried for these sources (see failed); an interrupt is not a failure
         from kfcal.sequences.writer import atomic_open
 
         try:
