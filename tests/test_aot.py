@@ -12,7 +12,7 @@ import pytest
 from conftest import can_build_extensions, run_cli
 from kfcal import aot
 
-pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the ahead-of-time build is POSIX-only")
+posix = pytest.mark.skipif(sys.platform == "win32", reason="the ahead-of-time build is POSIX-only (fcntl locks)")
 
 
 def _env(cache: Path, on: str = "1") -> dict:
@@ -37,6 +37,8 @@ def _numba(modules: set) -> set:
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """A user's first run with an empty kernel cache (numba compiles), and the build it starts."""
+    if sys.platform == "win32":
+        pytest.skip("the ahead-of-time build is POSIX-only (fcntl locks): runs keep numba's kernels")
     if not can_build_extensions():
         pytest.skip("no C compiler or Python headers here: runs keep numba's kernels")
     tmp = tmp_path_factory.mktemp("aot")
@@ -112,6 +114,7 @@ def test_a_stale_or_failed_build_is_not_used(built, tmp_path):
     assert p.stdout.strip() == "None"  # KFCAL_AOT=0: not loaded
 
 
+@posix
 def test_a_build_without_a_compiler_fails_once_and_runs_go_on(tmp_path):
     """No C compiler: the build records why and is not started again; runs keep numba's kernels."""
     cache = tmp_path / "cache"
