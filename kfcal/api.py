@@ -14,7 +14,6 @@ from kfcal.sequences.simulate import SimConfig, simulate_log
 
 from kfcal.models.errors import KfcalError
 
-from . import state
 from .outcome import make_result
 from .progress import show_position, viewer_hooks
 from .result import CalibrationResult
@@ -101,9 +100,9 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     if method == "batch":
         from .batch import solve_batch
 
-        theta0, sigma0, fixed = prior(model, opts.prior)
+        theta0, sigma0, fixed = prior(model, opts.prior, prep.layout)
         theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
-                                       prior_cov=prior_covariance(model, opts.prior))
+                                       prior_cov=prior_covariance(model, opts.prior, prep.layout))
         return make_result(prep, theta, cov, stats, [info], model, method, batch=info, fixture=opts.prior)
-    return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, model, method,
+    return make_result(prep, eng.theta, eng.P[eng.layout.par, eng.layout.par].copy(), stats, passes, model, method,
                        fixture=opts.prior)

@@ -16,11 +16,10 @@ from types import SimpleNamespace
 import numpy as np
 
 from kfcal.models import params
-from kfcal.models.contact import position_attitude_jacobian
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3
 
-from . import state
+from .events import Move, RestBlock
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
 from .plan import merge_rests
@@ -37,6 +36,8 @@ class BatchProblem:
 
     def __init__(self, prep, theta0, sigma0, fixed, outliers=None, prior_cov=None):
         self.prep, self.theta0, self.sigma0, self.fixed = prep, theta0, sigma0, fixed
+        self.layout = prep.layout
+        self.fixture = prep.seq.fixture(self.layout.params)
         self.free = np.flatnonzero(~fixed)
         # the prior's whitening (display units): diag(1/sigma0), or L^-1 of a full prior covariance L L^T
         if prior_cov is None:
@@ -56,15 +57,15 @@ class BatchProblem:
         # each position's rest as one block, as the filter's final passes take it: the same information
         # for white noise, and the right one for a bounded (quantization, dither) part, which enters a
         # rest at its two ends, not at every block's
-        self.blocks = [e[1] for e in merge_rests(ev, rejected) if e[0] == "static"]
+        self.blocks = [e for e in merge_rests(ev, rejected) if isinstance(e, RestBlock)]
         self.placed = np.ones(self.P, bool)  # positions whose placement prior holds
         if outliers is not None:
             self.placed[list(outliers.contacts)] = False
-        self.moves = [(e[1], e[2], e[3]) for e in ev if e[0] == "move"]
+        self.moves = [(e.i0, e.i1, e.position) for e in ev if isinstance(e, Move)]
 
     def theta_of(self, u):
         th = self.theta0.copy()
-        th[self.free] = params.to_si(np.zeros(params.N_PARAMS))[self.free] + u[:self.nf] * params.SCALE[self.free]
+        th[self.free] = u[:self.nf] * self.layout.params.scale[self.free]
         th[self.fixed] = self.theta0[self.fixed]
         return th
 
@@ -99,12 +100,11 @@ class BatchProblem:
         prep, nf, P = self.prep, self.nf, self.P
         th = self.theta_of(u)
         eps = u[nf:].reshape(P, 3)
-        site = prep.seq.site
         rows_r, rows_J = [], []
         # prior on free parameters
         J = np.zeros((nf, self.n))
         J[:, :nf] = self.prior_white
-        rows_r.append(self.prior_white @ params.from_si(th - self.theta0)[self.free])
+        rows_r.append(self.prior_white @ self.layout.params.from_si(th - self.theta0)[self.free])
         rows_J.append(J)
         # placement prior, at the positions whose contact is not an outlier
         k = np.flatnonzero(np.repeat(self.placed, 3))
@@ -114,9 +114,10 @@ class BatchProblem:
         rows_J.append(J)
         # attitude of each position and d(attitude) as a left perturbation (arcsec) per unknown
         C, dC = [], []
-        scale_par = params.SCALE[self.free] / ARC
-        for p, (a, b) in enumerate(prep.seq.positions):
-            Cc, Gamma = position_attitude_jacobian(th, site.heading_rad, a, b)
+        L = self.layout
+        scale_par = L.params.scale[self.free] / ARC
+        for p, q in enumerate(self.fixture.positions):
+            Cc, Gamma = self.fixture.attitude_jacobian(th, q)
             E = exp_so3(eps[p] * ARC)
             C.append(E @ Cc)
             D = np.zeros((3, self.n))
@@ -130,25 +131,26 @@ class BatchProblem:
             var_a, var_g = prep.noise.rest_var(T)
             for sensor, ref, z, var in (("accel", self.g_n, blk.accel_mean, var_a),
                                         ("gyro", self.w_ie, blk.gyro_mean, var_g)):
-                m = StaticMeasurement(sensor, ref, C[blk.position], th, z, np.diag(var))
+                m = StaticMeasurement(L, sensor, ref, C[blk.position], th, z, np.diag(var))
                 w = 1.0 / np.sqrt(np.diag(m.R))
                 h, H = m.linearize()  # at the block's attitude and th (x = 0)
-                Jb = H[:, state.ATT] @ dC[blk.position]
-                Jb[:, :nf] += H[:, state.PAR][:, self.free]
+                Jb = H[:, L.att] @ dC[blk.position]
+                Jb[:, :nf] += H[:, L.par][:, self.free]
                 rows_r.append((h - m.z) * w)
                 rows_J.append(Jb * w[:, None])
         # moves: integrated gyro against the geometry
-        scale_g = params.SCALE[params.GYRO_TRIAD] / ARC
+        gyro = L.params.triad("gyro")
+        scale_g = L.params.scale[gyro] / ARC
         col_of = {int(j): k for k, j in enumerate(self.free)}
         ahead = prefetch([(i0, i1, prep.log.dtheta[i0:i1]) for i0, i1, _ in self.moves], dt, th,
-                         prep.noise.move_psd)
+                         prep.noise.move_psd, gyro)
         for i0, i1, p in self.moves:
             C_end, A, G, Q = compose(ahead[i0, i1].result(), i1 - i0, dt, C[p - 1], self.w_ie,
                                      prep.noise.gyro_angle_var)  # as the filter's moves
             r = log_so3(C[p] @ C_end.T) / ARC
             Jm = jac_left_inv(r * ARC) @ dC[p] - jac_right_inv(r * ARC) @ (A @ dC[p - 1])
             Gs = G * scale_g
-            for k, j in enumerate(range(params.GYRO_TRIAD.start, params.GYRO_TRIAD.stop)):
+            for k, j in enumerate(gyro):
                 if j in col_of:
                     Jm[:, col_of[j]] -= jac_right_inv(r * ARC) @ Gs[:, k]
             L = np.linalg.cholesky(np.linalg.inv(Q / ARC**2))  # whitening: L^T r
@@ -204,7 +206,7 @@ def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, st
 
     u0 = np.zeros(prob.n)
     if u0_theta is not None:
-        u0[:prob.nf] = params.from_si(u0_theta)[prob.free]
+        u0[:prob.nf] = prob.layout.params.from_si(u0_theta)[prob.free]
     if steps is not None:  # the residuals after the last step from its linearisation: second order
         x = u0
         for _ in range(steps):
@@ -219,7 +221,7 @@ def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, st
                             ftol=1e-15, gtol=1e-15, max_nfev=200)
         r, J = both(sol.x)
     cov_u = np.linalg.inv(J.T @ J)
-    cov = np.zeros((params.N_PARAMS, params.N_PARAMS))
+    cov = np.zeros((prob.layout.params.n,) * 2)
     cov[np.ix_(prob.free, prob.free)] = cov_u[:prob.nf, :prob.nf]
     info = {"cost": float(r @ r), "residuals": int(len(r)), "unknowns": int(prob.n), "nfev": int(sol.nfev),
             "status": int(sol.status), "success": bool(sol.success), "solver_message": str(sol.message),

@@ -89,19 +89,19 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
     import numpy as np
     from filterpy.kalman import ExtendedKalmanFilter
 
-    from kfcal.models.contact import position_attitude
     from kfcal.models.earth import omega_ie_n
 
-    from . import state
     from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine
     from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
     from .reference import ReferenceEngine
     from .runner import prior
 
     log, seq, noise = prep.log, prep.seq, prep.noise
-    t0, s0, fixed = prior("hexahedron")
-    eng = ReferenceEngine(t0, s0, fixed, theta_lin=t0.copy())
-    kf = ExtendedKalmanFilter(dim_x=state.N, dim_z=6)
+    L = prep.layout
+    fx = seq.fixture(L.params)
+    t0, s0, fixed = prior("hexahedron", layout=L)
+    eng = ReferenceEngine(L, t0, s0, fixed, theta_lin=t0.copy())
+    kf = ExtendedKalmanFilter(dim_x=L.N, dim_z=6)
     site = seq.site
     w_ie, g_n = omega_ie_n(site.latitude_rad), np.array([0.0, 0.0, site.gravity_mps2])
     Ra, Rg = np.diag(noise.accel_psd) / log.dt, np.diag(noise.gyro_psd) / log.dt
@@ -109,8 +109,8 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
     for p, iv in enumerate(prep.intervals):
         rest_of[iv.i0:iv.i1] = p
     first = prep.intervals[0].i0
-    C = position_attitude(t0, site.heading_rad, *seq.positions[0])
-    FastEngine.anchor(eng, ContactMeasurement(C, t0, site.heading_rad, *seq.positions[0], PLACEMENT_FLOOR_ARCSEC))
+    C = fx.attitude(t0, fx.positions[0])
+    FastEngine.anchor(eng, ContactMeasurement(L, fx, C, t0, fx.positions[0], PLACEMENT_FLOOR_ARCSEC))
     n = min(len(log) - first, max_samples)
     tic = time.perf_counter()
     for k in range(first, first + n):
@@ -119,13 +119,13 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
             eng.propagate(log.dtheta[k:k + 1], log.dt, w_ie, noise.gyro_psd)
             continue
         if k == prep.intervals[p].i0 and p > 0:
-            eng.update(ContactMeasurement(eng.C_nom, eng.theta_nom, site.heading_rad, *seq.positions[p], PLACEMENT_FLOOR_ARCSEC), None)
-        kf.F, kf.Q = np.eye(state.N), np.zeros((state.N, state.N))  # at rest: a predict with no motion
+            eng.update(ContactMeasurement(L, fx, eng.C_nom, eng.theta_nom, fx.positions[p], PLACEMENT_FLOOR_ARCSEC), None)
+        kf.F, kf.Q = np.eye(L.N), np.zeros((L.N, L.N))  # at rest: a predict with no motion
         kf.x, kf.P = eng.x.reshape(-1, 1), eng.P
         kf.predict()
         eng.x, eng.P = kf.x.ravel(), kf.P
-        m = RestMeasurement(StaticMeasurement("accel", g_n, eng.C_nom, eng.theta_nom, log.dvel[k] / log.dt, Ra),
-                            StaticMeasurement("gyro", w_ie, eng.C_nom, eng.theta_nom, log.dtheta[k] / log.dt, Rg))
+        m = RestMeasurement(StaticMeasurement(L, "accel", g_n, eng.C_nom, eng.theta_nom, log.dvel[k] / log.dt, Ra),
+                            StaticMeasurement(L, "gyro", w_ie, eng.C_nom, eng.theta_nom, log.dtheta[k] / log.dt, Rg))
         eng.update(m, None)
     return n, time.perf_counter() - tic
 

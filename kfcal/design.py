@@ -34,6 +34,7 @@ from kfcal.models.attitude import move_sums
 from kfcal.models.contact import position_attitude
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.errors import KfcalError
+from kfcal.models.fixtures import make_fixture
 from kfcal.models.rotations import exp_so3, exp_so3_batch, log_so3, log_so3_batch
 from kfcal.models.sensors import forward
 from kfcal.sequences.schemes import CYCLES, PRESETS, preset_positions
@@ -41,10 +42,12 @@ from kfcal.sequences.seqfile import Sequence, Site
 from kfcal.sequences.simulate import SimConfig
 from kfcal.sequences.static import StaticConfig
 
+from . import state
+from .events import Model, RestBlock
 from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine
 from .follow.earlystop import DEFAULT_TARGETS, EarlyStop
 from .measurements import ContactMeasurement
-from .plan import Noise, StaticBlock
+from .plan import Noise
 from .runner import WEAK_RATIO, prior, prior_covariance
 
 _SIM = SimConfig()
@@ -120,25 +123,38 @@ def fork(eng: FastEngine) -> FastEngine:
     return e
 
 
+_MODELS: dict = {}  # (layout, site) -> its events.Model (the cube at the site's heading)
+
+
+def _model(layout, site: Site) -> Model:
+    key = (layout, site.heading_rad, site.gravity_mps2, site.latitude_rad)
+    hit = _MODELS.get(key)
+    if hit is None:
+        hit = _MODELS[key] = Model(layout, make_fixture("hexahedron", layout.params, site.heading_rad),
+                                   np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
+    return hit
+
+
 def rest_update(eng: FastEngine, site: Site, noise: Noise, rest_s: float) -> None:
     """A rest of ``rest_s`` seconds at the engine's attitude: one block of the accelerometer and gyro
     means (R = noise density / length), the values those of the nominal (only the covariance counts)."""
-    g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    w_ie = omega_ie_n(site.latitude_rad)
+    m = _model(eng.layout, site)
     C, th = eng.C_nom, eng.theta_nom
-    blk = StaticBlock(-1, 0, 0, 0.0, 0, forward(th, "accel", C.T @ g_n), forward(th, "gyro", C.T @ w_ie))
-    var_a, var_g = noise.rest_var(rest_s)
-    eng.update_rest(g_n, w_ie, blk, np.diag(var_a), np.diag(var_g), None)
+    tix = eng.layout.params.triad
+    blk = RestBlock(-1, 0, 0, 0.0, 0, forward(th, "accel", C.T @ m.g_n, tix=tix("accel")),
+                    forward(th, "gyro", C.T @ m.omega_ie_n, tix=tix("gyro")))
+    eng.update(blk.measurement(m, C, th, *noise.rest_var(rest_s)), None)
 
 
 def contact(eng: FastEngine, site: Site, noise: Noise, q, anchor: bool = False) -> None:
     """The contact of position ``q`` (``anchor``: the attitude fixed by it alone, as at a first position)."""
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
+    m = _model(eng.layout, site)
     if anchor:
-        C = position_attitude(eng.theta_nom, site.heading_rad, *q)
-        eng.anchor(ContactMeasurement(C, eng.theta_nom, site.heading_rad, *q, placement))
+        C = m.fixture.attitude(eng.theta_nom, q)
+        eng.anchor(ContactMeasurement(m.layout, m.fixture, C, eng.theta_nom, q, placement))
     else:
-        eng.update(ContactMeasurement(eng.C_nom, eng.theta_nom, site.heading_rad, *q, placement), None)
+        eng.update(ContactMeasurement(m.layout, m.fixture, eng.C_nom, eng.theta_nom, q, placement), None)
 
 
 def rest_gain(eng: FastEngine, site: Site, noise: Noise, q, rest_s: float, idx) -> float:
@@ -184,8 +200,10 @@ class Design:
                  fixture=None, theta_lin: np.ndarray | None = None):
         self.site, self.noise, self.timing, self.model = site, noise, timing or Timing(), model
         self.timing.check()
-        self.theta0, self.sigma0, self.fixed = prior(model, fixture)
-        self.cov0 = prior_covariance(model, fixture)
+        self.layout = state.DEFAULT  # a design plans the cube's schemes (kfcal.sequences.schemes)
+        self.cube = make_fixture("hexahedron", self.layout.params, site.heading_rad)
+        self.theta0, self.sigma0, self.fixed = prior(model, fixture, self.layout)
+        self.cov0 = prior_covariance(model, fixture, self.layout)
         self.lin = self.theta0.copy() if theta_lin is None else np.asarray(theta_lin, dtype=float).copy()
         self.lin[self.fixed] = self.theta0[self.fixed]
         self.dt = 1.0 / self.timing.rate_hz
@@ -200,15 +218,16 @@ class Design:
         hit = self._moves.get((p, q))
         if hit is None:
             tm = self.timing
-            C0, C1 = (position_attitude(self.lin, self.site.heading_rad, *x) for x in (p, q))
+            C0, C1 = (self.cube.attitude(self.lin, x) for x in (p, q))
             true = nominal_move(C0, C1, max(2, int(round(tm.move_s(p, q) * tm.rate_hz))),
                                 int(round(tm.trim_s * tm.rate_hz)), self.dt, self.w_ie)
-            raw = forward(self.lin, "gyro", true, self.dt)  # what the gyros output along it
-            hit = self._moves[(p, q)] = (raw, move_sums(raw, self.dt, self.lin, self.noise.move_psd))
+            gyro = self.layout.params.triad("gyro")
+            raw = forward(self.lin, "gyro", true, self.dt, tix=gyro)  # what the gyros output along it
+            hit = self._moves[(p, q)] = (raw, move_sums(raw, self.dt, self.lin, self.noise.move_psd, gyro))
         return hit
 
     def start(self, q) -> Node:
-        eng = FastEngine(self.theta0, self.sigma0, self.fixed, theta_lin=self.lin, prior_cov=self.cov0)
+        eng = FastEngine(self.layout, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin, prior_cov=self.cov0)
         contact(eng, self.site, self.noise, q, anchor=True)
         rest_update(eng, self.site, self.noise, self.rest_s())
         t = self.timing.static_s

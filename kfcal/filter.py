@@ -14,29 +14,34 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kfcal.models import params
-from kfcal.models.contact import position_attitude
-
-from . import chi2, kernels, state
-from .measurements import ContactMeasurement
-from .plan import Noise, Plan
 from kfcal.models.attitude import compose, move_sums, prefetch
-from .restupdate import rest_update, rest_update_args, update_with_S
+from kfcal.models.earth import omega_ie_n
 
-_REST_ARGS = rest_update_args()
-_GYRO_DISPLAY = params.SCALE[params.GYRO_TRIAD] / params.ARCSEC  # G (rad per SI unit) to arcsec per state unit
+from . import chi2, kernels
+from .events import Anchor, Contact, Model, Move
+from .plan import Noise, Plan
+from .restupdate import update_with_S
 
 
-def _transition(x, P, A, Gs, Qd, g0):
-    """In place: phi <- A phi + Gs x_gyro (states 0..2 and g0..g0+11), P <- F P F^T + Q, F the identity
-    but for the attitude rows [A, Gs].  Once a move, in numpy (a kernel would cost more to compile than
-    it saves: a few ms a run)."""
-    g = slice(g0, g0 + 12)
+def transition(x, P, A, Gs, Qd, gyro_cols):
+    """In place: phi <- A phi + Gs x_gyro, P <- F P F^T + Q, F the identity but for the attitude rows
+    [A on the attitude, Gs on the gyro triad's columns ``gyro_cols``] and Q = Qd on the attitude (the
+    parameters have no process noise).  Once a move, in numpy (a kernel would cost more to compile than
+    it saves: a few ms a run); the advisor projects the covariance with it too."""
+    g = gyro_cols
     x[:3] = A @ x[:3] + Gs @ x[g]
     Pa = A @ P[:3] + Gs @ P[g]  # the attitude rows of F P
     Paa = Pa[:, :3] @ A.T + Pa[:, g] @ Gs.T + Qd  # (F P F^T)[att, att] + Q
     P[:3] = Pa
     P[:, :3] = Pa.T
     P[:3, :3] = 0.5 * (Paa + Paa.T)
+
+
+def move_blocks(layout, A, G, Q):
+    """A move's transition (:func:`kfcal.models.attitude.compose`: A, G over the gyro triad in SI, Q in
+    rad^2) in the state's units: (A, G in arcsec per state unit, Q in arcsec^2, the gyro columns)."""
+    gyro = layout.triad_cols("gyro")
+    return A, G * layout.display(gyro), Q / params.ARCSEC**2, gyro
 
 
 ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude sigma before the first anchor (replaced by it)
@@ -58,39 +63,42 @@ class FastEngine:
 
     composes_moves = True  # propagate() takes a move's move_sums, which run_plan may compute ahead
 
-    def __init__(self, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
+    def __init__(self, layout, theta_prior: np.ndarray, prior_sigma: np.ndarray, fixed: np.ndarray,
                  theta_lin: np.ndarray, prior_cov: np.ndarray | None = None):
-        """theta_prior, theta_lin: SI parameter vectors; prior_sigma: display units; fixed: held at the
-        prior (e.g. the faces of the traditional model); ``prior_cov``: the parameters' prior covariance
-        (display units) where it is not diagonal (a fixture certificate, :mod:`kfcal.fixture`)."""
+        """``layout``: the state's (:class:`kfcal.layout.Layout`); theta_prior, theta_lin: SI parameter
+        vectors; prior_sigma: display units; fixed: held at the prior (e.g. the faces of the traditional
+        model); ``prior_cov``: the parameters' prior covariance (display units) where it is not diagonal
+        (a fixture certificate, :mod:`kfcal.fixture`)."""
         kernels.ready("update")  # a first run's helper may still be compiling the updates
+        self.layout = L = layout
         self.theta_nom = np.array(theta_lin, dtype=float)
-        self.x = np.zeros(state.N)
-        self.x[state.PAR] = (theta_prior - self.theta_nom) / params.SCALE
+        self.x = np.zeros(L.N)
+        self.x[L.par] = (theta_prior - self.theta_nom) / L.params.scale
         s = np.where(fixed, 0.0, prior_sigma)
         if np.any(fixed):
             self.theta_nom[fixed] = theta_prior[fixed]
-            self.x[state.PAR][fixed] = 0.0
+            self.x[L.par][fixed] = 0.0
         self.P = np.diag(np.concatenate([[ANCHOR_SIGMA_ARCSEC] * 3, s]) ** 2)
         if prior_cov is not None:
             Pp = np.array(prior_cov, dtype=float)
             Pp[fixed, :] = 0.0
             Pp[:, fixed] = 0.0
-            self.P[state.PAR, state.PAR] = 0.5 * (Pp + Pp.T)
+            self.P[L.par, L.par] = 0.5 * (Pp + Pp.T)
         self.C_nom = np.eye(3)
 
     # -- the three operations -------------------------------------------------
-    def anchor(self, contact: "ContactMeasurement") -> None:
-        """(Re)start the attitude chain from a position's contact geometry alone.
+    def anchor(self, contact) -> None:
+        """(Re)start the attitude chain from a position's contact geometry alone (a
+        :class:`kfcal.measurements.ContactMeasurement`).
 
         With no prior on the attitude, the contact update's exact result is
         phi = H_theta x_theta + v: set it directly rather than collapsing a
         wide prior, which would cost ten digits of the covariance.
         """
         self.C_nom = contact.C_nom.copy()
-        Ht = contact.linearize()[1][:, state.PAR]  # H at x = 0 (the geometry remembered); H_phi = -I here
-        a, p = state.ATT, state.PAR
-        self.x[a] = Ht @ self.x[p] 
+        a, p = self.layout.att, self.layout.par
+        Ht = contact.linearize()[1][:, p]  # H at x = 0 (the geometry remembered); H_phi = -I here
+        self.x[a] = Ht @ self.x[p]
         self.P[a, :] = Ht @ self.P[p, :]
         self.P[:, a] = self.P[a, :].T
         self.P[a, a] = Ht @ self.P[p, p] @ Ht.T + contact.R
@@ -102,9 +110,9 @@ class FastEngine:
         ``angle_var``: the gyros' bounded angle noise, rad^2 per body axis (it enters the move's
         attitude at its two ends); ``sums``: the move's :func:`move_sums` at theta_nom, if computed ahead."""
         if sums is None:
-            sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd)
+            sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd, self.layout.params.triad("gyro"))
         C_end, A, G, Q = compose(sums, dtheta.shape[0], dt, self.C_nom, omega_ie_n, angle_var)
-        _transition(self.x, self.P, A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2, state.GYRO.start)
+        transition(self.x, self.P, *move_blocks(self.layout, A, G, Q))
         self.C_nom = C_end
 
     def innovation(self, meas):
@@ -112,7 +120,7 @@ class FastEngine:
         if hasattr(meas, "linearize"):
             h0, H = meas.linearize()
         else:
-            x0 = np.zeros(state.N)
+            x0 = np.zeros(self.layout.N)
             h0, H = meas.h(x0), meas.H(x0)
         y = meas.z - h0 - H @ self.x
         S = H @ self.P @ H.T + meas.R
@@ -121,7 +129,11 @@ class FastEngine:
         return y, H, S
 
     def update(self, meas, gate: float | None):
-        """Joseph-form update. Returns (NIS, accepted, {part: NIS of that part})."""
+        """Joseph-form update. Returns (NIS, accepted, {part: NIS of that part}).  A measurement with its
+        own kernel (``update_in_place``: a rest's, which knows its H's sparsity) runs that."""
+        fast = getattr(meas, "update_in_place", None)
+        if fast is not None:
+            return fast(self.x, self.P, gate)
         y, H, S = self.innovation(meas)
         nis, parts = _nis(meas, y, S)
         if gate is not None and nis > gate:
@@ -129,14 +141,6 @@ class FastEngine:
         cols = np.flatnonzero(np.any(H != 0.0, axis=0))  # the numba update uses H's sparsity
         update_with_S(self.x, self.P, np.ascontiguousarray(H[:, cols]), cols, y, S)
         return nis, True, parts
-
-    def update_rest(self, g_n, w_ie, blk, accel_R_block, gyro_R_block, gate):
-        """The rest block update (numba path of :meth:`update` with a RestMeasurement)."""
-        z = np.concatenate([blk.accel_mean / params.UG, blk.gyro_mean / params.DEG_PER_H])
-        Rd = np.concatenate([np.diag(accel_R_block) / params.UG**2, np.diag(gyro_R_block) / params.DEG_PER_H**2])
-        nis, na, ng, ok = rest_update(self.x, self.P, self.C_nom, self.theta_nom, g_n, w_ie, z, Rd,
-                                      np.inf if gate is None else gate, *_REST_ARGS)
-        return nis, ok, {"accel": na, "gyro": ng}
 
     # -- as data (checkpoints) ------------------------------------------------
     def to_data(self) -> dict:
@@ -146,19 +150,20 @@ class FastEngine:
     def load_data(self, d: dict) -> None:
         self.theta_nom, self.x = np.array(d["theta_nom"], float), np.array(d["x"], float)
         self.P, self.C_nom = np.array(d["P"], float), np.array(d["C_nom"], float)
-        if self.x.shape != (state.N,) or self.P.shape != (state.N, state.N) or self.C_nom.shape != (3, 3):
+        n = self.layout.N
+        if self.x.shape != (n,) or self.P.shape != (n, n) or self.C_nom.shape != (3, 3):
             raise ValueError("engine state of another layout")
 
     # -- read-outs ------------------------------------------------------------
     @property
     def theta(self) -> np.ndarray:
         """Current parameter estimate, SI."""
-        return self.theta_nom + self.x[state.PAR] * params.SCALE
+        return self.theta_nom + self.x[self.layout.par] * self.layout.params.scale
 
     @property
     def sigma(self) -> np.ndarray:
         """One-sigma of the parameters, display units."""
-        return np.sqrt(np.maximum(np.diag(self.P)[state.PAR], 0.0))
+        return np.sqrt(np.maximum(np.diag(self.P)[self.layout.par], 0.0))
 
 
 @dataclass
@@ -221,72 +226,57 @@ GATES = ("rest", "contact")  # the kinds of update a gated pass may reject
 
 
 def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: RunStats | None = None,
-             gates: tuple = GATES, should_stop=None) -> RunStats:
+             gates: tuple = GATES, should_stop=None, fixture=None) -> RunStats:
     """Run ``engine`` through ``plan``.
 
     ``on_update(t, position, engine, kind, {part: NIS}, accepted, gate)`` is
     called after each update.  Updates of the kinds in ``gates`` ("rest",
-    "contact") whose innovation fails the chi-square gate (GATE_PROBABILITY)
-    are left out and recorded in ``stats.outliers``; a plan replayed with
-    decisions already taken has them applied to its events (``gates=()``).
+    "contact") whose innovation fails the chi-square gate (GATE_PROBABILITY,
+    with the measurement's dimension) are left out and recorded in
+    ``stats.outliers``; a plan replayed with decisions already taken has them
+    applied to its events (``gates=()``).  ``fixture``: the sequence's
+    (:func:`kfcal.models.fixtures.make_fixture`; default: built from ``seq``).
     """
     site = seq.site
-    from kfcal.models.earth import omega_ie_n
-
-    w_ie = omega_ie_n(site.latitude_rad)
-    g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    gate = chi2.isf(GATE_PROBABILITY, 6) if "rest" in gates else None
-    gate_c = chi2.isf(GATE_PROBABILITY, 3) if "contact" in gates else None
+    model = Model(engine.layout, fixture if fixture is not None else seq.fixture(engine.layout.params),
+                  np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
     stats = stats or RunStats()
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
     stats.stopped_at = None
     ahead = {}
     if engine.composes_moves:
         # about a fixed point the moves do not depend on the filter: compute them ahead, in threads
-        moves = [(ev[1], ev[2], log.dtheta[ev[1]:ev[2]]) for ev in plan.events if ev[0] == "move"]
+        moves = [(ev.i0, ev.i1, log.dtheta[ev.i0:ev.i1]) for ev in plan.events if isinstance(ev, Move)]
         if len(moves) > 1:
-            ahead = prefetch(moves, log.dt, engine.theta_nom, noise.move_psd)
+            ahead = prefetch(moves, log.dt, engine.theta_nom, noise.move_psd, engine.layout.params.triad("gyro"))
     for k, ev in enumerate(plan.events):
         if should_stop is not None and should_stop():
             stats.stopped_at = k  # between events: the engine is consistent
             break
-        kind = ev[0]
-        if kind == "move":
-            args = (log.dtheta[ev[1]:ev[2]], log.dt, w_ie, noise.move_psd, noise.gyro_angle_var)
-            f = ahead.get((ev[1], ev[2]))
+        if isinstance(ev, Move):
+            args = (log.dtheta[ev.i0:ev.i1], log.dt, model.omega_ie_n, noise.move_psd, noise.gyro_angle_var)
+            f = ahead.get((ev.i0, ev.i1))
             if f is None or f.cancel():  # not started yet: this thread computes it rather than wait
                 engine.propagate(*args)
             else:
                 engine.propagate(*args, sums=f.result())
             continue
-        if kind == "anchor":
-            p = ev[1]
-            # at the linearisation point, where the contact residual is zero
-            C = position_attitude(engine.theta_nom, site.heading_rad, *seq.positions[p])
-            engine.anchor(ContactMeasurement(C, engine.theta_nom, site.heading_rad, *seq.positions[p], placement))
+        if isinstance(ev, Anchor):
+            engine.anchor(ev.measurement(model, engine.theta_nom, placement))
             continue
-        if kind == "contact":
-            p, t = ev[1], ev[2]
-            m = ContactMeasurement(engine.C_nom, engine.theta_nom, site.heading_rad, *seq.positions[p], placement)
-            nis, ok, parts = engine.update(m, gate_c)
+        if isinstance(ev, Contact):
+            m, t = ev.measurement(model, engine.C_nom, engine.theta_nom, placement), ev.t
+        else:  # a rest block
+            m, t = ev.measurement(model, engine.C_nom, engine.theta_nom, *noise.rest_var(ev.n * log.dt)), ev.t_end
+        gate = chi2.isf(GATE_PROBABILITY, m.dim) if m.kind in gates else None
+        nis, ok, parts = engine.update(m, gate)
+        if isinstance(ev, Contact):
             y, S = engine.last_innovation
-            stats.contacts.append((y.copy(), np.diag(S).copy(), p))
-            if ok:
-                _account(stats, parts, t)
-            else:
-                stats.outliers.add("contact", p, t, nis, 3, gate_c)
-            if on_update is not None:
-                on_update(t, p, engine, m.kind, parts, ok, gate_c)
-            continue
-        # a rest block ("static")
-        blk = ev[1]
-        T = blk.n * log.dt
-        var_a, var_g = noise.rest_var(T)
-        nis, ok, parts = engine.update_rest(g_n, w_ie, blk, np.diag(var_a), np.diag(var_g), gate)
+            stats.contacts.append((y.copy(), np.diag(S).copy(), ev.position))
         if ok:
-            _account(stats, parts, blk.t_end)
+            _account(stats, parts, t)
         else:
-            stats.outliers.add("rest", blk.position, blk.t_end, nis, 6, gate, blk.i0)
+            stats.outliers.add(m.kind, ev.position, t, nis, m.dim, gate, getattr(ev, "i0", None))
         if on_update is not None:
-            on_update(blk.t_end, blk.position, engine, "rest", parts, ok, gate)
+            on_update(t, ev.position, engine, m.kind, parts, ok, gate)
     return stats

@@ -305,9 +305,10 @@ def _warm_update():
     from . import state
     from .restupdate import rest_update, rest_update_args, update_with_S
 
-    n, z = state.N, np.zeros(state.N - 3)
+    L = state.DEFAULT
+    n, z = L.N, np.zeros(L.N - 3)
     rest_update(np.zeros(n), np.eye(n), np.eye(3), z, np.ones(3), np.ones(3), np.zeros(6), np.ones(6), 1.0,
-                *rest_update_args())
+                *rest_update_args(L))
     update_with_S(np.zeros(n), np.eye(n), np.ones((3, 2)), np.arange(2), np.zeros(3), np.eye(3))
 
 

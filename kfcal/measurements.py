@@ -10,78 +10,79 @@ from __future__ import annotations
 import numpy as np
 
 from kfcal.models import params
-from kfcal.models.contact import position_attitude, position_attitude_jacobian
 from kfcal.models.rotations import I3, exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3, skew
-from kfcal.models.sensors import forward, forward_jacobian, triad
+from kfcal.models.sensors import MISALIGNMENT_TABLE, triad_rows
 
-from . import state
+from .restupdate import rest_update, rest_update_args
 
 ARCSEC = params.ARCSEC
 
 
-def _true_of(x: np.ndarray, C_nom: np.ndarray, theta_nom: np.ndarray):
+def _true_of(layout, x: np.ndarray, C_nom: np.ndarray, theta_nom: np.ndarray):
     x = np.asarray(x, dtype=float).ravel()
-    C = exp_so3(x[state.ATT] * ARCSEC) @ C_nom
-    theta = theta_nom + x[state.PAR] * params.SCALE
+    C = exp_so3(x[layout.att] * ARCSEC) @ C_nom
+    theta = theta_nom + x[layout.par] * layout.params.scale
     return C, theta
 
 
-def _jl_phi(x):
+def _jl_phi(layout, x):
     """Exp(phi + d) = Exp(J_l(phi) d) Exp(phi): the attitude columns away from x = 0."""
-    return jac_left(np.asarray(x, dtype=float).ravel()[state.ATT] * ARCSEC)
+    return jac_left(np.asarray(x, dtype=float).ravel()[layout.att] * ARCSEC)
 
 
-_GEOMETRY: dict = {}  # (theta bytes, heading, faces) -> (C_b^n, Gamma); a few passes' worth
+_GEOMETRY: dict = {}  # (fixture, theta bytes, position) -> (C_b^n, Gamma); a few passes' worth
 
 
-def _contact_geometry(theta, heading_rad, face_on_slab, face_on_block):
-    """:func:`position_attitude_jacobian`, remembered for the last linearisation points."""
-    key = (np.asarray(theta, dtype=float).tobytes(), float(heading_rad), face_on_slab, face_on_block)
+def _contact_geometry(fixture, theta, position):
+    """The fixture's ``attitude_jacobian``, remembered for the last linearisation points."""
+    key = (fixture.key, np.asarray(theta, dtype=float).tobytes(), position)
     hit = _GEOMETRY.get(key)
     if hit is None:
         if len(_GEOMETRY) >= 256:
             _GEOMETRY.pop(next(iter(_GEOMETRY)))
-        hit = _GEOMETRY[key] = position_attitude_jacobian(theta, heading_rad, face_on_slab, face_on_block)
+        hit = _GEOMETRY[key] = fixture.attitude_jacobian(theta, position)
     return hit
 
 
 class ContactMeasurement:
-    """The contact geometry ties the attitude to the face and slab errors.
+    """The fixture ties the attitude at a position to its parameters (the cube: faces and slab).
 
-    h(x) = Log(C_contact(theta) C_true^T) (arcsec, n frame); z = 0;
-    R = placement repeatability squared.
+    h(x) = Log(C_fixture(theta) C_true^T) (arcsec, n frame); z = 0;
+    R = placement repeatability squared.  ``fixture``: a :mod:`kfcal.models.fixtures` object;
+    ``position``: one of its positions.
     """
 
     dim = 3
     kind = "contact"
 
-    def __init__(self, C_nom, theta_nom, heading_rad, face_on_slab, face_on_block, placement_arcsec):
+    def __init__(self, layout, fixture, C_nom, theta_nom, position, placement_arcsec):
+        self.layout, self.fixture, self.position = layout, fixture, position
         self.C_nom, self.theta_nom = C_nom, theta_nom
-        self.args = (heading_rad, face_on_slab, face_on_block)
         self.z = np.zeros(3)
         self.R = np.eye(3) * placement_arcsec**2
 
     def h(self, x):
-        C, theta = _true_of(x, self.C_nom, self.theta_nom)
-        return log_so3(position_attitude(theta, *self.args) @ C.T) / ARCSEC
+        C, theta = _true_of(self.layout, x, self.C_nom, self.theta_nom)
+        return log_so3(self.fixture.attitude(theta, self.position) @ C.T) / ARCSEC
 
     def linearize(self):
         """(h(0), H(0)) with one evaluation of the contact geometry (shared by the positions of a pass
         on the same faces: about a fixed linearisation point it is the same)."""
-        Cc, Gamma = _contact_geometry(self.theta_nom, *self.args)
+        Cc, Gamma = _contact_geometry(self.fixture, self.theta_nom, self.position)
         r = log_so3(Cc @ self.C_nom.T)
         return r / ARCSEC, self._H(r, Gamma, I3)
 
     def H(self, x):
-        C, theta = _true_of(x, self.C_nom, self.theta_nom)
-        Cc, Gamma = position_attitude_jacobian(theta, *self.args)
-        return self._H(log_so3(Cc @ C.T), Gamma, _jl_phi(x))
+        C, theta = _true_of(self.layout, x, self.C_nom, self.theta_nom)
+        Cc, Gamma = self.fixture.attitude_jacobian(theta, self.position)
+        return self._H(log_so3(Cc @ C.T), Gamma, _jl_phi(self.layout, x))
 
     def _H(self, r, Gamma, Jl):
-        Hm = np.zeros((3, state.N))
+        L = self.layout
+        Hm = np.zeros((3, L.N))
         # d/d phi: Exp(r) Exp(-d) ; d/d theta: Exp(Gamma d) Exp(r)
-        Hm[:, state.ATT] = -jac_right_inv(r) @ Jl
-        Hm[:, state.PAR] = jac_left_inv(r) @ Gamma * (params.SCALE / ARCSEC)
+        Hm[:, L.att] = -jac_right_inv(r) @ Jl
+        Hm[:, L.par] = jac_left_inv(r) @ Gamma * (L.params.scale / ARCSEC)
         return Hm
 
 
@@ -94,36 +95,36 @@ class StaticMeasurement:
 
     dim = 3
 
-    def __init__(self, sensor, ref_n, C_nom, theta_nom, z_si, R_si):
-        self.sensor, self.kind = sensor, sensor
+    def __init__(self, layout, sensor, ref_n, C_nom, theta_nom, z_si, R_si):
+        self.layout, self.sensor, self.kind = layout, sensor, sensor
         self.unit = params.UG if sensor == "accel" else params.DEG_PER_H
-        self.col0 = state.PAR.start + params.SLICES[f"{sensor}_scale"].start
+        self.tix = layout.params.triad(sensor)
+        self.cols = self.tix + 3
         self.ref_n, self.C_nom, self.theta_nom = ref_n, C_nom, theta_nom
         self.z = np.asarray(z_si) / self.unit
         self.R = np.asarray(R_si) / self.unit**2
 
     def h(self, x):
-        C, theta = _true_of(x, self.C_nom, self.theta_nom)
-        return forward(theta, self.sensor, C.T @ self.ref_n) / self.unit
+        return self._hH(*_true_of(self.layout, x, self.C_nom, self.theta_nom), I3)[0]
 
     def linearize(self):
         """(h(0), H(0)): the update's linearisation at the nominal, without the general x path."""
         return self._hH(self.C_nom, self.theta_nom, I3)
 
     def H(self, x):
-        C, theta = _true_of(x, self.C_nom, self.theta_nom)
-        return self._hH(C, theta, _jl_phi(x))[1]
+        C, theta = _true_of(self.layout, x, self.C_nom, self.theta_nom)
+        return self._hH(C, theta, _jl_phi(self.layout, x))[1]
 
     def _hH(self, C, theta, Jl):
-        dK, B, M = triad(theta, self.sensor)
         f_b = C.T @ self.ref_n
-        Hm = np.zeros((3, state.N))
+        M, y, J = np.empty((3, 3)), np.empty(3), np.empty((3, 12))
+        triad_rows(theta, self.tix, MISALIGNMENT_TABLE, f_b, M, y, J)  # the triad model (kfcal.models.sensors)
+        dK = theta[self.tix[:3]]
+        Hm = np.zeros((3, self.layout.N))
         # C_true^T ref = C^T Exp(-phi) ref ~ C^T (ref + ref x phi)
-        Hm[:, state.ATT] = (dK[:, None] + 1.0) * (M @ C.T @ skew(self.ref_n) @ Jl) * (ARCSEC / self.unit)
-        J = forward_jacobian(theta, self.sensor, f_b)
-        Hm[:, self.col0:self.col0 + 12] = J * (params.SCALE[self.col0 - 3:self.col0 + 9] / self.unit)
-        h = ((1.0 + dK) * (M @ f_b) + B) / self.unit
-        return h, Hm
+        Hm[:, self.layout.att] = (dK[:, None] + 1.0) * (M @ C.T @ skew(self.ref_n) @ Jl) * (ARCSEC / self.unit)
+        Hm[:, self.cols] = J * (self.layout.scale[self.cols] / self.unit)
+        return y / self.unit, Hm
 
 
 class RestMeasurement:
@@ -141,6 +142,16 @@ class RestMeasurement:
         self.z = np.concatenate([accel.z, gyro.z])
         self.R = np.zeros((6, 6))
         self.R[:3, :3], self.R[3:, 3:] = accel.R, gyro.R
+        self.layout = accel.layout
+
+    def update_in_place(self, x, P, gate):
+        """The update through the rest kernel (:func:`kfcal.restupdate.rest_update`: H's sparsity used),
+        for a diagonal R; returns (NIS, accepted, {"accel": NIS, "gyro": NIS})."""
+        a, g = self.accel, self.gyro
+        Rdiag = np.concatenate([np.diag(a.R), np.diag(g.R)])
+        nis, na, ng, ok = rest_update(x, P, a.C_nom, a.theta_nom, a.ref_n, g.ref_n, self.z, Rdiag,
+                                      np.inf if gate is None else gate, *rest_update_args(self.layout))
+        return nis, ok, {"accel": na, "gyro": ng}
 
     def h(self, x):
         return np.concatenate([self.accel.h(x), self.gyro.h(x)])

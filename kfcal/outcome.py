@@ -18,10 +18,11 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     solver's info, whose residuals then judge the result; ``fixture``: the
     :class:`kfcal.fixture.FixturePrior` the run started from (recorded as ``prior``: file, sha256,
     groups, sigmas)."""
-    theta0, sigma0, fixed = prior(model)  # weakly observable: against the default prior, whatever the run's
-    values = params.from_si(theta)
+    pset = prep.layout.params
+    theta0, sigma0, fixed = prior(model, layout=prep.layout)  # weakly observable: against the model's default prior
+    values = pset.from_si(theta)
     sig = np.sqrt(np.maximum(np.diag(cov), 0))
-    weak = [n for n, s, s0, f in zip(params.NAMES, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]
+    weak = [n for n, s, s0, f in zip(pset.names, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]
     innov, problems, rejected = {}, [], {}
     if stats is not None:
         innov, problems = assess_filter(stats, prep.noise)
@@ -78,4 +79,4 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         health={"trusted": not problems, "problems": problems}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],
         prior=None if fixture is None else fixture.record(),
-        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}))
+        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}), pset=pset)

@@ -18,6 +18,7 @@ import numpy as np
 from . import chi2
 from .batch import batch_solution
 from .filter import GATE_PROBABILITY, Outliers
+from .events import Contact, RestBlock
 from .plan import Plan, merge_rests
 
 WITHIN_MIN_BLOCKS = 3  # with two blocks, a disagreement says one is wrong, not which
@@ -31,8 +32,8 @@ def within_rests(events: list, noise, dt: float) -> Outliers:
     gate = chi2.isf(GATE_PROBABILITY, 6)
     by_pos: dict = {}
     for ev in events:
-        if ev[0] == "static":
-            by_pos.setdefault(ev[1].position, []).append(ev[1])
+        if isinstance(ev, RestBlock):
+            by_pos.setdefault(ev.position, []).append(ev)
     for p, kept in by_pos.items():
         kept = list(kept)
         while len(kept) >= WITHIN_MIN_BLOCKS:
@@ -71,7 +72,7 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, p
     bad_rests: set = set()
     u0 = theta_hat
     for _ in range(MAX_REJECTIONS):
-        keep = [e for e in events if not (e[0] == "static" and (e[1].i0 in out.blocks or e[1].position in bad_rests))]
+        keep = [e for e in events if not (isinstance(e, RestBlock) and (e.i0 in out.blocks or e.position in bad_rests))]
         merged = merge_rests(keep, rejected_contacts=out.contacts)
         sub = type(prep)(prep.log, prep.seq, prep.intervals, Plan(events=merged), prep.noise)
         sol = batch_solution(sub, theta0, sigma0, fixed, u0, Outliers(contacts=set(out.contacts)), steps=1,
@@ -85,7 +86,7 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, p
             w = _deleted_nis(sol, rows)
             if w is None:
                 continue
-            t = what.t_end if kind == "rest" else next(e[2] for e in events if e[0] == "contact" and e[1] == p)
+            t = what.t_end if kind == "rest" else next(e.t for e in events if isinstance(e, Contact) and e.position == p)
             cand = (w / gates[kind], kind, p, w, t, 6 if kind == "rest" else 3)
             if worst is None or cand[0] > worst[0]:
                 worst = cand
@@ -95,8 +96,8 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, p
         if kind == "rest":
             bad_rests.add(p)
             for e in events:  # the whole rest: every block of it
-                if e[0] == "static" and e[1].position == p:
-                    out.blocks.add(e[1].i0)
+                if isinstance(e, RestBlock) and e.position == p:
+                    out.blocks.add(e.i0)
             out.found.append({"kind": "rest", "position": p + 1, "t": float(t), "nis": float(w), "dof": dof,
                               "gate": float(gates[kind]), "whole_rest": True})
         else:

@@ -6,7 +6,7 @@ same data in the same way.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -14,23 +14,14 @@ from kfcal.models import params
 from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.static import Interval, block_sums, gap_between
 
+from .events import Anchor, Contact, Move, RestBlock, merged
+
 SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike
 
 
 @dataclass
-class StaticBlock:
-    position: int
-    i0: int
-    i1: int
-    t_end: float
-    n: int  # samples used (spikes removed)
-    accel_mean: np.ndarray  # m/s^2, mean output
-    gyro_mean: np.ndarray  # rad/s, mean output
-
-
-@dataclass
 class Plan:
-    events: list = field(default_factory=list)  # ("anchor", p) ("contact", p, t) ("static", blk) ("move", i0, i1, p_to)
+    events: list = field(default_factory=list)  # kfcal.events: Anchor, Move, Contact, RestBlock
     spikes: int = 0
     reanchored: list = field(default_factory=list)  # positions where the attitude chain was restarted
     unused_samples: int = 0
@@ -57,12 +48,12 @@ def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray, quanta=None) -> tuple[np
     return med, SPIKE_SIGMAS * sigma
 
 
-def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blocks_from: int | None = None,
+def position_events(log: ImuLog, intervals: list[Interval], p: int, block_n: int, blocks_from: int | None = None,
                     fold: bool = True) -> tuple[list, int, bool]:
-    """The events of position p: its move from p-1 (or an anchor), contact, rest blocks of nb samples.
+    """The events of position p: its move from p-1 (or an anchor), contact, rest blocks of block_n samples.
 
     ``blocks_from``: the blocks start there (a rest followed while it goes on:
-    its first blocks were used already); ``fold``: a tail shorter than nb/2
+    its first blocks were used already); ``fold``: a tail shorter than block_n/2
     joins the last block (off while the rest goes on, so that a complete
     block is never taken back).  Returns (events, spike samples dropped,
     re-anchored).
@@ -71,23 +62,23 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
     events = []
     reanchored = False
     if p == 0:
-        events.append(("anchor", 0))
+        events.append(Anchor(0))
     else:
         prev = intervals[p - 1]
         if gap_between(log, prev.i1, iv.i0):  # a gap while moving breaks the chain
             reanchored = True
-            events.append(("anchor", p))
+            events.append(Anchor(p))
         else:
-            events.append(("move", prev.i1, iv.i0, p))
-    if events[-1][0] != "anchor":  # an anchor is its position's contact update
-        events.append(("contact", p, iv.t0))
+            events.append(Move(prev.i1, iv.i0, p))
+    if not isinstance(events[-1], Anchor):  # an anchor is its position's contact update
+        events.append(Contact(p, iv.t0))
     dvel, dtheta = log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]
     # the spike statistics come from the whole rest, so a rest followed while it goes on gets the same
     med, lim = _spike_limits(dvel, dtheta, log.quanta)
-    # block edges: blocks of nb samples, a short tail folded into the last block
+    # block edges: blocks of block_n samples, a short tail folded into the last block
     b0 = 0 if blocks_from is None else blocks_from - iv.i0
-    edges = list(range(b0, iv.n, nb))
-    if fold and len(edges) > 1 and iv.n - edges[-1] < nb // 2:
+    edges = list(range(b0, iv.n, block_n))
+    if fold and len(edges) > 1 and iv.n - edges[-1] < block_n // 2:
         edges.pop()
     edges.append(iv.n)
     # with the part before b0 as a first block, one pass also counts the spikes of the whole rest
@@ -98,16 +89,15 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
         if counts[j]:
             r = sums[j] / (counts[j] * log.dt)
             b1 = iv.i0 + int(e[j + 1])
-            events.append(("static", StaticBlock(p, iv.i0 + int(e[j]), b1, float(log.t[b1 - 1]),
-                                                 int(counts[j]), r[:3], r[3:])))
+            events.append(RestBlock(p, iv.i0 + int(e[j]), b1, float(log.t[b1 - 1]), int(counts[j]), r[:3], r[3:]))
     return events, spikes, reanchored
 
 
 def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> Plan:
     plan = Plan()
-    nb = max(1, int(round(block_s / log.dt)))
+    block_n = max(1, int(round(block_s / log.dt)))
     for p in range(len(intervals)):
-        ev, spikes, re = position_events(log, intervals, p, nb)
+        ev, spikes, re = position_events(log, intervals, p, block_n)
         plan.events += ev
         plan.spikes += spikes
         if re:
@@ -131,20 +121,16 @@ def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=fro
     """
     out = []
     for ev in events:
-        if ev[0] == "contact" and ev[1] in rejected_contacts:
+        if isinstance(ev, Contact) and ev.position in rejected_contacts:
             continue
-        if ev[0] != "static":
+        if not isinstance(ev, RestBlock):
             out.append(ev)
             continue
-        b = ev[1]
-        if b.i0 in rejected_blocks:
+        if ev.i0 in rejected_blocks:
             continue
-        last = out[-1][1] if out and out[-1][0] == "static" else None
-        if last is not None and last.position == b.position:
-            n = last.n + b.n
-            out[-1] = ("static", StaticBlock(b.position, last.i0, b.i1, b.t_end, n,
-                                             (last.accel_mean * last.n + b.accel_mean * b.n) / n,
-                                             (last.gyro_mean * last.n + b.gyro_mean * b.n) / n))
+        last = out[-1] if out and isinstance(out[-1], RestBlock) else None
+        if last is not None and last.position == ev.position:
+            out[-1] = merged(last, ev)
         else:
             out.append(ev)
     return out
@@ -298,8 +284,6 @@ def rescale_for_time_base(events: list, terms: dict, rho: float, rate_mask) -> l
     by rho^2, their rest means (sum / (n dt)) do not change; increment channels keep their samples and
     noise terms, their rest means change by 1/rho.  ``rate_mask``: [gyro (3), accel (3)] hold rates.
     Returns the events (``terms`` is changed in place)."""
-    from dataclasses import replace
-
     rate = np.asarray(rate_mask, bool)
     f_g = np.where(rate[:3], 1.0, 1.0 / rho)
     f_a = np.where(rate[3:], 1.0, 1.0 / rho)
@@ -308,41 +292,11 @@ def rescale_for_time_base(events: list, terms: dict, rho: float, rate_mask) -> l
         v = v.copy()
         v[:-1, :6] *= f2
         terms[k] = v
-    return [("static", replace(ev[1], accel_mean=ev[1].accel_mean * f_a, gyro_mean=ev[1].gyro_mean * f_g))
-            if ev[0] == "static" else ev for ev in events]
+    return [replace(ev, accel_mean=ev.accel_mean * f_a, gyro_mean=ev.gyro_mean * f_g)
+            if isinstance(ev, RestBlock) else ev for ev in events]
 
 
-# -- as data (checkpoints): plain lists, numbers and strings, no code -----------------------------------
-
-def events_to_data(events: list) -> list:
-    out = []
-    for ev in events:
-        if ev[0] == "static":
-            b = ev[1]
-            out.append(["static", int(b.position), int(b.i0), int(b.i1), float(b.t_end), int(b.n),
-                        [float(v) for v in b.accel_mean], [float(v) for v in b.gyro_mean]])
-        elif ev[0] == "contact":
-            out.append(["contact", int(ev[1]), float(ev[2])])
-        else:  # anchor, move: integers
-            out.append([ev[0], *(int(v) for v in ev[1:])])
-    return out
-
-
-def events_from_data(data: list) -> list:
-    out = []
-    for ev in data:
-        if ev[0] == "static":
-            p, i0, i1, t, n, a, g = ev[1:]
-            out.append(("static", StaticBlock(int(p), int(i0), int(i1), float(t), int(n), np.array(a, float),
-                                              np.array(g, float))))
-        elif ev[0] == "contact":
-            out.append(("contact", int(ev[1]), float(ev[2])))
-        elif ev[0] in ("anchor", "move"):
-            out.append((ev[0], *(int(v) for v in ev[1:])))
-        else:
-            raise ValueError(f"unknown event {ev[0]!r}")
-    return out
-
+# -- as data (checkpoints): plain lists, numbers and strings, no code (the events': kfcal.events) ----
 
 _BOUNDED_PARTS = ("gyro_white_psd", "gyro_angle_var", "accel_white_psd", "accel_velocity_var")  # optional arrays
 

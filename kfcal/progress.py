@@ -5,10 +5,8 @@ import json
 import sys
 import time
 
-import numpy as np
 
 from kfcal.models import params
-from kfcal.models.contact import position_attitude
 
 
 class NullViewer:
@@ -193,5 +191,4 @@ def viewer_hooks(viewer):
 def show_position(viewer, seq, intervals, i):
     a, b = seq.positions[i]
     iv = intervals[i]
-    C = position_attitude(np.zeros(params.N_PARAMS), seq.site.heading_rad, a, b)
-    viewer.position(iv.t0, iv.t1, i, a, b, C, seq.site.heading_rad)
+    viewer.position(iv.t0, iv.t1, i, a, b)

@@ -15,9 +15,7 @@ from kfcal.models.attitude import end_angle_noise
 from kfcal.models.rotations import exp_so3, jac_right
 from kfcal.models.sensors import MISALIGNMENT_ENTRIES, triad
 
-from . import state
 from .filter import FastEngine, _nis
-from .measurements import RestMeasurement, StaticMeasurement
 
 
 class ReferenceEngine(FastEngine):
@@ -27,18 +25,20 @@ class ReferenceEngine(FastEngine):
 
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
-        self.kf = ExtendedKalmanFilter(dim_x=state.N, dim_z=3)
+        self.kf = ExtendedKalmanFilter(dim_x=self.layout.N, dim_z=3)
 
     def propagate(self, dtheta, dt, omega_ie_n, gyro_psd, angle_var=None):
         kf = self.kf
         kf.x, kf.P = self.x.reshape(-1, 1).copy(), self.P.copy()
-        dK, B, M = triad(self.theta_nom, "gyro")
+        L = self.layout
+        gyro = L.triad_cols("gyro")
+        dK, B, M = triad(self.theta_nom, "gyro", L.params.triad("gyro"))
         Minv = np.linalg.inv(M)
         E = exp_so3(-omega_ie_n * dt)
         Ng = Minv @ np.diag(np.asarray(gyro_psd) * dt / (1.0 + dK) ** 2) @ Minv.T
-        sc = params.SCALE[params.GYRO_TRIAD] / params.ARCSEC
+        sc = L.display(gyro)
         C = self.C_nom
-        F = np.eye(state.N)
+        F = np.eye(L.N)
         for y in dtheta:
             u = (y - B * dt) / (1.0 + dK)
             th = Minv @ u
@@ -50,27 +50,21 @@ class ReferenceEngine(FastEngine):
             for k, (i, j, s) in enumerate(MISALIGNMENT_ENTRIES):
                 J[:, 6 + k] = -s * Minv[:, i] * th[j]
             W = C @ jac_right(th)
-            F[state.ATT, state.ATT] = E
-            F[state.ATT, state.GYRO] = W @ J * sc
-            Q = np.zeros((state.N, state.N))
-            Q[state.ATT, state.ATT] = W @ Ng @ W.T / params.ARCSEC**2
+            F[L.att, L.att] = E
+            F[L.att, gyro] = W @ J * sc
+            Q = np.zeros((L.N, L.N))
+            Q[L.att, L.att] = W @ Ng @ W.T / params.ARCSEC**2
             kf.F, kf.Q = F, Q
             kf.predict()
         if angle_var is not None:
-            kf.P[state.ATT, state.ATT] += end_angle_noise(self.C_nom, C, angle_var) / params.ARCSEC**2
+            kf.P[L.att, L.att] += end_angle_noise(self.C_nom, C, angle_var) / params.ARCSEC**2
         self.C_nom = C
         self.x, self.P = kf.x.ravel().copy(), kf.P.copy()
 
-    def update_rest(self, g_n, w_ie, blk, accel_R_block, gyro_R_block, gate):
-        """The rest block through the measurement objects and filterpy (not the numba kernel)."""
-        m = RestMeasurement(
-            StaticMeasurement("accel", g_n, self.C_nom, self.theta_nom, blk.accel_mean, accel_R_block),
-            StaticMeasurement("gyro", w_ie, self.C_nom, self.theta_nom, blk.gyro_mean, gyro_R_block))
-        return self.update(m, gate)
-
     def update(self, meas, gate):
-        H0 = meas.H(np.zeros(state.N))
-        h0 = meas.h(np.zeros(state.N))
+        """Every measurement through its objects' h and H and filterpy (a rest's kernel is not used)."""
+        H0 = meas.H(np.zeros(self.layout.N))
+        h0 = meas.h(np.zeros(self.layout.N))
         y, _, S = self.innovation(meas)
         nis, parts = _nis(meas, y, S)
         if gate is not None and nis > gate:

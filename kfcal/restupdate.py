@@ -17,17 +17,10 @@ import numpy as np
 from numpy.linalg import LinAlgError
 
 from kfcal.models import params
-from kfcal.models.jit import kernel
-from kfcal.models.sensors import MISALIGNMENT_TABLE
+from kfcal.models.jit import helper, kernel
+from kfcal.models.sensors import MISALIGNMENT_TABLE, triad_rows
 
-from . import state
-
-ACCEL_T0 = params.SLICES["accel_scale"].start  # first of the accelerometer triad's 12 parameters in theta
-GYRO_T0 = params.GYRO_TRIAD.start  # and the gyro triad's
-ACCEL_COL0, GYRO_COL0 = state.PAR.start + ACCEL_T0, state.GYRO.start  # their first state columns
-REST_COLS = state.GYRO.stop  # a rest's H is nonzero on the attitude and the two triads' parameters only
-assert state.ATT == slice(0, 3) and max(ACCEL_COL0, GYRO_COL0) + 12 == REST_COLS
-
+_triad = helper(triad_rows, cache=True, inline="always")  # the triad model of kfcal.models.sensors, inlined
 
 REST_PARTS = np.array([[0, 6], [0, 3], [3, 3]])  # (first row, rows) of a rest's update, its accel and gyro means
 
@@ -103,48 +96,46 @@ def kalman_update(x, P, y, S, PHt, gate, parts):
     return nis, True, part_nis
 
 
-@kernel("f8[::1] f8[:, ::1] f8[:, ::1] f8[::1] f8[::1] f8[::1] f8[::1] f8[::1] f8 f8[:, ::1] f8 f8 f8 f8 i8[:, ::1]",
-        cache=True, nogil=True)
-def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, arcsec, parts):
+@kernel("f8[::1] f8[:, ::1] f8[:, ::1] f8[::1] f8[::1] f8[::1] f8[::1] f8[::1] f8 f8[:, ::1] f8 f8 f8 i8[:, ::1] "
+        "i8[:, ::1] i8[::1] f8[::1]", cache=True, nogil=True)
+def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, arcsec, parts, tix, cols, colscale):
     """In place on x, P if accepted. Returns (nis, nis_accel, nis_gyro, accepted).
 
     z: [accel mean / ug, gyro mean / (deg/h)]; Rdiag: their variances (same units); C = C_b^n;
-    g_n, w_ie: gravity and Earth rate (n frame); parts: REST_PARTS.
+    g_n, w_ie: gravity and Earth rate (n frame); parts: REST_PARTS; the layout (:func:`rest_update_args`):
+    tix (2, 12) the accelerometer and gyro triads' theta indices, cols (27,) the state columns a rest's
+    H touches (the attitude's 3, then the two triads' 12), colscale their SI per state unit.
     """
-    H = np.zeros((6, REST_COLS))  # columns 0..26 of the state: attitude, accel triad, gyro triad
+    nc = cols.shape[0]
+    H = np.zeros((6, nc))  # H on the columns ``cols`` of the state: attitude, accel triad, gyro triad
     h = np.zeros(6)
     f = np.zeros(3)
     A = np.zeros((3, 3))
     M = np.zeros((3, 3))
+    yt = np.zeros(3)
+    J = np.zeros((3, 12))
     for tr in range(2):  # the rows of a triad's mean output at rest, ref (n frame) seen through C
-        r0, t0, col0 = 3 * tr, (ACCEL_T0, GYRO_T0)[tr], (ACCEL_COL0, GYRO_COL0)[tr]
+        r0 = 3 * tr
         ref, unit = (g_n, w_ie)[tr], (ug, degh)[tr]
         for i in range(3):  # f = C^T ref (body frame); A = C^T [ref x] = d f / d phi
             f[i] = C[0, i] * ref[0] + C[1, i] * ref[1] + C[2, i] * ref[2]
             A[i, 0] = C[1, i] * ref[2] - C[2, i] * ref[1]
             A[i, 1] = C[2, i] * ref[0] - C[0, i] * ref[2]
             A[i, 2] = C[0, i] * ref[1] - C[1, i] * ref[0]
-            for j in range(3):  # the misalignment matrix: the identity and the table's six entries
-                M[i, j] = 1.0 if i == j else 0.0
-        for k in range(6):
-            M[int(mis[k, 0]), int(mis[k, 1])] = mis[k, 2] * theta[t0 + 6 + k]
+        _triad(theta, tix[tr], mis, f, M, yt, J)
         for i in range(3):
-            s = 1.0 + theta[t0 + i]  # 1 + dK_i
-            yi = M[i, 0] * f[0] + M[i, 1] * f[1] + M[i, 2] * f[2]
-            h[r0 + i] = (s * yi + theta[t0 + 3 + i]) / unit
+            s = 1.0 + theta[tix[tr, i]]  # 1 + dK_i
+            h[r0 + i] = yt[i] / unit
             for j in range(3):  # d/d phi: (1+dK) M C^T [ref x]
                 H[r0 + i, j] = s * (M[i, 0] * A[0, j] + M[i, 1] * A[1, j] + M[i, 2] * A[2, j]) * arcsec / unit
-            H[r0 + i, col0 + i] = yi * ppm / unit
-            H[r0 + i, col0 + 3 + i] = 1.0
-        for k in range(6):
-            i, j = int(mis[k, 0]), int(mis[k, 1])
-            H[r0 + i, col0 + 6 + k] = (1.0 + theta[t0 + i]) * mis[k, 2] * f[j] * arcsec / unit
-    nc = H.shape[1]
+            for k in range(12):
+                c = 3 + 12 * tr + k
+                H[r0 + i, c] = J[i, k] * colscale[c] / unit
     y = np.zeros(6)
     for r in range(6):
         acc = z[r] - h[r]
         for k in range(nc):
-            acc -= H[r, k] * x[k]
+            acc -= H[r, k] * x[cols[k]]
         y[r] = acc
     n = x.shape[0]
     PHt = np.zeros((n, 6))
@@ -152,14 +143,14 @@ def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, ppm, a
         for r in range(6):
             acc = 0.0
             for k in range(nc):
-                acc += P[i, k] * H[r, k]
+                acc += P[i, cols[k]] * H[r, k]
             PHt[i, r] = acc
     S = np.zeros((6, 6))
     for r in range(6):  # S symmetric: its lower triangle computed, copied up
         for c in range(r + 1):
             acc = 0.0
             for k in range(nc):
-                acc += H[r, k] * PHt[k, c]
+                acc += H[r, k] * PHt[cols[k], c]
             S[r, c] = acc
             S[c, r] = acc
         S[r, r] += Rdiag[r]
@@ -182,6 +173,21 @@ def sparse_update(x, P, Hc, cols, y, Rdiag):
     return S
 
 
-def rest_update_args():
-    """The constant arguments (misalignment table and unit factors)."""
-    return MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.PPM, params.ARCSEC, REST_PARTS
+_ARGS: dict = {}  # layout -> its rest_update_args
+
+
+def rest_update_args(layout):
+    """The constant arguments of :func:`rest_update` for a state ``layout`` (:class:`kfcal.layout.Layout`):
+    the misalignment table, the unit factors, the parts and the layout's columns."""
+    hit = _ARGS.get(layout)
+    if hit is None:
+        hit = _ARGS[layout] = _rest_update_args(layout)
+    return hit
+
+
+def _rest_update_args(layout):
+    ps = layout.params
+    tix = np.ascontiguousarray(np.stack([ps.triad("accel"), ps.triad("gyro")]), dtype=np.int64)
+    cols = layout.rest_cols
+    return (MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.ARCSEC, REST_PARTS, tix, cols,
+            np.ascontiguousarray(layout.scale[cols]))

@@ -23,7 +23,7 @@ READABLE = (1, 2)  # versions this kfcal reads (a version-1 file has no health: 
 
 @dataclass
 class CalibrationResult:
-    values: np.ndarray  # display units, ordered as params.NAMES
+    values: np.ndarray  # display units, ordered as the parameter set's names (``pset``)
     covariance: np.ndarray  # display units
     model: str
     method: str
@@ -44,6 +44,7 @@ class CalibrationResult:
     outliers: list = field(default_factory=list)  # updates left out: {"kind", "position", "t", "nis", "dof", "gate"}
     residuals: dict | None = None  # the batch solver's residuals per kind (a batch result)
     prior: dict | None = None  # the fixture certificate it started from (file, sha256, groups)
+    pset: params.ParameterSet = params.HEXAHEDRON  # the model's parameters (default: the paper's 36)
 
     @property
     def trusted(self) -> bool:
@@ -57,10 +58,10 @@ class CalibrationResult:
     @property
     def theta(self) -> np.ndarray:
         """Parameter estimate in SI."""
-        return params.to_si(self.values)
+        return self.pset.to_si(self.values)
 
     def value(self, name: str) -> float:
-        return float(self.values[params.INDEX[name]])
+        return float(self.values[self.pset.index[name]])
 
     def to_json(self) -> dict:
         sig = self.sigma
@@ -73,11 +74,11 @@ class CalibrationResult:
             "method": self.method,
             "scheme": self.scheme,
             "parameters": {
-                n: {"value": float(v), "sigma": float(s), "unit": u, "group": params.GROUP_OF[n],
+                n: {"value": float(v), "sigma": float(s), "unit": u, "group": self.pset.group_of[n],
                     **({"observability": "weak"} if n in self.weak else {})}
-                for n, v, s, u in zip(params.NAMES, self.values, sig, params.UNITS)
+                for n, v, s, u in zip(self.pset.names, self.values, sig, self.pset.units)
             },
-            "covariance": {"names": list(params.NAMES), "matrix": np.asarray(self.covariance).tolist()},
+            "covariance": {"names": list(self.pset.names), "matrix": np.asarray(self.covariance).tolist()},
             "site": self.site,
             "positions": [dict(p) if isinstance(p, dict) else list(p) for p in self.positions],
             "log": self.log,
@@ -114,18 +115,37 @@ class CalibrationResult:
                              f"{', '.join(map(str, READABLE))})", path=path)
         try:
             pr = d["parameters"]
-            values = np.array([pr[n]["value"] for n in params.NAMES], dtype=float)
+            pset = parameter_set_of(pr)
+            values = np.array([pr[n]["value"] for n in pset.names], dtype=float)
             cov = np.array(d["covariance"]["matrix"], dtype=float)
-            if cov.shape != (params.N_PARAMS, params.N_PARAMS):
+            if cov.shape != (pset.n, pset.n):
                 raise ValueError("covariance shape")
             return cls(values, cov, d["model"], d["method"], d["scheme"], d["site"],
                        list(d["positions"]), d.get("log", {}), d.get("noise", {}),
                        d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
                        d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
                        d.get("kfcal_version", ""), d.get("extra", {}), d.get("health", {}), d.get("outliers", []),
-                       d.get("residuals"), d.get("prior"))
+                       d.get("residuals"), d.get("prior"), pset)
         except (KeyError, TypeError, ValueError) as e:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
+
+
+def parameter_set_of(parameters: dict) -> params.ParameterSet:
+    """The parameter set of a result's ``parameters`` table: its groups in the file's order (a file
+    without groups, as version 1 may be: the paper's 36); ValueError unless the names are the set's."""
+    keys = []
+    for n, p in parameters.items():
+        g = p.get("group") if isinstance(p, dict) else None
+        if g is None:
+            return params.HEXAHEDRON
+        if g not in params.GROUP_BY_KEY:
+            raise ValueError(f"unknown parameter group {g!r} of {n}")
+        if not keys or keys[-1] != g:
+            keys.append(g)
+    pset = params.ParameterSet(tuple(keys))
+    if tuple(parameters) != pset.names:
+        raise ValueError("the parameters are not those of their groups, in order")
+    return pset
 
 
 def load_result(path: str | Path) -> CalibrationResult:

@@ -15,11 +15,11 @@ from kfcal.sequences.matching import Chain, drop_pauses, identify_positions, mat
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
-from . import chi2, kernels
+from . import chi2, events, kernels, state
+from .events import Anchor, Move, RestBlock, time_of
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
-from .plan import (Noise, Plan, build_plan, estimate_noise, events_from_data, events_to_data, merge_rests,
-                   noise_from_data, noise_to_data)
+from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests, noise_from_data, noise_to_data
 
 MODELS = ("hexahedron", "traditional")
 WEAK_RATIO = 0.3  # posterior/prior sigma above this: the data say little (weakly observable)
@@ -50,27 +50,33 @@ class Prepared:
     plan: object
     noise: Noise
 
+    @property
+    def layout(self):
+        """The state layout of the sequence's model (:func:`kfcal.state.layout`)."""
+        return state.layout(self.seq.fixture_name)
 
-def prior(model: str, fixture=None):
-    """(theta_prior SI, prior sigma display, fixed mask) of a model variant; with ``fixture`` (a
-    :class:`kfcal.fixture.FixturePrior`) its groups' estimates and sigmas."""
+
+def prior(model: str, fixture=None, layout=None):
+    """(theta_prior SI, prior sigma display, fixed mask) of a model variant in ``layout`` (default: the
+    paper's); with ``fixture`` (a :class:`kfcal.fixture.FixturePrior`) its groups' estimates and sigmas."""
     if model not in MODELS:
         raise KfcalError(f"unknown model {model!r} (known: {', '.join(MODELS)})")
-    fixed = np.zeros(params.N_PARAMS, bool)
+    ps = (layout or state.DEFAULT).params
+    fixed = np.zeros(ps.n, bool)
     if model == "traditional":
-        fixed[params.FACE_SLICE] = True
-    theta0, sigma0 = np.zeros(params.N_PARAMS), params.PRIOR_SIGMA.copy()
+        fixed[ps.slices["faces"]] = True
+    theta0, sigma0 = np.zeros(ps.n), ps.prior_sigma.copy()
     if fixture is not None:
         theta0, cov0 = apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)
         sigma0 = np.sqrt(np.diag(cov0))
     return theta0, sigma0, fixed
 
 
-def prior_covariance(model: str, fixture=None) -> np.ndarray | None:
+def prior_covariance(model: str, fixture=None, layout=None) -> np.ndarray | None:
     """The prior covariance (display units) where it is not diagonal (a fixture prior), else None."""
     if fixture is None:
         return None
-    theta0, sigma0, fixed = prior(model)
+    theta0, sigma0, fixed = prior(model, layout=layout)
     return apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)[1]
 
 
@@ -124,13 +130,13 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
     return out
 
 
-def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin, prior_cov=None):
+def make_engine(kind: str, layout, theta_prior, sigma, fixed, theta_lin, prior_cov=None):
     if kind == "fast":
-        return FastEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
+        return FastEngine(layout, theta_prior, sigma, fixed, theta_lin, prior_cov)
     if kind == "reference":
-        from .reference import ReferenceEngine
+        from .reference import ReferenceEngine  # filterpy (0.5 s to import): only for the reference engine
 
-        return ReferenceEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
+        return ReferenceEngine(layout, theta_prior, sigma, fixed, theta_lin, prior_cov)
     raise KfcalError(f"unknown engine {kind!r}")
 
 
@@ -162,8 +168,10 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior)
-        self.cov0 = prior_covariance(opts.model, opts.prior)  # None: diagonal
+        self.layout = state.layout(seq.fixture_name)
+        self.fixture = seq.fixture(self.layout.params)
+        self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout)
+        self.cov0 = prior_covariance(opts.model, opts.prior, self.layout)  # None: diagonal
         # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
         # traditional model runs ungated (its innovation statistics then say how badly it fits).
         # Contacts are gated live only when the placement repeatability is given: otherwise it is
@@ -183,7 +191,7 @@ class OnlineFilter:
 
     def to_data(self) -> dict:
         """The filter's state as plain data (a checkpoint); :meth:`load_data` takes it back."""
-        return {"model": self.opts.model, "events": events_to_data(self.events), "lin": self.lin.tolist(),
+        return {"model": self.opts.model, "events": events.to_data(self.events), "lin": self.lin.tolist(),
                 "passes": self.passes, "restarts": self.restarts, "interrupted": self.interrupted,
                 "sigma_history": [s.tolist() for s in self.sigma_history], "stats": self.stats.to_data(),
                 "noise": noise_to_data(self.noise), "engine": self.eng.to_data()}
@@ -191,7 +199,7 @@ class OnlineFilter:
     def load_data(self, d: dict) -> None:
         if d["model"] != self.opts.model:
             raise ValueError(f"the checkpoint is of the {d['model']} model, not {self.opts.model}")
-        self.events, self.lin = events_from_data(d["events"]), np.array(d["lin"], float)
+        self.events, self.lin = events.from_data(d["events"]), np.array(d["lin"], float)
         self.passes, self.restarts, self.interrupted = list(d["passes"]), int(d["restarts"]), bool(d["interrupted"])
         self.sigma_history = [np.array(s, float) for s in d["sigma_history"]]
         self.stats, self.noise = RunStats.from_data(d["stats"]), noise_from_data(d["noise"])
@@ -200,19 +208,19 @@ class OnlineFilter:
         self._merged_cache = ([], 0)
 
     def _engine(self):
-        return make_engine(self.opts.engine, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin,
+        return make_engine(self.opts.engine, self.layout, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin,
                            prior_cov=self.cov0)
 
     def drift(self) -> float:
         e = self.eng
-        return float(np.max(np.abs(params.from_si(e.theta - self.lin)) / np.where(e.sigma > 0, e.sigma, 1.0)))
+        return float(np.max(np.abs(self.layout.params.from_si(e.theta - self.lin)) / np.where(e.sigma > 0, e.sigma, 1.0)))
 
     def _merged(self) -> list:
         """merge_rests of the events so far, extended as events come (a replay would redo it all)."""
         merged, upto = getattr(self, "_merged_cache", ([], 0))
         if upto < len(self.events):
             new = self.events[upto:]
-            if merged and merged[-1][0] == "static":  # a rest may go on across the two parts
+            if merged and isinstance(merged[-1], RestBlock):  # a rest may go on across the two parts
                 new = [merged.pop()] + new
             merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts)
         self._merged_cache = (merged, len(self.events))
@@ -223,7 +231,7 @@ class OnlineFilter:
         self.eng = self._engine()
         try:
             self.stats = run_plan(self.eng, Plan(events=list(self._merged())), self.log, self.seq, self.noise,
-                                  stats=_replay_stats(self.stats), gates=())
+                                  stats=_replay_stats(self.stats), gates=(), fixture=self.fixture)
         except np.linalg.LinAlgError:
             self._recover()
 
@@ -260,7 +268,7 @@ class OnlineFilter:
         (its last events) the relinearisation check follows."""
         try:
             st = run_plan(self.eng, Plan(events=new_events), self.log, self.seq, self.noise, self.on_update,
-                          stats=self.stats, gates=self.gates, should_stop=STOP.is_set)
+                          stats=self.stats, gates=self.gates, should_stop=STOP.is_set, fixture=self.fixture)
         except np.linalg.LinAlgError:  # the events are in the data so far: _recover runs them
             self.events += new_events
             self._recover()
@@ -279,7 +287,7 @@ class OnlineFilter:
             self.lin = self.eng.theta.copy()
             if self.on_note is not None:
                 ev = self.events[-1]
-                self.on_note(ev[1].t_end if ev[0] == "static" else None,
+                self.on_note(ev.t_end if isinstance(ev, RestBlock) else None,
                              f"relinearised: the estimate moved {d:.3g} sigma from the linearisation point; "
                              f"data so far run again about it")
             self.passes.append({"after_event": len(self.events) - 1, "kind": "relinearize", "moved_sigma": d})
@@ -330,7 +338,7 @@ class OnlineFilter:
             return False
         from .outliers import decide
 
-        anchors = {e[1] for e in self.events if e[0] == "anchor"}
+        anchors = {e.position for e in self.events if isinstance(e, Anchor)}
         prep = Prepared(self.log, self.seq, None, None, self.noise)
         new = decide(self.events, prep, self.theta0, self.sigma0, self.fixed, self.eng.theta, anchors, self.cov0)
         changed = not new.same_decisions(self.stats.outliers)
@@ -395,7 +403,7 @@ def split_by_position(events: list) -> list[list]:
     """The plan's events grouped per position (each group starts with its move or anchor)."""
     groups: list = []
     for ev in events:
-        if ev[0] in ("move", "anchor") or not groups:
+        if isinstance(ev, (Move, Anchor)) or not groups:
             groups.append([])
         groups[-1].append(ev)
     return groups
@@ -418,8 +426,6 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None, on_p
 def _time_of(log, events) -> float:
     """The log time reached after ``events``."""
     for ev in reversed(events):
-        if ev[0] == "static":
-            return float(ev[1].t_end)
-        if ev[0] == "move":
-            return float(log.t[ev[2] - 1])
+        if isinstance(ev, (RestBlock, Move)):
+            return time_of(ev, log.t)
     return float(log.t[0])

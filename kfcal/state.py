@@ -1,22 +1,22 @@
-"""The filter's state layout, defined once.
+"""The filter's state layout for a model: the factory of :class:`kfcal.layout.Layout`.
 
-The state is an error state in display units (arcsec, ppm, ug, deg/h), so
-that the covariance stays well conditioned: the attitude error phi (n
-frame, arcsec; C_b^n true = Exp(phi) C_b^n nominal) then the 36 parameters.
+A model is its sensors' parameter groups and its fixture's (:mod:`kfcal.models.fixtures`); the layout
+is built from them once per run, and every engine, measurement and solver takes it.
 """
 from __future__ import annotations
 
-import numpy as np
+from functools import lru_cache
 
 from kfcal.models import params
+from kfcal.models.fixtures import fixture_groups
 
-ATTITUDE_NAMES = ("phi_e", "phi_n", "phi_u")
-NAMES = ATTITUDE_NAMES + params.NAMES
-UNITS = ("arcsec",) * 3 + params.UNITS
-N = len(NAMES)
-ATT = slice(0, 3)
-PAR = slice(3, N)
-SCALE = np.concatenate([[params.ARCSEC] * 3, params.SCALE])  # SI per state unit
-INDEX = {n: i for i, n in enumerate(NAMES)}
-# gyro triad (scale, bias, misalignment) columns, in state indices
-GYRO = slice(PAR.start + params.GYRO_TRIAD.start, PAR.start + params.GYRO_TRIAD.stop)
+from .layout import Layout
+
+
+@lru_cache(maxsize=None)  # one object per model: the kernels' arguments are kept per layout
+def layout(fixture: str = "hexahedron") -> Layout:
+    """The state layout of a model held by ``fixture``: the sensors' groups, then the fixture's."""
+    return Layout(params.ParameterSet(params.SENSOR_GROUPS + fixture_groups(fixture)))
+
+
+DEFAULT = layout()  # the paper's model (a cube on a slab, 39 states)

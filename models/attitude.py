@@ -93,12 +93,13 @@ def _kernel(dtheta, dt, dK, B, Minv, Nl, mis):
     return R, Gb, Qa
 
 
-def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.ndarray) -> tuple:
+def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.ndarray,
+              tix: np.ndarray | None = None) -> tuple:
     """The kernel's results (R, Gb, Qa) over gyro increments ``dtheta`` (n, 3) rad at interval dt s,
     compensated with the SI parameters ``theta`` (gyro psd rad^2/s).  They do not depend on the attitude before the
     move, so the moves of a pass about a fixed linearisation point can be computed ahead, in threads
     (:func:`prefetch`)."""
-    dK, B, M = triad(theta, "gyro")
+    dK, B, M = triad(theta, "gyro", tix)  # tix: the gyro triad's theta indices (default: the paper's model)
     Minv = np.linalg.inv(M)
     Nl = Minv * (np.sqrt(np.asarray(gyro_psd) * dt) / (1.0 + dK))  # Minv diag(sigma/(1+dK))
     return _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl, MISALIGNMENT_TABLE)
@@ -142,7 +143,7 @@ def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.nda
 _POOL = None
 
 
-def prefetch(moves: list, dt: float, theta: np.ndarray, gyro_psd: np.ndarray) -> dict:
+def prefetch(moves: list, dt: float, theta: np.ndarray, gyro_psd: np.ndarray, tix: np.ndarray | None = None) -> dict:
     """Start :func:`move_sums` of each (i0, i1, dtheta) in ``moves`` on two threads (the kernel
     releases the GIL, so they run beside the filter's updates).  Returns {(i0, i1): Future}."""
     global _POOL
@@ -151,4 +152,4 @@ def prefetch(moves: list, dt: float, theta: np.ndarray, gyro_psd: np.ndarray) ->
 
         _POOL = ThreadPoolExecutor(2, thread_name_prefix="kfcal-moves")
     theta, gyro_psd = np.array(theta, dtype=float), np.array(gyro_psd, dtype=float)
-    return {(i0, i1): _POOL.submit(move_sums, d, dt, theta, gyro_psd) for i0, i1, d in moves}
+    return {(i0, i1): _POOL.submit(move_sums, d, dt, theta, gyro_psd, tix) for i0, i1, d in moves}

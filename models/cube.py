@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .params import FACE_SLICE
 from .rotations import I3, skew
 
 OPPOSITE = {1: 6, 6: 1, 2: 4, 4: 2, 3: 5, 5: 3}
@@ -56,14 +55,14 @@ def _unit_and_jacobian(v: np.ndarray):
     return u, (I3 - np.outer(u, u)) / n
 
 
-def contact_C_b_s(theta: np.ndarray, face_on_slab: int, face_on_block: int, with_jacobian: bool = False):
-    """C_b^s of a position (conventions "Contact", paper eq. 8).
+def contact_C_b_s(face_errors: np.ndarray, face_on_slab: int, face_on_block: int, with_jacobian: bool = False):
+    """C_b^s of a position (conventions "Contact", paper eq. 8); ``face_errors``: the nine (rad).
 
     z_s = -n_A, y_s = -normalize(n_B - (n_B . z_s) z_s), x_s = y_s x z_s; the
     rows of C_b^s are x_s, y_s, z_s in b.  With ``with_jacobian`` also returns
     dC (9, 3, 3): the derivative of C_b^s with respect to the nine face errors.
     """
-    e = theta[FACE_SLICE]
+    e = face_errors
     a = face_vector(e, face_on_slab)
     b = face_vector(e, face_on_block)
     ua, Ja = _unit_and_jacobian(a)

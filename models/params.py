@@ -22,13 +22,21 @@ SI_PER_UNIT = {"ppm": PPM, "ug": UG, "arcsec": ARCSEC, "deg/h": DEG_PER_H}
 
 @dataclass(frozen=True)
 class Group:
+    """A group of parameters: its key (the id the layout, the priors and the files use), title, names,
+    display unit and default one-sigma prior (``prior_sigma``, in ``unit``; ``prior_of`` overrides it
+    for single names)."""
+
     key: str
     title: str
     names: tuple[str, ...]
     unit: str
     prior_sigma: float  # default one-sigma prior, in ``unit``
+    prior_of: tuple = ()  # ((name, sigma), ...): names whose prior is not the group's
 
 
+# Every parameter group kfcal knows, by key; a model (the sensors and its fixture) picks its groups.
+# The slab azimuth is the block's surveyed azimuth error: its prior is what the survey gives, not a
+# blind guess, and the data (gyrocompassing on Earth rate) improve it only weakly.
 GROUPS: tuple[Group, ...] = (
     Group("accel_scale", "accelerometer scale", ("dKax", "dKay", "dKaz"), "ppm", 2000.0),
     Group("accel_bias", "accelerometer bias", ("Bax", "Bay", "Baz"), "ug", 3000.0),
@@ -55,51 +63,80 @@ GROUPS: tuple[Group, ...] = (
         "arcsec",
         600.0,
     ),
-    Group("slab", "slab", ("dth_x0", "dth_y0", "dgamma0"), "arcsec", 300.0),
+    Group("slab", "slab", ("dth_x0", "dth_y0", "dgamma0"), "arcsec", 300.0, (("dgamma0", 60.0),)),
 )
+GROUP_BY_KEY = {g.key: g for g in GROUPS}
+SENSOR_GROUPS = ("accel_scale", "accel_bias", "accel_misalignment", "gyro_scale", "gyro_bias", "gyro_misalignment")
+TRIAD_PARTS = ("scale", "bias", "misalignment")  # a triad's 12 parameters, in the order of the triad model
 
-NAMES: tuple[str, ...] = tuple(n for g in GROUPS for n in g.names)
-N_PARAMS = len(NAMES)
-INDEX = {n: i for i, n in enumerate(NAMES)}
-UNITS: tuple[str, ...] = tuple(g.unit for g in GROUPS for _ in g.names)
-GROUP_OF: dict[str, str] = {n: g.key for g in GROUPS for n in g.names}
-SCALE = np.array([SI_PER_UNIT[u] for u in UNITS])  # SI per display unit
 
-# The slab azimuth is the block's surveyed azimuth error: its prior is what
-# the survey gives, not a blind guess, and the data (gyrocompassing on Earth
-# rate) improve it only weakly.
-PRIOR_SIGMA = np.array([g.prior_sigma for g in GROUPS for _ in g.names])
-PRIOR_SIGMA[INDEX["dgamma0"]] = 60.0
+class ParameterSet:
+    """The parameters of one model, ordered by its groups: the parameter vector ``theta`` (SI) and its
+    display units.  Built from group keys (:data:`GROUPS`); everything that indexes ``theta`` asks its
+    set, so that a model with other groups (no cube, extra terms) needs no other code."""
 
-# Slices of theta by group (defined once, used by the models).
-SLICES = {}
-_i = 0
-for _g in GROUPS:
-    SLICES[_g.key] = slice(_i, _i + len(_g.names))
-    _i += len(_g.names)
+    def __init__(self, keys=tuple(g.key for g in GROUPS)):
+        self.groups = tuple(GROUP_BY_KEY[k] for k in keys)
+        self.names = tuple(n for g in self.groups for n in g.names)
+        self.n = len(self.names)
+        self.index = {n: i for i, n in enumerate(self.names)}
+        self.units = tuple(g.unit for g in self.groups for _ in g.names)
+        self.group_of = {n: g.key for g in self.groups for n in g.names}
+        self.scale = np.array([SI_PER_UNIT[u] for u in self.units])  # SI per display unit
+        self.prior_sigma = np.array([dict(g.prior_of).get(n, g.prior_sigma) for g in self.groups for n in g.names])
+        self.slices, i = {}, 0
+        for g in self.groups:
+            self.slices[g.key] = slice(i, i + len(g.names))
+            i += len(g.names)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, ParameterSet) and self.names == other.names
+
+    def __hash__(self) -> int:
+        return hash(self.names)
+
+    def has(self, key: str) -> bool:
+        return key in self.slices
+
+    def indices(self, *keys: str) -> np.ndarray:
+        """The theta indices of the groups ``keys``, in that order."""
+        return np.concatenate([np.arange(self.n)[self.slices[k]] for k in keys]).astype(np.int64)
+
+    def triad(self, sensor: str) -> np.ndarray:
+        """The 12 theta indices of the ``"accel"`` or ``"gyro"`` triad: scale, bias, misalignments."""
+        return self.indices(*(f"{sensor}_{part}" for part in TRIAD_PARTS))
+
+    def to_si(self, values_display: np.ndarray) -> np.ndarray:
+        """Display units (ppm, ug, arcsec, deg/h) -> SI vector."""
+        return np.asarray(values_display, dtype=float) * self.scale
+
+    def from_si(self, theta: np.ndarray) -> np.ndarray:
+        """SI vector -> display units."""
+        return np.asarray(theta, dtype=float) / self.scale
+
+    def from_dict(self, d: dict, default: float = 0.0) -> np.ndarray:
+        """Display-unit dict {name: value} -> SI vector; unknown names raise KeyError."""
+        unknown = set(d) - set(self.names)
+        if unknown:
+            raise KeyError(f"unknown parameter name(s): {', '.join(sorted(unknown))}")
+        return self.to_si(np.array([float(d.get(n, default)) for n in self.names]))
+
+    def to_dict(self, theta: np.ndarray) -> dict[str, float]:
+        """SI vector -> display-unit dict {name: value}."""
+        return {n: float(v) for n, v in zip(self.names, self.from_si(theta))}
+
+
+# The paper's model, a cube on a slab (36 parameters): the default.  The names below are its set's, for
+# code that only ever handles this model (the simulator's truth, the test vectors, the files' examples).
+HEXAHEDRON = ParameterSet()
+NAMES: tuple[str, ...] = HEXAHEDRON.names
+N_PARAMS = HEXAHEDRON.n
+INDEX = HEXAHEDRON.index
+UNITS: tuple[str, ...] = HEXAHEDRON.units
+GROUP_OF: dict[str, str] = HEXAHEDRON.group_of
+SCALE = HEXAHEDRON.scale
+PRIOR_SIGMA = HEXAHEDRON.prior_sigma
+SLICES = HEXAHEDRON.slices
 FACE_SLICE = SLICES["faces"]
 GYRO_TRIAD = slice(SLICES["gyro_scale"].start, SLICES["gyro_misalignment"].stop)  # its 12 parameters
-
-
-def to_si(values_display: np.ndarray) -> np.ndarray:
-    """Display units (ppm, ug, arcsec, deg/h) -> SI vector."""
-    return np.asarray(values_display, dtype=float) * SCALE
-
-
-def from_si(theta: np.ndarray) -> np.ndarray:
-    """SI vector -> display units."""
-    return np.asarray(theta, dtype=float) / SCALE
-
-
-def from_dict(d: dict, default: float = 0.0) -> np.ndarray:
-    """Display-unit dict {name: value} -> SI vector; unknown names raise KeyError."""
-    unknown = set(d) - set(NAMES)
-    if unknown:
-        raise KeyError(f"unknown parameter name(s): {', '.join(sorted(unknown))}")
-    return to_si(np.array([float(d.get(n, default)) for n in NAMES]))
-
-
-def to_dict(theta: np.ndarray) -> dict[str, float]:
-    """SI vector -> display-unit dict {name: value}."""
-    disp = from_si(theta)
-    return {n: float(v) for n, v in zip(NAMES, disp)}
+to_si, from_si, from_dict, to_dict = HEXAHEDRON.to_si, HEXAHEDRON.from_si, HEXAHEDRON.from_dict, HEXAHEDRON.to_dict

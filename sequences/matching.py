@@ -6,7 +6,6 @@ import numpy as np
 
 from kfcal.models import params
 from kfcal.models.attitude import compose, move_sums, prefetch
-from kfcal.models.contact import position_attitude
 from kfcal.models.cube import face_on_slab_from_gravity
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.errors import KfcalError
@@ -35,9 +34,10 @@ class Chain:
 
     def __init__(self, log: ImuLog, seq: Sequence, intervals=()):
         self.log = log
-        theta0, h = np.zeros(params.N_PARAMS), seq.site.heading_rad
+        cube = seq.fixture()  # the ideal cube (theta = 0) at the slab's heading
+        theta0 = np.zeros(cube.n)
         self.positions = [(a, b) for a in range(1, 7) for b in range(1, 7) if position_problem(a, b) is None]
-        self.C = np.array([position_attitude(theta0, h, *p) for p in self.positions])  # (K, 3, 3)
+        self.C = np.array([cube.attitude(theta0, p) for p in self.positions])  # (K, 3, 3)
         self.index = {p: k for k, p in enumerate(self.positions)}
         self.w_ie = omega_ie_n(seq.site.latitude_rad)
         moves = [(a.i1, b.i0) for a, b in zip(intervals, intervals[1:])]
@@ -76,17 +76,14 @@ def match_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
                          f" (static at: {detail}); --auto-positions identifies them from the data", path=log.path)
     chain = chain or Chain(log, seq, intervals)
     for i in range(P):
-        dC = chain.rotation(intervals[i - 1].i1, intervals[i].i0) if i else None
-        check_position(log, seq, intervals, i, max_angle_deg, dC)
+        check_position(log, seq, intervals, i, max_angle_deg, chain)
 
 
 def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, max_angle_deg: float = 10.0,
-                   dC_b: np.ndarray | None = None):
+                   chain: Chain | None = None):
     """Rest i against position i of the sequence: the face on the slab from the gravity direction, and
-    the rotation since rest i-1, from the integrated gyro, against the nominal (ideal cube) one.
-    ``dC_b``: the body rotation of the move (:func:`_integrate_gyro`), if computed already."""
-    theta0 = np.zeros(params.N_PARAMS)
-    w_ie = omega_ie_n(seq.site.latitude_rad)
+    the attitude the gyros carry from rest i-1 (:meth:`Chain.attitude_after`) against the position's
+    nominal (ideal cube) one."""
     iv = intervals[i]
     if i >= len(seq.positions):
         raise KfcalError(f"rest {i + 1} found but the sequence has only {len(seq.positions)} positions",
@@ -103,16 +100,12 @@ def check_position(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int
     prev = intervals[i - 1]
     if gap_between(log, prev.i1, iv.i0):
         return  # the attitude chain is broken: the filter re-anchors here, nothing to check
-    C_prev = position_attitude(theta0, seq.site.heading_rad, *seq.positions[i - 1])
-    C_this = position_attitude(theta0, seq.site.heading_rad, a, b)
-    if dC_b is None:
-        dC_b = _integrate_gyro(log, prev.i1, iv.i0)
-    T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-    R_meas = exp_so3(-w_ie * T) @ C_prev @ dC_b @ C_prev.T  # measured rotation in n
-    R_nom = C_this @ C_prev.T
-    err = np.degrees(np.linalg.norm(log_so3(R_nom.T @ R_meas)))
+    chain = chain or Chain(log, seq)
+    C_prev = chain.C[chain.index[tuple(seq.positions[i - 1])]]
+    C_gyro = chain.attitude_after(prev, seq.positions[i - 1], iv)
+    err = np.degrees(np.linalg.norm(log_so3(chain.C[chain.index[(a, b)]].T @ C_gyro)))
     if err > max_angle_deg:
-        rv = log_so3(R_meas)
+        rv = log_so3(C_gyro @ C_prev.T)  # the rotation since the previous position, in n
         q = turn_quarters(seq.positions[i - 1], seq.positions[i])
         what = (f"a turn of {np.degrees(rv[2]):+.1f} deg about up" if abs(rv[2]) > 0.9 * np.linalg.norm(rv)
                 else f"a rotation of {np.degrees(np.linalg.norm(rv)):.1f} deg about "

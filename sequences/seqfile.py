@@ -8,7 +8,9 @@ from pathlib import Path
 
 
 from kfcal.models.errors import KfcalError
+from kfcal.models import params
 from kfcal.models.earth import normal_gravity
+from kfcal.models.fixtures import make_fixture
 
 from .formats import LogFormat, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
@@ -42,6 +44,12 @@ class Sequence:
     noise: dict = field(default_factory=dict)  # optional user noise levels
     early_stop: dict = field(default_factory=dict)  # optional early-stop targets per group (display units)
     log_format: LogFormat | None = None  # the [log] table: how to read a log that is not kfcal's CSV
+    fixture_name: str = "hexahedron"  # what holds the unit (kfcal.models.fixtures.FIXTURES)
+
+    def fixture(self, pset=None):
+        """The fixture model of this sequence for the parameter set ``pset`` (default: the paper's)."""
+        return make_fixture(self.fixture_name, params.HEXAHEDRON if pset is None else pset, self.site.heading_rad,
+                            self.positions)
 
     def to_toml(self) -> str:
         s = self.site

@@ -17,7 +17,6 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from kfcal.models import params
-from kfcal.models.contact import position_attitude
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.rotations import exp_so3, exp_so3_batch, log_so3, log_so3_batch
 from kfcal.models.sensors import forward
@@ -109,8 +108,8 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     eps = rng.normal(0.0, cfg.placement_arcsec * params.ARCSEC, (P, 3))
     for pos, e in cfg.bad_seats:
         eps[pos - 1] += np.asarray(e, dtype=float) * params.ARCSEC
-    C_pos = [exp_so3(eps[i]) @ position_attitude(theta, site.heading_rad, a, b)
-             for i, (a, b) in enumerate(sequence.positions)]
+    fixture = sequence.fixture()  # theta is the paper's 36 parameters (SimTruth)
+    C_pos = [exp_so3(eps[i]) @ fixture.attitude(theta, q) for i, q in enumerate(fixture.positions)]
     n_static = int(round(cfg.static_s * cfg.rate_hz))
     lever = np.asarray(cfg.lever_arm_m, dtype=float)
 

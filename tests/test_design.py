@@ -147,9 +147,10 @@ def test_advisor_ranks_by_a_dense_projection(demo_truth):
         P = eng.P.copy()
         P[:3, :], P[:, :3] = 0.0, 0.0
         P[:3, :3] = np.eye(3) * 1e12
-        for m in (ContactMeasurement(C, eng.theta, site.heading_rad, *q, max(noise.placement_arcsec, 0.01)),
-                  RestMeasurement(StaticMeasurement("accel", g_n, C, eng.theta, np.zeros(3), np.diag(noise.accel_psd) / 20),
-                                  StaticMeasurement("gyro", w_ie, C, eng.theta, np.zeros(3), np.diag(noise.gyro_psd) / 20))):
+        L, fx = eng.layout, seq.fixture()
+        for m in (ContactMeasurement(L, fx, C, eng.theta, q, max(noise.placement_arcsec, 0.01)),
+                  RestMeasurement(StaticMeasurement(L, "accel", g_n, C, eng.theta, np.zeros(3), np.diag(noise.accel_psd) / 20),
+                                  StaticMeasurement(L, "gyro", w_ie, C, eng.theta, np.zeros(3), np.diag(noise.gyro_psd) / 20))):
             H = m.H(np.zeros(39))
             K = np.linalg.solve(H @ P @ H.T + m.R, H @ P).T
             P = P - K @ H @ P

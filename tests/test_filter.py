@@ -21,7 +21,7 @@ def short_prep(demo_truth):
 def _both(prep, theta_prior, sigma, fixed, lin):
     out = []
     for kind in ("fast", "reference"):
-        e = make_engine(kind, theta_prior, sigma, fixed, theta_lin=lin)
+        e = make_engine(kind, prep.layout, theta_prior, sigma, fixed, theta_lin=lin)
         run_plan(e, prep.plan, prep.log, prep.seq, prep.noise)
         out.append(e)
     return out
@@ -95,7 +95,7 @@ def test_relinearisation_converges_and_matters(demo_truth):
     log, seq, _ = simulate(None, scheme="24-position", config=SimConfig(static_s=10, seed=8))
     prep = prepare(log, seq, Options())
     t0, s0, fixed = prior("hexahedron")
-    single = make_engine("fast", t0, s0, fixed, theta_lin=t0.copy())
+    single = make_engine("fast", prep.layout, t0, s0, fixed, theta_lin=t0.copy())
     run_plan(single, prep.plan, prep.log, prep.seq, prep.noise)
     res = calibrate(log, seq)
     off = np.abs(params.from_si(single.theta) - res.values) / res.sigma

@@ -25,7 +25,7 @@ def test_move_words_match_the_geometry():
     about the slab's up axis; a tumble names the face that goes down and the one against the block."""
     from kfcal.follow.guidance import describe_move
 
-    z = np.zeros(params.N_PARAMS)
+    z = np.zeros(9)  # the ideal cube's nine face errors
     sense = {"counter-clockwise": 1.0, "clockwise": -1.0}
     for p in _positions():
         for q in _positions():
@@ -214,7 +214,7 @@ def test_the_advisors_rest_is_the_filters_rest_update(rest_s):
 
     seq = Sequence(Site(45.75, 9.80665), preset_positions("24-position"))
     theta0, sigma0, fixed = prior("hexahedron")
-    eng = make_engine("fast", theta0, sigma0, fixed, theta_lin=theta0)
+    eng = make_engine("fast", state.DEFAULT, theta0, sigma0, fixed, theta_lin=theta0)
     eng.C_nom = position_attitude(theta0, seq.site.heading_rad, *seq.positions[0])
     noise = Noise(np.full(3, 1e-12), np.full(3, 1e-9), 1.0, gyro_white_psd=np.full(3, (0.001 * np.pi / 180 / 60) ** 2),
                   gyro_angle_var=np.full(3, (0.5 * params.ARCSEC) ** 2),
@@ -222,5 +222,5 @@ def test_the_advisors_rest_is_the_filters_rest_update(rest_s):
     _, _, projected = next(Ahead(eng, noise, seq, 0, 10.0, resting=True).project(rest_s))
     e = fork(eng)
     rest_update(e, seq.site, noise, rest_s)
-    filt = np.sqrt(np.diag(e.P)[state.PAR])
+    filt = np.sqrt(np.diag(e.P)[state.DEFAULT.par])
     np.testing.assert_allclose(projected, filt, rtol=1e-6)

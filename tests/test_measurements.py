@@ -3,7 +3,9 @@ import numpy as np
 import pytest
 
 from kfcal import state
+from kfcal.layout import Layout
 from kfcal.measurements import ContactMeasurement, StaticMeasurement
+from kfcal.models.fixtures import make_fixture
 from kfcal.models.attitude import propagate_block
 from kfcal.models import params
 from kfcal.models.earth import omega_ie_n
@@ -14,14 +16,17 @@ def _theta(seed):
     return params.to_si(np.random.default_rng(seed).normal(0, 500, params.N_PARAMS))
 
 
+L = state.DEFAULT
+
+
 def _models(seed):
     th = _theta(seed)
     C = exp_so3([0.3, -1.2, 2.0])
     return [
-        ContactMeasurement(C, th, 0.4, 3, 4, 1.0),
-        ContactMeasurement(C, th, -1.0, 6, 2, 1.0),
-        StaticMeasurement("accel", np.array([0, 0, 9.8]), C, th, np.zeros(3), np.eye(3)),
-        StaticMeasurement("gyro", omega_ie_n(0.7), C, th, np.zeros(3), np.eye(3)),
+        ContactMeasurement(L, make_fixture("hexahedron", L.params, 0.4), C, th, (3, 4), 1.0),
+        ContactMeasurement(L, make_fixture("hexahedron", L.params, -1.0), C, th, (6, 2), 1.0),
+        StaticMeasurement(L, "accel", np.array([0, 0, 9.8]), C, th, np.zeros(3), np.eye(3)),
+        StaticMeasurement(L, "gyro", omega_ie_n(0.7), C, th, np.zeros(3), np.eye(3)),
     ]
 
 
@@ -29,11 +34,11 @@ def _models(seed):
 def test_H_matches_finite_differences(k):
     m = _models(1)[k]
     rng = np.random.default_rng(k)
-    x = rng.normal(size=state.N) * 20  # away from the nominal: H must hold everywhere
+    x = rng.normal(size=L.N) * 20  # away from the nominal: H must hold everywhere
     H = m.H(x)
     h = 1e-3
-    for j in range(state.N):
-        e = np.zeros(state.N)
+    for j in range(L.N):
+        e = np.zeros(L.N)
         e[j] = h
         fd = (m.h(x + e) - m.h(x - e)) / (2 * h)
         np.testing.assert_allclose(H[:, j], fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(H).max()))
@@ -82,37 +87,75 @@ def test_chi2_against_scipy():
         assert abs(chi2.isf(1e-6, k) - ref.isf(1e-6, k)) < 1e-9 * k
 
 
+class _Generic:
+    """A measurement without its own kernel: the engine's generic update path (h, H, R) runs it."""
+
+    update_in_place = None
+
+    def __init__(self, m):
+        self.m = m
+        self.z, self.R, self.dim, self.kind, self.parts = m.z, m.R, m.dim, m.kind, m.parts
+
+    def linearize(self):
+        return self.m.linearize()
+
+
+def _rest_updates(layout, gated, th, x):
+    """The rest update through its kernel and through the generic path, on ``layout``: (results, engines)."""
+    from kfcal.events import Model, RestBlock
+    from kfcal.filter import FastEngine
+    from kfcal.runner import prior
+
+    t0, s0, fixed = prior("hexahedron", layout=layout)
+    engines = []
+    for _ in range(2):
+        e = FastEngine(layout, th, s0, fixed, theta_lin=th)
+        e.x = x.copy()
+        e.C_nom = exp_so3([0.2, -0.4, 1.1])
+        engines.append(e)
+    model = Model(layout, make_fixture("hexahedron", layout.params, 0.0), np.array([0, 0, 9.8]), omega_ie_n(0.7))
+    a_mean = engines[0].C_nom.T @ model.g_n + 1e-4
+    blk = RestBlock(0, 0, 100, 1.0, 100, a_mean, engines[0].C_nom.T @ model.omega_ie_n + 1e-8)
+    gate = 1e-3 if gated else None
+    out = []
+    for e, wrap in zip(engines, (lambda m: m, _Generic)):
+        m = blk.measurement(model, e.C_nom, e.theta_nom, np.full(3, 1e-9), np.full(3, 1e-14))
+        out.append(e.update(wrap(m), gate))
+    return out, engines
+
+
 @pytest.mark.parametrize("gated", [False, True])
 def test_numba_rest_update_matches_the_generic_update(gated):
     """The fast engine's rest update (numba, sparse H) against the measurement objects' update."""
-    from kfcal.filter import FastEngine
-    from kfcal.measurements import RestMeasurement
-    from kfcal.plan import StaticBlock
-    from kfcal.runner import prior
-
-    rng = np.random.default_rng(5)
-    t0, s0, fixed = prior("hexahedron")
     th = _theta(9)
-    engines = []
-    for _ in range(2):
-        e = FastEngine(th, s0, fixed, theta_lin=th + params.to_si(rng.normal(0, 3, params.N_PARAMS)) * 0)
-        e.x = np.random.default_rng(1).normal(size=state.N)
-        e.C_nom = exp_so3([0.2, -0.4, 1.1])
-        engines.append(e)
-    g_n, w_ie = np.array([0, 0, 9.8]), omega_ie_n(0.7)
-    Ra, Rg = np.eye(3) * 1e-9, np.eye(3) * 1e-14
-    a_mean = engines[0].C_nom.T @ g_n + 1e-4
-    blk = StaticBlock(0, 0, 100, 1.0, 100, a_mean, engines[0].C_nom.T @ w_ie + 1e-8)
-    gate = 1e-3 if gated else None
-    nis1, ok1, p1 = engines[0].update_rest(g_n, w_ie, blk, Ra, Rg, gate)
+    ((nis1, ok1, p1), (nis2, ok2, p2)), engines = _rest_updates(L, gated, th, np.random.default_rng(1).normal(size=L.N))
     e = engines[1]
-    m = RestMeasurement(StaticMeasurement("accel", g_n, e.C_nom, e.theta_nom, blk.accel_mean, Ra),
-                        StaticMeasurement("gyro", w_ie, e.C_nom, e.theta_nom, blk.gyro_mean, Rg))
-    nis2, ok2, p2 = e.update(m, gate)
     assert ok1 == ok2 == (not gated)
     assert abs(nis1 - nis2) <= 1e-9 * nis2 and abs(p1["accel"] - p2["accel"]) <= 1e-9 * p2["accel"]
     np.testing.assert_allclose(engines[0].x, e.x, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(engines[0].P, e.P, rtol=1e-8, atol=1e-10 * np.abs(e.P).max())
+
+
+def test_the_rest_kernel_follows_the_layout():
+    """A layout with the groups in another order and the kernel, given the layout's columns as arguments,
+    updates the same states: the result equals the default layout's, permuted (a kernel that read the
+    columns from module constants would update the wrong states here)."""
+    from kfcal.models.params import ParameterSet
+
+    keys = ("faces", "gyro_scale", "gyro_bias", "gyro_misalignment", "slab", "accel_scale", "accel_bias",
+            "accel_misalignment")
+    other = Layout(ParameterSet(keys))
+    perm = np.array([L.index[n] for n in other.names])  # other's state k is the default's perm[k]
+    assert sorted(perm) == list(range(L.N)) and np.any(perm != np.arange(L.N))
+    th = _theta(9)
+    th_other = th[perm[3:] - 3]
+    x = np.random.default_rng(1).normal(size=L.N)
+    (r_def, _), e_def = _rest_updates(L, False, th, x)
+    (r_oth, r_gen), e_oth = _rest_updates(other, False, th_other, x[perm])
+    assert abs(r_oth[0] - r_def[0]) <= 1e-9 * r_def[0] and abs(r_gen[0] - r_def[0]) <= 1e-9 * r_def[0]
+    np.testing.assert_allclose(e_oth[0].x, e_def[0].x[perm], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(e_oth[0].P, e_def[0].P[np.ix_(perm, perm)], rtol=1e-10, atol=1e-12 * np.abs(e_def[0].P).max())
+    np.testing.assert_allclose(e_oth[1].P, e_oth[0].P, rtol=1e-8, atol=1e-10 * np.abs(e_oth[0].P).max())
 
 
 def test_sparse_update_equals_the_dense_joseph_form():

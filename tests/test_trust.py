@@ -123,7 +123,8 @@ def test_a_knock_inside_a_rest_is_left_out_by_the_rest_itself():
     """Blocks of one rest measure the same thing: one off by 12 sigma of its mean is found, the others kept."""
     from kfcal.filter import GATE_PROBABILITY
     from kfcal.outliers import within_rests
-    from kfcal.plan import Noise, StaticBlock
+    from kfcal.events import RestBlock
+    from kfcal.plan import Noise
 
     rng = np.random.default_rng(5)
     noise = Noise(np.full(3, 1e-12), np.full(3, 1e-8), 0.0)
@@ -135,7 +136,7 @@ def test_a_knock_inside_a_rest_is_left_out_by_the_rest_itself():
         z = ref + rng.normal(0, sd)
         if j == 7:
             z[0] += 12 * sd[0]
-        events.append(("static", StaticBlock(3, j * n, (j + 1) * n, (j + 1) * n * dt, n, z[:3], z[3:])))
+        events.append(RestBlock(3, j * n, (j + 1) * n, (j + 1) * n * dt, n, z[:3], z[3:]))
     out = within_rests(events, noise, dt)
     assert out.blocks == {7 * n} and out.found[0]["position"] == 4 and out.found[0]["nis"] > out.found[0]["gate"]
     assert GATE_PROBABILITY == 1e-6

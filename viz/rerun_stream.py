@@ -31,7 +31,6 @@ import rerun as rr
 
 from kfcal.models import params
 from kfcal.models.cube import NOMINAL_NORMALS, contact_C_b_s
-from kfcal.models.slab import C_s_n
 
 from .blueprint import AT_TARGET, TIME, blueprint
 
@@ -40,7 +39,7 @@ COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 10
           [227, 119, 194], [127, 127, 127], [188, 189, 34]]
 GHOST_OFFSET = [1.6, 0.0, 0.0]  # where the next position's cube is drawn, beside the cube (cube edges: 1)
 FLUSH_S = 1.0  # buffered updates are sent after this long at the latest (wall time, s): live plots keep up
-_NOMINAL = np.zeros(params.N_PARAMS)  # the cube is drawn ideal (its errors are arcseconds)
+_IDEAL = np.zeros(9)  # the cube is drawn ideal (its nine face errors are arcseconds)
 _FACE_LABELS = [str(f) for f in range(1, 7)]
 
 
@@ -182,13 +181,12 @@ class RerunStream:
     def _cube(self, path: str, C_b_s, translation=None):
         self.rec.log(path, rr.Transform3D(mat3x3=C_b_s, translation=translation))
 
-    def position(self, t0: float, t1: float, index: int, face_on_slab: int, face_on_block: int, C_b_n,
-                 heading_rad: float = 0.0):
-        """A rest: the motion timeline, its label and the cube's attitude (in slab axes)."""
+    def position(self, t0: float, t1: float, index: int, face_on_slab: int, face_on_block: int):
+        """A rest: the motion timeline, its label and the cube's attitude (an ideal cube, in slab axes)."""
         self._motion(t0, index, 1)
         label = f"position {index + 1}: face {face_on_slab} on slab, face {face_on_block} on block"
         self.rec.log("positions", rr.TextLog(label))
-        self._cube("world/cube", C_s_n(_NOMINAL, heading_rad).T @ np.asarray(C_b_n))  # in slab axes
+        self._cube("world/cube", contact_C_b_s(_IDEAL, face_on_slab, face_on_block))
         self.rec.log("events", rr.TextLog(f"matched {label}"))
         self._motion(t1, index, 0)
 
@@ -202,9 +200,9 @@ class RerunStream:
         self.rec.log("guidance", rr.TextDocument(g.markdown(), media_type=rr.MediaType.MARKDOWN))
         if g.refresh:
             return
-        self._cube("world/cube", contact_C_b_s(_NOMINAL, *g.faces))  # an ideal cube, in slab axes
+        self._cube("world/cube", contact_C_b_s(_IDEAL, *g.faces))  # an ideal cube, in slab axes
         if g.next_faces is not None and g.phase != "done":  # the ghost, logged with its pose (cleared at the end)
-            self._cube("world/next", contact_C_b_s(_NOMINAL, *g.next_faces), translation=GHOST_OFFSET)
+            self._cube("world/next", contact_C_b_s(_IDEAL, *g.next_faces), translation=GHOST_OFFSET)
             self.rec.log("world/next/body", rr.Boxes3D(half_sizes=[[0.5, 0.5, 0.5]], colors=[[235, 140, 0]],
                                                        fill_mode="MajorWireframe", radii=0.015))
             self.rec.log("world/next/faces", rr.Points3D(0.52 * NOMINAL_NORMALS, labels=_FACE_LABELS, radii=0.04,

@@ -9,16 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from kfcal.models import params
 from kfcal.models.attitude import compose, move_sums
-from kfcal.models.contact import position_attitude
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.rotations import log_so3
 from kfcal.sequences.seqfile import Sequence
 
-from .. import state
-from ..measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
-from ..filter import _GYRO_DISPLAY, PLACEMENT_FLOOR_ARCSEC, _transition
+from ..events import Model, RestBlock
+from ..filter import PLACEMENT_FLOOR_ARCSEC, move_blocks, transition
+from ..measurements import ContactMeasurement
 from ..plan import Noise
 from ..runner import OnlineFilter
 
@@ -38,50 +36,46 @@ def _update(P: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 def _HR(m):
-    return m.H(np.zeros(state.N)), m.R
+    return m.H(np.zeros(m.layout.N)), m.R
 
 
-def _contact(theta, noise: Noise, seq: Sequence, q):
-    """(H, R) of position q's contact, linearised at theta."""
+def _model(layout, seq: Sequence) -> Model:
     site = seq.site
-    C = position_attitude(theta, site.heading_rad, *q)
-    return _HR(ContactMeasurement(C, theta, site.heading_rad, *q, max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)))
+    return Model(layout, seq.fixture(layout.params), np.array([0.0, 0.0, site.gravity_mps2]),
+                 omega_ie_n(site.latitude_rad))
 
 
-def _rest(theta, noise: Noise, seq: Sequence, q, rest_s: float):
+def _contact(model: Model, theta, noise: Noise, q):
+    """(H, R) of position q's contact, linearised at theta."""
+    C = model.fixture.attitude(theta, q)
+    return _HR(ContactMeasurement(model.layout, model.fixture, C, theta, q,
+                                  max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)))
+
+
+def _rest(model: Model, theta, noise: Noise, q, rest_s: float):
     """(H, R) of a rest of ``rest_s`` seconds at q: its accelerometer and gyro means (``noise.rest_var``,
     as the filter's rest updates)."""
-    site = seq.site
-    C = position_attitude(theta, site.heading_rad, *q)
-    g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    var_a, var_g = noise.rest_var(rest_s)
-    return _HR(RestMeasurement(
-        StaticMeasurement("accel", g_n, C, theta, np.zeros(3), np.diag(var_a)),
-        StaticMeasurement("gyro", omega_ie_n(site.latitude_rad), C, theta, np.zeros(3), np.diag(var_g))))
+    C = model.fixture.attitude(theta, q)
+    return _HR(RestBlock(-1, 0, 0, 0.0, 0, np.zeros(3), np.zeros(3)).measurement(model, C, theta,
+                                                                                  *noise.rest_var(rest_s)))
 
 
-def _move(theta, noise: Noise, seq: Sequence, q_from, q_to, move_s: float):
-    """(A, G, Q) of the move from q_from to q_to in the filter's state units (as
-    :meth:`FastEngine.propagate` applies them): a constant-rate rotation about the axis of the nominal
-    relative attitude, in ``move_s`` seconds."""
-    site = seq.site
-    C0 = position_attitude(theta, site.heading_rad, *q_from)
-    C1 = position_attitude(theta, site.heading_rad, *q_to)
+def _move(model: Model, theta, noise: Noise, q_from, q_to, move_s: float):
+    """The transition of the move from q_from to q_to in the filter's state units (:func:`move_blocks`,
+    as :meth:`FastEngine.propagate` applies them): a constant-rate rotation about the axis of the
+    nominal relative attitude, in ``move_s`` seconds."""
+    C0, C1 = model.fixture.attitude(theta, q_from), model.fixture.attitude(theta, q_to)
     dt = move_s / MOVE_STEPS
     dtheta = np.tile(log_so3(C0.T @ C1) / MOVE_STEPS, (MOVE_STEPS, 1))  # body-frame increments, rad
-    _, A, G, Q = compose(move_sums(dtheta, dt, theta, noise.move_psd), MOVE_STEPS, dt, C0,
-                         omega_ie_n(site.latitude_rad), noise.gyro_angle_var)  # as FastEngine.propagate
-    return A, G * _GYRO_DISPLAY, Q / params.ARCSEC**2
+    sums = move_sums(dtheta, dt, theta, noise.move_psd, model.layout.params.triad("gyro"))
+    _, A, G, Q = compose(sums, MOVE_STEPS, dt, C0, model.omega_ie_n, noise.gyro_angle_var)  # as FastEngine.propagate
+    return move_blocks(model.layout, A, G, Q)
 
 
 def _propagate(P, move) -> np.ndarray:
     P = P.copy()
-    _transition(np.zeros(state.N), P, *move, state.GYRO.start)
+    transition(np.zeros(P.shape[0]), P, *move)
     return P
-
-
-def _sigma(P) -> np.ndarray:
-    return np.sqrt(np.maximum(np.diag(P)[state.PAR], 0.0))
 
 
 def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s: float = 30.0) -> list:
@@ -95,7 +89,7 @@ def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s
     """
     from ..design import rest_gain  # design imports the early-stop rule of this package
 
-    idx = [state.INDEX[n] for n in open_states]
+    idx = [of.layout.index[n] for n in open_states]
     if not idx:
         return []
     out = []
@@ -121,6 +115,8 @@ class Ahead:
     def __init__(self, eng, noise: Noise, seq: Sequence, done: int, move_s: float, resting: bool = False):
         theta = eng.theta
         self.P0, self.seq, self.done, self.move_s, self.noise, self.theta = eng.P, seq, done, move_s, noise, theta
+        self.layout = eng.layout
+        self.model = m = _model(eng.layout, seq)
         self.steps = []  # per position j >= done: (move (A, G, Q) and contact (H, R), or None; rest H)
         moves, contacts, rests = {}, {}, {}  # a sequence comes back to the same positions and moves
         for j in range(done, len(seq.positions)):
@@ -128,12 +124,12 @@ class Ahead:
             arrive = None
             if j > 0 and not (resting and j == done):
                 if (p, q) not in moves:
-                    moves[p, q] = _move(theta, noise, seq, p, q, move_s)
+                    moves[p, q] = _move(m, theta, noise, p, q, move_s)
                 if q not in contacts:
-                    contacts[q] = _contact(theta, noise, seq, q)
+                    contacts[q] = _contact(m, theta, noise, q)
                 arrive = (moves[p, q], contacts[q])
             if q not in rests:
-                rests[q] = _rest(theta, noise, seq, q, 1.0)[0]  # H (its R depends on the rest's length)
+                rests[q] = _rest(m, theta, noise, q, 1.0)[0]  # H (its R depends on the rest's length)
             self.steps.append((q, arrive, rests[q]))
 
     def project(self, rest_s: float):
@@ -141,14 +137,14 @@ class Ahead:
         the parameters' sigmas after it, display units) for each in turn."""
         P, t = self.P0, 0.0
         # a rest's R (display units) depends on its length, not on the position
-        R = _rest(self.theta, self.noise, self.seq, self.steps[0][0], rest_s)[1] if self.steps else None
+        R = _rest(self.model, self.theta, self.noise, self.steps[0][0], rest_s)[1] if self.steps else None
         for q, arrive, H in self.steps:
             if arrive is not None:
                 P = _update(_propagate(P, arrive[0]), *arrive[1])
                 t += self.move_s
             P = _update(P, H, R)
             t += rest_s
-            yield q, t, _sigma(P)
+            yield q, t, np.sqrt(np.maximum(np.diag(P)[self.layout.par], 0.0))
 
     def run(self, rule, history: list, fixed: np.ndarray, rest_s: float, give_up_s: float = np.inf) -> dict | None:
         """When ``rule`` would be met with rests of ``rest_s`` s; ``history``: the sigmas (display units)
@@ -168,7 +164,7 @@ class Ahead:
             if st["stop"]:
                 return {"positions": k + 1, "seconds": t, "at": self.done + k + 1, "excess": 0.0}
         tgt = rule.state_targets()
-        idx = [params.INDEX[n] for n in (st["open"] if st else [])]
+        idx = [self.layout.params.index[n] for n in (st["open"] if st else [])]
         excess = float(np.sum(np.log(hist[-1][idx] / tgt[idx]))) if idx else 0.0
         return {"positions": None, "seconds": t, "at": None, "excess": excess}
 

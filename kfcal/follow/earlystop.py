@@ -27,20 +27,24 @@ class EarlyStop:
     settle_fraction: float = 0.02
     settle_positions: int = 6
     exclude: tuple = ("dgamma0",)
+    pset: params.ParameterSet = params.HEXAHEDRON  # the model's parameters (the order of sigma's entries)
 
     @classmethod
-    def for_sequence(cls, seq, overrides: dict | None = None) -> "EarlyStop":
+    def for_sequence(cls, seq, overrides: dict | None = None, pset=None) -> "EarlyStop":
         """The default targets, then the sequence file's ``[early_stop]``, then ``overrides`` (e.g. the
-        command line's ``--target``), each group's value replacing the one before."""
-        return cls({**DEFAULT_TARGETS, **seq.early_stop, **(overrides or {})})
+        command line's ``--target``), each group's value replacing the one before; ``pset``: the model's
+        parameters (default: the paper's)."""
+        return cls({**DEFAULT_TARGETS, **seq.early_stop, **(overrides or {})}, pset=pset or params.HEXAHEDRON)
 
     def state_targets(self) -> np.ndarray:
-        out = np.full(params.N_PARAMS, np.nan)
-        for g in params.GROUPS:
+        """The target of each parameter (display units; nan: not targeted), in the model's order."""
+        ps = self.pset
+        out = np.full(ps.n, np.nan)
+        for g in ps.groups:
             if g.key in self.targets:
                 for n in g.names:
                     if n not in self.exclude:
-                        out[params.INDEX[n]] = self.targets[g.key]
+                        out[ps.index[n]] = self.targets[g.key]
         return out
 
     def status(self, sigma_history: list, fixed: np.ndarray, faces_down: set | None = None) -> dict:
@@ -58,7 +62,8 @@ class EarlyStop:
             # a state the scheme has not excited yet stays open
             settled = (np.abs(old - s) <= self.settle_fraction * np.maximum(old, 1e-300)) & (s < 0.5 * sigma_history[0])
         open_ = ~met & ~settled
+        names = self.pset.names
         return {"stop": bool(not open_.any()),
-                "met": [n for n, m, t in zip(params.NAMES, met, tgt) if m and not np.isnan(t)],
-                "settled_short": [n for n, m, st in zip(params.NAMES, met, settled) if not m and st],
-                "open": [n for n, o in zip(params.NAMES, open_) if o]}
+                "met": [n for n, m, t in zip(names, met, tgt) if m and not np.isnan(t)],
+                "settled_short": [n for n, m, st in zip(names, met, settled) if not m and st],
+                "open": [n for n, o in zip(names, open_) if o]}

@@ -23,7 +23,8 @@ from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
 from kfcal.sequences.static import Interval, RestReference, StaticConfig, detect_static, rest_reference
 
-from .. import kernels, state
+from .. import kernels
+from ..events import RestBlock
 from ..outcome import make_result
 from ..plan import Plan, noise_from_data, noise_terms, position_events, rescale_for_time_base, unused_samples
 from ..progress import show_position, viewer_hooks
@@ -176,7 +177,7 @@ class Follower:
             self.reanchored.append(p)
         self.of.log = log
         self.live["p"], self.live["next"] = p, iv.i0
-        ok = self.of.add([e for e in ev if e[0] != "static"], position_done=False)
+        ok = self.of.add([e for e in ev if not isinstance(e, RestBlock)], position_done=False)
         if ok:
             self._show(self.guide.rest_started(self.of, p, self.intervals, iv.t1))
         return ok
@@ -186,13 +187,13 @@ class Follower:
         p, nb = self.live["p"], self.nb
         self.intervals[p] = iv
         ev, sp, _ = position_events(self.gl.log, self.intervals, p, nb, blocks_from=self.live["next"], fold=final)
-        blocks = [e for e in ev if e[0] == "static"]
+        blocks = [e for e in ev if isinstance(e, RestBlock)]
         if not final:  # complete blocks that end inside the part of the rest that is certain
-            blocks = [e for e in blocks if e[1].i1 - e[1].i0 == nb and e[1].i1 <= iv.i1 - 1]
+            blocks = [e for e in blocks if e.i1 - e.i0 == nb and e.i1 <= iv.i1 - 1]
         else:
             self.spikes += sp
         if blocks:
-            self.live["next"] = blocks[-1][1].i1
+            self.live["next"] = blocks[-1].i1
         tic = time.monotonic()
         ok = self.of.add(blocks, position_done=final)
         if blocks:
@@ -344,7 +345,7 @@ class Follower:
         elif not done_all:
             warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
                         f"({info['stop_reason']})")
-        return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, opts.model,
+        return make_result(prep, eng.theta, eng.P[eng.layout.par, eng.layout.par].copy(), stats, passes, opts.model,
                            "filter", warn, {"follow": info},
                            complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior)
 
