@@ -23,7 +23,7 @@ from .events import Move, RestBlock
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
 from .plan import merge_rests
-from kfcal.models.attitude import compose, prefetch
+from kfcal.models.attitude import compose, move_sums, prefetch
 
 ARC = params.ARCSEC
 
@@ -34,8 +34,12 @@ class BatchProblem:
     attitude is then free, as the filter's is without that contact).  ``prior_cov``: the parameters'
     prior covariance (display units) where it is not diagonal."""
 
-    def __init__(self, prep, theta0, sigma0, fixed, outliers=None, prior_cov=None):
+    def __init__(self, prep, theta0, sigma0, fixed, outliers=None, prior_cov=None, theta_nom=None):
+        """``theta_nom`` (SI): where the attitudes of positions that the fixture does not tie (no fixture:
+        every rest but the first) are first carried by the gyros, as the filter's nominal (default
+        ``theta0``); their placement unknowns are free."""
         self.prep, self.theta0, self.sigma0, self.fixed = prep, theta0, sigma0, fixed
+        self.theta_nom = theta0 if theta_nom is None else np.asarray(theta_nom, dtype=float)
         self.layout = prep.layout
         self.fixture = prep.seq.fixture(self.layout.params)
         self.free = np.flatnonzero(~fixed)
@@ -58,10 +62,31 @@ class BatchProblem:
         # for white noise, and the right one for a bounded (quantization, dither) part, which enters a
         # rest at its two ends, not at every block's
         self.blocks = [e for e in merge_rests(ev, rejected) if isinstance(e, RestBlock)]
-        self.placed = np.ones(self.P, bool)  # positions whose placement prior holds
+        fx = self.fixture
+        self.tied = np.array([p == 0 or fx.ties(q) for p, q in enumerate(fx.positions)], bool)  # the first: its anchor
+        self.placed = self.tied.copy()  # positions whose placement prior holds
         if outliers is not None:
             self.placed[list(outliers.contacts)] = False
+        self.place_sigma = np.array([fx.contact_sigma_arcsec(self.place) for _ in fx.positions])  # (P, 3) arcsec
         self.moves = [(e.i0, e.i1, e.position) for e in ev if isinstance(e, Move)]
+        self._carried = None  # the untied positions' nominal attitudes (carried_attitudes)
+
+    def carried_attitudes(self) -> dict:
+        """C_b^n of each position the fixture does not tie, carried by the gyros (at theta_nom) from the one
+        before it, as the filter propagates: the nominal its free placement unknown perturbs."""
+        if self._carried is None:
+            dt, th, out = self.prep.log.dt, self.theta_nom, {}
+            gyro = self.layout.params.triad("gyro")
+            for i0, i1, p in self.moves:
+                if self.tied[p]:
+                    continue
+                C0 = out.get(p - 1)
+                if C0 is None:
+                    C0 = self.fixture.attitude(th, self.fixture.positions[p - 1])
+                sums = move_sums(self.prep.log.dtheta[i0:i1], dt, th, self.prep.noise.move_psd, gyro)
+                out[p] = compose(sums, i1 - i0, dt, C0, self.w_ie)[0]
+            self._carried = out
+        return self._carried
 
     def theta_of(self, u):
         th = self.theta0.copy()
@@ -109,15 +134,20 @@ class BatchProblem:
         # placement prior, at the positions whose contact is not an outlier
         k = np.flatnonzero(np.repeat(self.placed, 3))
         J = np.zeros((len(k), self.n))
-        J[np.arange(len(k)), nf + k] = 1.0 / self.place
-        rows_r.append(eps.ravel()[k] / self.place)
+        sig = self.place_sigma.ravel()[k]
+        J[np.arange(len(k)), nf + k] = 1.0 / sig
+        rows_r.append(eps.ravel()[k] / sig)
         rows_J.append(J)
         # attitude of each position and d(attitude) as a left perturbation (arcsec) per unknown
         C, dC = [], []
         L = self.layout
         scale_par = L.params.scale[self.free] / ARC
+        carried = self.carried_attitudes() if not self.tied.all() else {}
         for p, q in enumerate(self.fixture.positions):
-            Cc, Gamma = self.fixture.attitude_jacobian(th, q)
+            if self.tied[p]:
+                Cc, Gamma = self.fixture.attitude_jacobian(th, q)
+            else:
+                Cc, Gamma = carried[p], np.zeros((3, th.shape[0]))
             E = exp_so3(eps[p] * ARC)
             C.append(E @ Cc)
             D = np.zeros((3, self.n))
@@ -194,7 +224,7 @@ def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, st
     ``steps``: take that many Gauss-Newton steps from ``u0_theta`` instead of iterating to the solver's
     tolerance (from the filter's converged estimate, one step gives the placements and the residuals
     to second order, at a fraction of the cost)."""
-    prob = BatchProblem(prep, theta0, sigma0, fixed, outliers, prior_cov)
+    prob = BatchProblem(prep, theta0, sigma0, fixed, outliers, prior_cov, theta_nom=u0_theta)
     cache = {}
 
     def both(u):

@@ -39,6 +39,19 @@ def _check_modes(a) -> None:
         refuse("--target sets an early-stop target: give --early-stop with it")
 
 
+def _check_fixture(a, seq) -> None:
+    """The options that are the cube's, refused with their reason for a sequence without one."""
+    if seq.fixture_name == "hexahedron":
+        return
+    f = f'fixture = "{seq.fixture_name}"'
+    for flag, given, why in (
+            ("--auto-positions", a.auto_positions, "identifies the cube's positions from the data"),
+            ("--prior", a.prior, "starts the cube's faces and slab from a fixture certificate"),
+            ("--model traditional", a.model == "traditional", "is the ideal cube (its faces held at zero)")):
+        if given:
+            raise KfcalError(f"{flag} {why}: there is no cube in a sequence with {f}", path=a.sequence)
+
+
 def _simulate(a) -> int:
     from kfcal.sequences.simulate import SimConfig
 
@@ -106,18 +119,22 @@ def _calibrate(a) -> int:
         if rule is None:
             from .follow.earlystop import EarlyStop  # kfcal.follow is not imported by a plain run (17 ms)
 
-            rule = EarlyStop.for_sequence(seq)
+            rule = EarlyStop.for_sequence(seq, pset=pset)
         try:
             from kfcal.viz.rerun_stream import RerunStream
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve,
-                           targets=rule.state_targets())
+                           targets=rule.state_targets(), pset=pset)
 
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions, prior=_fixture(a))
     if a.log != "-" and not Path(a.log).exists():  # the log's error first, whatever else is wrong
         raise KfcalError("no such file", path=a.log)
     seq = with_log_format(load_sequence(a.sequence), a.log_format, a.sequence)
+    _check_fixture(a, seq)
+    from .state import layout
+
+    pset = layout(seq.fixture_name).params  # the model's parameters
     try:
         if a.follow or a.early_stop:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
@@ -127,7 +144,7 @@ def _calibrate(a) -> int:
 
             if opts.prior is not None:
                 opts.prior.check_site(seq.site)
-            es = EarlyStop.for_sequence(seq, _targets(a.target)) if a.early_stop else None
+            es = EarlyStop.for_sequence(seq, _targets(a.target), pset=pset) if a.early_stop else None
             fs = FollowSettings(idle_s=IDLE_TIMEOUT_S if a.idle_timeout is None else a.idle_timeout,
                                 early_stop=es, checkpoint=a.checkpoint, resume=a.resume, complete=not a.follow,
                                 strict=a.strict)
@@ -424,12 +441,10 @@ def _view(a) -> int:
 def _show(a) -> int:
     import numpy as np
 
-    from kfcal.models import params
-
     from .result import load_result, load_truth
 
     res = load_result(a.result)
-    truth = load_truth(a.truth) if a.truth else None
+    truth = load_truth(a.truth, res.pset) if a.truth else None
     sig = res.sigma
     head = f"{'parameter':10s} {'value':>14s} {'1-sigma':>11s} {'unit':7s}"
     if truth is not None:
@@ -438,13 +453,15 @@ def _show(a) -> int:
           f"{'complete' if res.complete else 'INCOMPLETE'}, "
           f"{'trusted' if res.trusted else 'NOT TO BE TRUSTED' if res.health else 'not assessed'}")
     print(head)
-    for i, (n, u) in enumerate(zip(params.NAMES, params.UNITS)):
+    for i, (n, u) in enumerate(zip(res.pset.names, res.pset.units)):
         line = f"{n:10s} {res.values[i]:14.5f} {sig[i]:11.5f} {u:7s}"
         if truth is not None:
             e = res.values[i] - truth[i]
             line += f" {e:11.5f} {e / sig[i] if sig[i] > 0 else np.nan:9.2f}"
         if n in res.weak:
             line += "  (weakly observable)"
+        if n in res.held:
+            line += "  (held: zero in the accelerometer frame)"
         print(line)
     for k, v in res.innovations.items():
         print(f"innovations {k}: {v['count']} updates, mean NIS {v['mean_nis']:.2f} (expected {v['dof']})")

@@ -35,7 +35,7 @@ def refusal(result: CalibrationResult) -> str | None:
 
 def matrices(result: CalibrationResult, sensor: str) -> tuple[np.ndarray, np.ndarray]:
     """(K, B) of a triad ("gyro" or "accel"): x = K (y - B), SI (B in rad/s or m/s^2)."""
-    dK, B, M = triad(result.theta, sensor)
+    dK, B, M = triad(result.theta, sensor, result.pset.triad(sensor))
     return np.linalg.inv(M) / (1.0 + dK)[None, :], B.copy()
 
 

@@ -130,7 +130,7 @@ def _model(layout, site: Site) -> Model:
     key = (layout, site.heading_rad, site.gravity_mps2, site.latitude_rad)
     hit = _MODELS.get(key)
     if hit is None:
-        hit = _MODELS[key] = Model(layout, make_fixture("hexahedron", layout.params, site.heading_rad),
+        hit = _MODELS[key] = Model(layout, make_fixture("hexahedron", layout.params, heading_rad=site.heading_rad),
                                    np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
     return hit
 
@@ -201,7 +201,7 @@ class Design:
         self.site, self.noise, self.timing, self.model = site, noise, timing or Timing(), model
         self.timing.check()
         self.layout = state.DEFAULT  # a design plans the cube's schemes (kfcal.sequences.schemes)
-        self.cube = make_fixture("hexahedron", self.layout.params, site.heading_rad)
+        self.cube = make_fixture("hexahedron", self.layout.params, heading_rad=site.heading_rad)
         self.theta0, self.sigma0, self.fixed = prior(model, fixture, self.layout)
         self.cov0 = prior_covariance(model, fixture, self.layout)
         self.lin = self.theta0.copy() if theta_lin is None else np.asarray(theta_lin, dtype=float).copy()

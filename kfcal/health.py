@@ -97,6 +97,22 @@ def assess_batch(info: dict, noise) -> tuple[dict, list]:
     return res, problems
 
 
+UNDETERMINED_RATIO = 0.9  # posterior/prior sigma above this: the data say (almost) nothing of a sensor parameter
+
+
+def undetermined_problem(pset, sigma, sigma0, fixed) -> list:
+    """Sensor parameters the sequence does not determine (posterior sigma above UNDETERMINED_RATIO of the
+    prior): a calibration that reports its prior for them is not to be acted on."""
+    sensor = {g for g in pset.group_of.values() if g.startswith(("accel_", "gyro_"))}
+    names = [n for n, s, s0, f in zip(pset.names, sigma, sigma0, fixed)
+             if not f and pset.group_of[n] in sensor and s > UNDETERMINED_RATIO * s0]
+    if not names:
+        return []
+    return [{"check": "undetermined", "parameters": names,
+             "message": f"the sequence does not determine {', '.join(names)} (posterior sigma above "
+                        f"{UNDETERMINED_RATIO:g} of the prior): add rests in other attitudes, or turns about other axes"}]
+
+
 def converged_problem(passes) -> list:
     if any(p.get("kind") == "not_converged" for p in passes):
         return [{"check": "not_converged", "message": "relinearisation did not converge"}]

@@ -47,8 +47,8 @@ def _contact_geometry(fixture, theta, position):
 class ContactMeasurement:
     """The fixture ties the attitude at a position to its parameters (the cube: faces and slab).
 
-    h(x) = Log(C_fixture(theta) C_true^T) (arcsec, n frame); z = 0;
-    R = placement repeatability squared.  ``fixture``: a :mod:`kfcal.models.fixtures` object;
+    h(x) = Log(C_fixture(theta) C_true^T) (arcsec, n frame); z = 0; R: the fixture's sigma per axis
+    squared (the cube's placement repeatability, a turntable's accuracy).  ``fixture``: a :mod:`kfcal.models.fixtures` object;
     ``position``: one of its positions.
     """
 
@@ -59,7 +59,7 @@ class ContactMeasurement:
         self.layout, self.fixture, self.position = layout, fixture, position
         self.C_nom, self.theta_nom = C_nom, theta_nom
         self.z = np.zeros(3)
-        self.R = np.eye(3) * placement_arcsec**2
+        self.R = np.diag(fixture.contact_sigma_arcsec(placement_arcsec) ** 2)
 
     def h(self, x):
         C, theta = _true_of(self.layout, x, self.C_nom, self.theta_nom)

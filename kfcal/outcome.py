@@ -4,10 +4,11 @@ from __future__ import annotations
 import numpy as np
 
 from kfcal.models import params
+from kfcal.models.fixtures import FIXTURES
 
 from . import __version__
 from .filter import PLACEMENT_FLOOR_ARCSEC
-from .health import assess_batch, assess_filter, converged_problem
+from .health import assess_batch, assess_filter, converged_problem, undetermined_problem
 from .result import CalibrationResult
 from .runner import WEAK_RATIO, prior
 
@@ -19,7 +20,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     :class:`kfcal.fixture.FixturePrior` the run started from (recorded as ``prior``: file, sha256,
     groups, sigmas)."""
     pset = prep.layout.params
-    theta0, sigma0, fixed = prior(model, layout=prep.layout)  # weakly observable: against the model's default prior
+    theta0, sigma0, fixed = prior(model, layout=prep.layout, seq=prep.seq)  # weakly observable: against the prior
     values = pset.from_si(theta)
     sig = np.sqrt(np.maximum(np.diag(cov), 0))
     weak = [n for n, s, s0, f in zip(pset.names, sig, sigma0, fixed) if not f and s > WEAK_RATIO * s0]
@@ -30,7 +31,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     residuals = None
     if batch is not None:
         residuals, problems = assess_batch(batch, prep.noise)  # a batch result is judged by its own residuals
-    problems += converged_problem(passes)
+    problems += converged_problem(passes) + undetermined_problem(pset, sig, sigma0, fixed)
     rejected["spike_samples"] = prep.plan.spikes
     rejected["samples_outside_positions"] = prep.plan.unused_samples
     for k, v in prep.log.faults.items():
@@ -51,7 +52,12 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         warnings.append(f"prior of {', '.join(fixture.groups)} from {fixture.path} (sha256 {fixture.sha256[:12]}...)")
     if weak:
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
+    held = FIXTURES[prep.seq.fixture_name].held
+    if held:
+        warnings.append(f"held at zero by the frame of fixture = \"{prep.seq.fixture_name}\" (b is the accelerometer "
+                        f"frame): {', '.join(held)}")
     s = prep.seq
+    fx = s.fixture(pset)
     log_ = prep.log
     if log_.time_base.get("warning"):
         warnings.append("time base: " + log_.time_base["warning"])
@@ -65,9 +71,9 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         site={"latitude_deg": s.site.latitude_deg, "gravity_mps2": s.site.gravity_mps2,
               "height_m": s.site.height_m, "slab_heading_deg": s.site.slab_heading_deg},
         positions=[
-            {"index": i + 1, "face_on_slab": a, "face_on_block": b, "t_start": iv.t0, "t_end": iv.t1,
+            {"index": i + 1, **fx.describe(q), "t_start": iv.t0, "t_end": iv.t1,
              **({"temperature_degC": log_.temperature_of(iv.i0, iv.i1)} if trange is not None else {})}
-            for i, ((a, b), iv) in enumerate(zip(s.positions, prep.intervals))],
+            for i, (q, iv) in enumerate(zip(s.positions, prep.intervals))],
         log=log_info,
         noise={"source": {"gyro": prep.noise.gyro_source, "accel": prep.noise.accel_source,
                           "placement": prep.noise.placement_source},
@@ -79,4 +85,4 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         health={"trusted": not problems, "problems": problems}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],
         prior=None if fixture is None else fixture.record(),
-        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}), pset=pset)
+        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}), pset=pset, held=list(fx.held))

@@ -49,14 +49,15 @@ def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray, quanta=None) -> tuple[np
 
 
 def position_events(log: ImuLog, intervals: list[Interval], p: int, block_n: int, blocks_from: int | None = None,
-                    fold: bool = True) -> tuple[list, int, bool]:
+                    fold: bool = True, fixture=None) -> tuple[list, int, bool]:
     """The events of position p: its move from p-1 (or an anchor), contact, rest blocks of block_n samples.
 
     ``blocks_from``: the blocks start there (a rest followed while it goes on:
     its first blocks were used already); ``fold``: a tail shorter than block_n/2
     joins the last block (off while the rest goes on, so that a complete
-    block is never taken back).  Returns (events, spike samples dropped,
-    re-anchored).
+    block is never taken back); ``fixture``: whether it ties the position
+    (a contact; default: it does, as the cube).  Returns (events, spike
+    samples dropped, re-anchored).
     """
     iv = intervals[p]
     events = []
@@ -70,7 +71,7 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, block_n: int
             events.append(Anchor(p))
         else:
             events.append(Move(prev.i1, iv.i0, p))
-    if not isinstance(events[-1], Anchor):  # an anchor is its position's contact update
+    if not isinstance(events[-1], Anchor) and (fixture is None or fixture.ties(p)):  # an anchor is its contact
         events.append(Contact(p, iv.t0))
     dvel, dtheta = log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]
     # the spike statistics come from the whole rest, so a rest followed while it goes on gets the same
@@ -93,11 +94,11 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, block_n: int
     return events, spikes, reanchored
 
 
-def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0) -> Plan:
+def build_plan(log: ImuLog, intervals: list[Interval], block_s: float = 1.0, fixture=None) -> Plan:
     plan = Plan()
     block_n = max(1, int(round(block_s / log.dt)))
     for p in range(len(intervals)):
-        ev, spikes, re = position_events(log, intervals, p, block_n)
+        ev, spikes, re = position_events(log, intervals, p, block_n, fixture=fixture)
         plan.events += ev
         plan.spikes += spikes
         if re:

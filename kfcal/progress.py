@@ -16,7 +16,7 @@ class NullViewer:
 
     guided = False
 
-    def position(self, t0, t1, index, face_on_slab, face_on_block, C_b_n, heading_rad=0.0):
+    def position(self, t0, t1, index, face_on_slab, face_on_block):
         pass
 
     def update(self, t, position, values, sigmas, kind, nis, gate, accepted):

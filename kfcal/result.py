@@ -45,6 +45,7 @@ class CalibrationResult:
     residuals: dict | None = None  # the batch solver's residuals per kind (a batch result)
     prior: dict | None = None  # the fixture certificate it started from (file, sha256, groups)
     pset: params.ParameterSet = params.HEXAHEDRON  # the model's parameters (default: the paper's 36)
+    held: list = field(default_factory=list)  # parameters the fixture's frame holds at zero (no fixture)
 
     @property
     def trusted(self) -> bool:
@@ -75,7 +76,8 @@ class CalibrationResult:
             "scheme": self.scheme,
             "parameters": {
                 n: {"value": float(v), "sigma": float(s), "unit": u, "group": self.pset.group_of[n],
-                    **({"observability": "weak"} if n in self.weak else {})}
+                    **({"observability": "weak"} if n in self.weak else {}),
+                    **({"observability": "held"} if n in self.held else {})}
                 for n, v, s, u in zip(self.pset.names, self.values, sig, self.pset.units)
             },
             "covariance": {"names": list(self.pset.names), "matrix": np.asarray(self.covariance).tolist()},
@@ -86,6 +88,7 @@ class CalibrationResult:
             "samples_rejected": self.rejected,
             "innovations": self.innovations,
             "weakly_observable": list(self.weak),
+            **({"held": list(self.held)} if self.held else {}),
             "linearization": self.linearization,
             "health": self.health,
             "outliers": self.outliers,
@@ -125,7 +128,7 @@ class CalibrationResult:
                        d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
                        d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
                        d.get("kfcal_version", ""), d.get("extra", {}), d.get("health", {}), d.get("outliers", []),
-                       d.get("residuals"), d.get("prior"), pset)
+                       d.get("residuals"), d.get("prior"), pset, list(d.get("held", [])))
         except (KeyError, TypeError, ValueError) as e:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
 
@@ -159,13 +162,14 @@ def load_result(path: str | Path) -> CalibrationResult:
     return CalibrationResult.from_json(d, str(p))
 
 
-def load_truth(path: str | Path) -> np.ndarray:
-    """Display-unit values of a truth file (``kfcal simulate``'s truth.json, or any {"parameters": ...})."""
+def load_truth(path: str | Path, pset: params.ParameterSet = params.HEXAHEDRON) -> np.ndarray:
+    """Display-unit values of a truth file (``kfcal simulate``'s truth.json, or any {"parameters": ...}), for
+    the parameters of ``pset`` (a result's: a truth may hold more, as the simulator's cube)."""
     p = Path(path)
     try:
         d = json.loads(p.read_text(encoding="utf-8"))
         pr = d["parameters"]
-        return np.array([float(pr[n]["value"] if isinstance(pr[n], dict) else pr[n]) for n in params.NAMES])
+        return np.array([float(pr[n]["value"] if isinstance(pr[n], dict) else pr[n]) for n in pset.names])
     except FileNotFoundError:
         raise KfcalError("no such file", path=str(p)) from None
     except (OSError, ValueError, KeyError, TypeError) as e:

@@ -10,8 +10,10 @@ from kfcal.models import params
 from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.reader import read_log
 from kfcal.sequences.spikes import repair_spikes
-from kfcal.sequences.seqfile import Sequence, load_sequence
-from kfcal.sequences.matching import Chain, drop_pauses, identify_positions, match_positions
+from kfcal.models.fixtures import FIXTURES
+from kfcal.sequences.seqfile import Sequence, load_sequence, prior_sigmas
+from kfcal.sequences.matching import (Chain, drop_pauses, identify_positions, match_commanded, match_named,
+                                      match_positions, rest_means)
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
@@ -56,27 +58,36 @@ class Prepared:
         return state.layout(self.seq.fixture_name)
 
 
-def prior(model: str, fixture=None, layout=None):
+def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
     """(theta_prior SI, prior sigma display, fixed mask) of a model variant in ``layout`` (default: the
-    paper's); with ``fixture`` (a :class:`kfcal.fixture.FixturePrior`) its groups' estimates and sigmas."""
+    paper's); with ``fixture`` (a :class:`kfcal.fixture.FixturePrior`) its groups' estimates and sigmas;
+    ``seq``: its [prior] table (grade, per-group sigmas) and the parameters its fixture holds."""
     if model not in MODELS:
         raise KfcalError(f"unknown model {model!r} (known: {', '.join(MODELS)})")
     ps = (layout or state.DEFAULT).params
     fixed = np.zeros(ps.n, bool)
     if model == "traditional":
+        if not ps.has("faces"):
+            raise KfcalError("--model traditional is the ideal cube (its faces held at zero): there is no cube in "
+                             f"a sequence with fixture = \"{seq.fixture_name if seq else '?'}\"")
         fixed[ps.slices["faces"]] = True
     theta0, sigma0 = np.zeros(ps.n), ps.prior_sigma.copy()
+    if seq is not None:
+        for key, s in prior_sigmas(seq.prior).items():
+            sigma0[ps.slices[key]] = s
+        held = FIXTURES[seq.fixture_name].held
+        fixed[[ps.index[n] for n in held]] = True
     if fixture is not None:
         theta0, cov0 = apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)
         sigma0 = np.sqrt(np.diag(cov0))
     return theta0, sigma0, fixed
 
 
-def prior_covariance(model: str, fixture=None, layout=None) -> np.ndarray | None:
+def prior_covariance(model: str, fixture=None, layout=None, seq=None) -> np.ndarray | None:
     """The prior covariance (display units) where it is not diagonal (a fixture prior), else None."""
     if fixture is None:
         return None
-    theta0, sigma0, fixed = prior(model, layout=layout)
+    theta0, sigma0, fixed = prior(model, layout=layout, seq=seq)
     return apply_prior(theta0, np.diag(sigma0**2), fixed, fixture)[1]
 
 
@@ -91,16 +102,43 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
     rests = detect_static(log, seq.site.gravity_mps2, opts.static)
     kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
-    chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
-    kernels.ready("blocks")  # the rests' sums, the helper's next
-    intervals = drop_pauses(log, seq, rests, opts.static, auto=opts.auto_positions, chain=chain)
-    if opts.auto_positions:
-        if not intervals:
-            raise KfcalError("no rest found in the log", path=log.path)
-        seq = replace(seq, positions=identify_positions(log, seq, intervals, chain=chain), scheme="auto")
-    match_positions(log, seq, intervals, chain=chain)
-    plan = build_plan(log, intervals, block_length(log, opts))
-    return Prepared(log, seq, intervals, plan, noise_for(log, intervals, seq))
+    if seq.fixture_name == "hexahedron":  # the cube's positions: pauses told apart, positions identified, checked
+        chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
+        kernels.ready("blocks")  # the rests' sums, the helper's next
+        intervals = drop_pauses(log, seq, rests, opts.static, auto=opts.auto_positions, chain=chain)
+        if opts.auto_positions:
+            if not intervals:
+                raise KfcalError("no rest found in the log", path=log.path)
+            seq = replace(seq, positions=identify_positions(log, seq, intervals, chain=chain), scheme="auto")
+        match_positions(log, seq, intervals, chain=chain)
+    else:
+        kernels.ready("blocks")
+        intervals, seq = rests, fixture_sequence(log, seq, rests)
+    noise = noise_for(log, intervals, seq)
+    plan = build_plan(log, intervals, block_length(log, opts), seq.fixture(state.layout(seq.fixture_name).params))
+    return Prepared(log, seq, intervals, plan, noise)
+
+
+EARTH_RATE_SEEN = 0.1  # the gyros see the Earth rate when their bias prior and a rest's noise are below this share of it
+
+
+def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
+    """The sequence of a turntable or of no fixture, checked against the rests found (every rest a
+    position); with no fixture, the first rest's mean outputs (its level) and whether the gyros see the
+    Earth rate there (its heading: from the prior of the gyro biases and the first rest's noise)."""
+    if seq.fixture_name == "turntable":
+        match_commanded(log, seq, intervals)
+        return seq
+    match_named(log, seq, intervals)
+    f_b, w_b = rest_means(log, intervals[0])
+    w_h = 7.2921151467e-5 * np.cos(seq.site.latitude_rad)  # the Earth rate's horizontal part, rad/s
+    bias = prior_sigmas(seq.prior)["gyro_bias"] * params.DEG_PER_H
+    iv = intervals[0]
+    sd = np.std(log.dtheta[iv.i0:iv.i1], axis=0).max() / log.dt / np.sqrt(iv.n)  # the mean's white noise, rad/s
+    seen = bool(max(bias, sd) < EARTH_RATE_SEEN * w_h)
+    return replace(seq, positions=list(range(len(intervals))),
+                   fixture_options={**seq.fixture_options, "first_rest": (f_b, w_b), "heading_known": seen,
+                                    "rests": len(intervals)})
 
 
 def block_length(log, opts: Options) -> float:
@@ -170,8 +208,8 @@ class OnlineFilter:
         self.on_update, self.on_note = on_update, on_note
         self.layout = state.layout(seq.fixture_name)
         self.fixture = seq.fixture(self.layout.params)
-        self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout)
-        self.cov0 = prior_covariance(opts.model, opts.prior, self.layout)  # None: diagonal
+        self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout, seq)
+        self.cov0 = prior_covariance(opts.model, opts.prior, self.layout, seq)  # None: diagonal
         # An ideal cube cannot fit data from a real one: every block would fail the gate, so the
         # traditional model runs ungated (its innovation statistics then say how badly it fits).
         # Contacts are gated live only when the placement repeatability is given: otherwise it is
@@ -365,7 +403,8 @@ class OnlineFilter:
         model (its misfit is the faces', not the placement's), nor when the
         sequence file gives the repeatability.
         """
-        if self.opts.model == "traditional" or "placement_arcsec" in self.seq.noise or self.interrupted:
+        if (self.opts.model == "traditional" or "placement_arcsec" in self.seq.noise or self.interrupted
+                or not self.fixture.estimates_placement):
             return
         for _ in range(PLACEMENT_MAX_ROUNDS):
             c = self.stats.contacts  # of the last pass: the contacts decided to be outliers are not in it

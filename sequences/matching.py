@@ -189,3 +189,54 @@ def identify_positions(log: ImuLog, seq: Sequence, intervals: list[Interval],
                              f"slab; the nearest position, {best}, is {err:.1f} deg off)", path=log.path, time=iv.t0)
         out.append(best)
     return out
+
+
+# -- other fixtures: the rests against the sequence (no cube positions to identify) -------------------
+
+def rest_means(log: ImuLog, iv: Interval) -> tuple[np.ndarray, np.ndarray]:
+    """A rest's mean outputs: specific force (m/s^2) and angular rate (rad/s), raw, in the sensor frame."""
+    s = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.array([0, iv.n]), np.zeros(6),
+                   np.full(6, np.inf))[0][0] / (iv.n * log.dt)
+    return s[:3], s[3:]
+
+
+def match_commanded(log: ImuLog, seq: Sequence, intervals: list[Interval], max_angle_deg: float = 10.0) -> None:
+    """A turntable's rests against its program: one rest per commanded attitude, and each move's rotation
+    (the raw gyros) against the commanded step; KfcalError naming the step and the time otherwise."""
+    P = len(seq.positions)
+    if len(intervals) != P:
+        detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
+        raise KfcalError(f"found {len(intervals)} rests in the log but the turntable's program has {P} attitudes "
+                         f"(initial_attitude_deg and {P - 1} steps; rests at: {detail})", path=log.path)
+    table = seq.fixture()
+    w_ie = omega_ie_n(seq.site.latitude_rad)
+    for i in range(1, P):
+        prev, iv = intervals[i - 1], intervals[i]
+        if gap_between(log, prev.i1, iv.i0):
+            continue  # the chain restarts there (the table's attitude is known): nothing to check
+        T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
+        C_gyro = exp_so3(-w_ie * T) @ table.C[i - 1] @ _integrate_gyro(log, prev.i1, iv.i0)
+        err = np.degrees(np.linalg.norm(log_so3(table.C[i].T @ C_gyro)))
+        if err > max_angle_deg:
+            axis, ang = seq.fixture_options["steps"][i - 1]
+            turned = np.degrees(np.linalg.norm(log_so3(table.C[i - 1].T @ C_gyro)))
+            raise KfcalError(f"step {i} ({ang:+g} deg about {axis}): the gyros show a rotation of {turned:.1f} deg "
+                             f"between rests {i} and {i + 1}, {err:.1f} deg from the commanded attitude",
+                             path=log.path, time=iv.t0)
+
+
+def match_named(log: ImuLog, seq: Sequence, intervals: list[Interval]) -> None:
+    """No fixture: every rest is a position; named rests must be as many as the rests found."""
+    names = seq.fixture_options.get("names")
+    if len(intervals) < 2:
+        raise KfcalError(f"found {len(intervals)} rest(s) in the log: a calibration without a fixture needs rests in "
+                         "several attitudes", path=log.path)
+    if names is not None and len(names) != len(intervals):
+        detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
+        raise KfcalError(f"[sequence] positions names {len(names)} rests but {len(intervals)} were found "
+                         f"(at {detail})", path=log.path)
+    for i in range(1, len(intervals)):
+        if gap_between(log, intervals[i - 1].i1, intervals[i].i0):
+            raise KfcalError(f"samples are missing while the unit moved before rest {i + 1}: with no fixture the "
+                             "gyros alone carry the attitude, so the rests after a gap cannot be placed",
+                             path=log.path, time=intervals[i].t0)

@@ -15,9 +15,11 @@ from kfcal.models.fixtures import make_fixture
 from .formats import LogFormat, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
 
-TABLES = ("site", "sequence", "noise", "early_stop", "log")  # a sequence file's tables
+TABLES = ("site", "sequence", "noise", "early_stop", "log", "prior")  # a sequence file's tables
 SITE_KEYS = ("latitude_deg", "gravity_mps2", "height_m", "slab_heading_deg")
-SEQUENCE_KEYS = ("scheme", "positions")
+SEQUENCE_KEYS = ("scheme", "positions", "fixture", "initial_attitude_deg", "steps", "accuracy_arcsec")
+FIXTURE_KEYS = {"hexahedron": ("scheme", "positions"), "none": ("positions",),
+                "turntable": ("initial_attitude_deg", "steps", "accuracy_arcsec")}  # [sequence] keys by fixture
 
 
 @dataclass
@@ -45,11 +47,15 @@ class Sequence:
     early_stop: dict = field(default_factory=dict)  # optional early-stop targets per group (display units)
     log_format: LogFormat | None = None  # the [log] table: how to read a log that is not kfcal's CSV
     fixture_name: str = "hexahedron"  # what holds the unit (kfcal.models.fixtures.FIXTURES)
+    fixture_options: dict = field(default_factory=dict)  # the fixture's own keywords (turntable, none)
+    prior: dict = field(default_factory=dict)  # the [prior] table: grade and per-group sigmas
 
     def fixture(self, pset=None):
         """The fixture model of this sequence for the parameter set ``pset`` (default: the paper's)."""
-        return make_fixture(self.fixture_name, params.HEXAHEDRON if pset is None else pset, self.site.heading_rad,
-                            self.positions)
+        pset = params.HEXAHEDRON if pset is None else pset
+        if self.fixture_name == "hexahedron":  # the cube's positions are the sequence's (auto-positions replace them)
+            return make_fixture("hexahedron", pset, heading_rad=self.site.heading_rad, positions=self.positions)
+        return make_fixture(self.fixture_name, pset, **self.fixture_options)
 
     def to_toml(self) -> str:
         s = self.site
@@ -62,7 +68,17 @@ class Sequence:
             "",
             "[sequence]",
         ]
-        if self.scheme in PRESETS:
+        if self.fixture_name != "hexahedron":
+            lines.append(f'fixture = "{self.fixture_name}"')
+            o = self.fixture_options
+            if self.fixture_name == "turntable":
+                lines.append(f"initial_attitude_deg = {list(map(float, o['initial_attitude_deg']))!r}")
+                lines.append("steps = [" + ", ".join(f'{{ axis = "{a}", angle_deg = {float(d)!r} }}' for a, d in o["steps"])
+                             + "]")
+                lines.append(f"accuracy_arcsec = {float(o['accuracy_arcsec'])!r}")
+            elif o.get("names") is not None:
+                lines.append("positions = [" + ", ".join(f'"{n}"' for n in o["names"]) + "]")
+        elif self.scheme in PRESETS:
             lines.append(f'scheme = "{self.scheme}"')
         else:
             lines.append("positions = [" + ", ".join(f"[{a}, {b}]" for a, b in self.positions) + "]")
@@ -70,6 +86,9 @@ class Sequence:
             lines += ["", "[noise]"] + [f"{k} = {v!r}" for k, v in self.noise.items()]
         if self.early_stop:
             lines += ["", "[early_stop]"] + [f"{k} = {float(v)!r}" for k, v in self.early_stop.items()]
+        if self.prior:
+            lines += ["", "[prior]"] + [f'{k} = "{v}"' if k == "grade" else f"{k} = {float(v)!r}"
+                                        for k, v in self.prior.items()]
         if self.log_format is not None:
             lines += ["", self.log_format.to_toml().rstrip("\n")]
         return "\n".join(lines) + "\n"
@@ -126,7 +145,21 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
     for k in seq_t:
         if k not in SEQUENCE_KEYS:
             raise KfcalError(f"unknown [sequence] key {k!r} (known: {', '.join(SEQUENCE_KEYS)})", path=path)
-    if "positions" in seq_t:
+    fixture = seq_t.get("fixture", "hexahedron")
+    if fixture not in FIXTURE_KEYS:
+        raise KfcalError(f"[sequence] fixture = {fixture!r}: unknown (known: {', '.join(FIXTURE_KEYS)})", path=path)
+    for k in seq_t:
+        if k != "fixture" and k not in FIXTURE_KEYS[fixture]:
+            raise KfcalError(f"[sequence] {k} does not apply to fixture = \"{fixture}\" (its keys: "
+                             f"{', '.join(FIXTURE_KEYS[fixture])})", path=path)
+    options: dict = {}
+    positions: list = []
+    scheme = fixture
+    if fixture == "turntable":
+        positions, options = _turntable(seq_t, path)
+    elif fixture == "none":
+        options = {"names": _rest_names(seq_t, path)}
+    elif "positions" in seq_t:
         raw = seq_t["positions"]
         if not isinstance(raw, list) or not raw:
             raise KfcalError("positions must be a non-empty list of [face on slab, face on block]", path=path)
@@ -146,7 +179,7 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         positions = preset_positions(scheme)
     else:
         raise KfcalError("[sequence] needs scheme = \"...\" or positions = [[a, b], ...]", path=path)
-    if len(positions) < 2:
+    if fixture != "none" and len(positions) < 2:
         raise KfcalError("a sequence needs at least two positions", path=path)
     noise = {}
     noise_t = doc.get("noise", {})
@@ -174,7 +207,92 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
             raise KfcalError(f"[early_stop] {k} must be > 0", path=path)
         early[k] = v
     fmt = parse_log_table(doc["log"], path) if "log" in doc else None
-    return Sequence(site, positions, scheme, noise, early, fmt)
+    prior = parse_prior_table(doc.get("prior", {}), path)
+    return Sequence(site, positions, scheme, noise, early, fmt, fixture, options, prior)
+
+
+def _turntable(seq_t: dict, path: str) -> tuple[list, dict]:
+    """The turntable's rests (0, 1, ...) and its options: every rest's commanded attitude."""
+    from kfcal.models.fixtures.turntable import axis_vector  # the axes a step may name
+
+    att = seq_t.get("initial_attitude_deg", [0.0, 0.0, 0.0])
+    if not (isinstance(att, list) and len(att) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                             and math.isfinite(v) for v in att)):
+        raise KfcalError(f"[sequence] initial_attitude_deg must be [pitch, roll, yaw] in degrees, got {att!r}", path=path)
+    steps_t = seq_t.get("steps")
+    if not isinstance(steps_t, list) or not steps_t:
+        raise KfcalError("[sequence] a turntable needs steps = [{ axis = \"y\", angle_deg = 90.0 }, ...]", path=path)
+    raw = []
+    for i, st in enumerate(steps_t):
+        if not isinstance(st, dict) or set(st) != {"axis", "angle_deg"}:
+            raise KfcalError(f"[sequence] step {i + 1} must be {{ axis = \"x\", angle_deg = A }}, got {st!r}", path=path)
+        u = axis_vector(st["axis"]) if isinstance(st["axis"], str) else None
+        if u is None:
+            raise KfcalError(f"[sequence] step {i + 1}: axis {st['axis']!r} is not one of x, y, z, -x, -y, -z", path=path)
+        a = st["angle_deg"]
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a) or a == 0:
+            raise KfcalError(f"[sequence] step {i + 1}: angle_deg must be a finite, non-zero number of degrees, "
+                             f"got {a!r}", path=path)
+        raw.append((st["axis"], float(a)))
+    if "accuracy_arcsec" not in seq_t:
+        raise KfcalError("[sequence] a turntable needs accuracy_arcsec (how well it sets its attitudes, 1 sigma)",
+                         path=path)
+    acc = _number(seq_t, "accuracy_arcsec", path)
+    if not acc > 0:
+        raise KfcalError("[sequence] accuracy_arcsec must be > 0", path=path)
+    return list(range(len(raw) + 1)), {"initial_attitude_deg": [float(v) for v in att], "steps": raw,
+                                         "accuracy_arcsec": acc}
+
+
+def _rest_names(seq_t: dict, path: str):
+    """No fixture: the optional names of the rests, in order."""
+    names = seq_t.get("positions")
+    if names is None:
+        return None
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+        raise KfcalError("[sequence] positions of fixture = \"none\" must be a list of names, one per rest", path=path)
+    seen = [n for i, n in enumerate(names) if n in names[:i]]
+    if seen:
+        raise KfcalError(f"[sequence] positions: the name {seen[0]!r} comes again; a repeated attitude is not "
+                         "supported yet with fixture = \"none\" (give every rest its own name)", path=path)
+    return list(names)
+
+
+PRIOR_KEYS = {"accel_scale_ppm": "accel_scale", "accel_bias_ug": "accel_bias",
+              "accel_misalignment_arcsec": "accel_misalignment", "gyro_scale_ppm": "gyro_scale",
+              "gyro_bias_deg_h": "gyro_bias", "gyro_misalignment_arcsec": "gyro_misalignment"}
+GRADES = {  # one-sigma priors by sensor grade (conventions "Sensor grade: [prior]"), in the keys' units
+    "navigation": (2000.0, 3000.0, 3600.0, 2000.0, 2.0, 3600.0),
+    "tactical": (5000.0, 20000.0, 3600.0, 5000.0, 100.0, 3600.0),
+    "mems": (50000.0, 200000.0, 10800.0, 50000.0, 20000.0, 10800.0),
+}
+
+
+def parse_prior_table(tbl: dict, path: str) -> dict:
+    """The [prior] table: ``grade`` and per-group one-sigma overrides (:data:`PRIOR_KEYS`)."""
+    if not isinstance(tbl, dict):
+        raise KfcalError("[prior] must be a table", path=path)
+    out: dict = {}
+    for k, v in tbl.items():
+        if k == "grade":
+            if v not in GRADES:
+                raise KfcalError(f"[prior] grade = {v!r}: unknown (known: {', '.join(GRADES)})", path=path)
+            out[k] = v
+        elif k in PRIOR_KEYS:
+            x = _number(tbl, k, path)
+            if not x > 0:
+                raise KfcalError(f"[prior] {k} must be > 0", path=path)
+            out[k] = x
+        else:
+            raise KfcalError(f"unknown [prior] key {k!r} (known: grade, {', '.join(PRIOR_KEYS)})", path=path)
+    return out
+
+
+def prior_sigmas(prior: dict) -> dict:
+    """Group key -> one-sigma prior (display units) of a [prior] table: its grade's, then its overrides."""
+    base = dict(zip(PRIOR_KEYS.values(), GRADES[prior.get("grade", "navigation")]))
+    base.update({PRIOR_KEYS[k]: v for k, v in prior.items() if k in PRIOR_KEYS})
+    return base
 
 
 def load_sequence(path: str | Path) -> Sequence:

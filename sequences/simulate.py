@@ -118,7 +118,8 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     C_prev = C_pos[0]
     for i in range(P):
         if i > 0:
-            same_face = sequence.positions[i][0] == sequence.positions[i - 1][0]
+            rho = log_so3(C_pos[i] @ C_pos[i - 1].T)
+            same_face = bool(np.linalg.norm(rho[:2]) < 0.1)  # a turn about up (the cube keeps its face down), else a tumble
             T = cfg.turn_s if same_face else cfg.tumble_s
             n_mov = int(round(T * cfg.rate_hz))
             tau = (np.arange(1, n_mov + 1)) / n_mov
@@ -128,7 +129,6 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
                 u1, u2 = np.arange(1, h + 1) / h, np.arange(1, n_mov - h + 1) / (n_mov - h)
                 tau = np.concatenate([0.5 * _smoothstep(u1), np.full(n_hold, 0.5), 0.5 + 0.5 * _smoothstep(u2)])
                 n_mov = len(tau)
-            rho = log_so3(C_pos[i] @ C_pos[i - 1].T)
             s = _smoothstep(tau)
             axis = rng.normal(size=3)
             axis /= np.linalg.norm(axis)

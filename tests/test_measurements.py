@@ -23,8 +23,8 @@ def _models(seed):
     th = _theta(seed)
     C = exp_so3([0.3, -1.2, 2.0])
     return [
-        ContactMeasurement(L, make_fixture("hexahedron", L.params, 0.4), C, th, (3, 4), 1.0),
-        ContactMeasurement(L, make_fixture("hexahedron", L.params, -1.0), C, th, (6, 2), 1.0),
+        ContactMeasurement(L, make_fixture("hexahedron", L.params, heading_rad=0.4), C, th, (3, 4), 1.0),
+        ContactMeasurement(L, make_fixture("hexahedron", L.params, heading_rad=-1.0), C, th, (6, 2), 1.0),
         StaticMeasurement(L, "accel", np.array([0, 0, 9.8]), C, th, np.zeros(3), np.eye(3)),
         StaticMeasurement(L, "gyro", omega_ie_n(0.7), C, th, np.zeros(3), np.eye(3)),
     ]
@@ -113,7 +113,7 @@ def _rest_updates(layout, gated, th, x):
         e.x = x.copy()
         e.C_nom = exp_so3([0.2, -0.4, 1.1])
         engines.append(e)
-    model = Model(layout, make_fixture("hexahedron", layout.params, 0.0), np.array([0, 0, 9.8]), omega_ie_n(0.7))
+    model = Model(layout, make_fixture("hexahedron", layout.params), np.array([0, 0, 9.8]), omega_ie_n(0.7))
     a_mean = engines[0].C_nom.T @ model.g_n + 1e-4
     blk = RestBlock(0, 0, 100, 1.0, 100, a_mean, engines[0].C_nom.T @ model.omega_ie_n + 1e-8)
     gate = 1e-3 if gated else None

@@ -51,20 +51,20 @@ def operator_tab() -> rrb.Container:
                           column_shares=[2, 3], name="Operator")
 
 
-def convergence_tab() -> rrb.Container:
+def convergence_tab(pset=params.HEXAHEDRON) -> rrb.Container:
     views = [_ratio_view(f"sigma_over_target/{g.key}", f"{g.title}: log10(σ / target)", legend=True)
-             for g in params.GROUPS]
+             for g in pset.groups]
     return rrb.Grid(*views, grid_columns=4, name="Convergence")
 
 
-def estimates_tab() -> rrb.Container:
+def estimates_tab(pset=params.HEXAHEDRON) -> rrb.Container:
     start, end = rrb.TimeRangeBoundary.cursor_relative(seconds=-ESTIMATE_WINDOW_S), rrb.TimeRangeBoundary.cursor_relative()
     recent = rrb.VisibleTimeRange(TIME, start=start, end=end)
     views = [rrb.TimeSeriesView(origin=f"estimates/{g.key}",
                                 name=f"{g.title} [{g.unit}]: change since the last position, ±3σ",
                                 plot_legend=rrb.PlotLegend(visible=False), time_ranges=recent,
                                 axis_x=rrb.TimeAxis(view_range=rrb.TimeRange(start, end)))
-             for g in params.GROUPS]
+             for g in pset.groups]
     return rrb.Grid(*views, grid_columns=4, name="Estimates")
 
 
@@ -76,10 +76,10 @@ def health_tab() -> rrb.Container:
                         row_shares=[3, 2], name="Health")
 
 
-def blueprint(active: str = "Operator") -> rrb.Blueprint:
-    """The four tabs, ``active`` shown first."""
+def blueprint(active: str = "Operator", pset=params.HEXAHEDRON) -> rrb.Blueprint:
+    """The four tabs, ``active`` shown first; ``pset``: the model's parameters (their groups' plots)."""
     if active not in TABS:
         raise ValueError(f"unknown tab {active!r} (known: {', '.join(TABS)})")
-    tabs = rrb.Tabs(operator_tab(), convergence_tab(), estimates_tab(), health_tab(),
+    tabs = rrb.Tabs(operator_tab(), convergence_tab(pset), estimates_tab(pset), health_tab(),
                     active_tab=TABS.index(active))  # by index: rerun 0.41 finds tabs by name only among views
     return rrb.Blueprint(tabs, rrb.TimePanel(timeline=TIME, state="collapsed"), collapse_panels=True)

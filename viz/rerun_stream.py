@@ -43,16 +43,16 @@ _IDEAL = np.zeros(9)  # the cube is drawn ideal (its nine face errors are arcsec
 _FACE_LABELS = [str(f) for f in range(1, 7)]
 
 
-def state_entity(name: str) -> str:
-    return f"states/{params.GROUP_OF[name]}/{name}"
+def state_entity(name: str, group_of: dict = params.GROUP_OF) -> str:
+    return f"states/{group_of[name]}/{name}"
 
 
-def ratio_entity(name: str) -> str:
-    return f"sigma_over_target/{params.GROUP_OF[name]}/{name}"
+def ratio_entity(name: str, group_of: dict = params.GROUP_OF) -> str:
+    return f"sigma_over_target/{group_of[name]}/{name}"
 
 
-def estimate_entity(name: str) -> str:
-    return f"estimates/{params.GROUP_OF[name]}/{name}"
+def estimate_entity(name: str, group_of: dict = params.GROUP_OF) -> str:
+    return f"estimates/{group_of[name]}/{name}"
 
 
 def _shades(base, n):
@@ -86,16 +86,17 @@ class RerunStream:
 
     def __init__(self, save: str | None = None, spawn: bool = False, connect: str | None = None,
                  serve: bool = False, block: int = 256, targets: np.ndarray | None = None,
-                 web_port: int | None = None, grpc_port: int | None = None):
+                 web_port: int | None = None, grpc_port: int | None = None, pset=params.HEXAHEDRON):
+        self.pset = pset  # the model's parameters (kfcal.models.params.ParameterSet)
         if targets is None:
             from kfcal.follow.earlystop import EarlyStop
 
-            targets = EarlyStop().state_targets()
+            targets = EarlyStop(pset=pset).state_targets()
         self.targets = np.asarray(targets, dtype=float)
         self.targeted = np.flatnonzero(~np.isnan(self.targets))
         self.rec = rr.RecordingStream("kfcal")
         self.url = None
-        bp = blueprint()
+        bp = blueprint(pset=pset)
         if save:
             self.rec.save(save, default_blueprint=bp)
         elif spawn:
@@ -113,7 +114,7 @@ class RerunStream:
         self.rows: list = []  # (t, position, values, sigmas, values - reference)
         self.nis: dict = {}  # kind -> list of (t, position, nis/dof, gate/dof)
         self.rejected: list = []  # (t, position, gate/dof) of the rest blocks the gate rejected
-        self.ref = (None, np.zeros(params.N_PARAMS), np.zeros(params.N_PARAMS))  # (position, reference, last values)
+        self.ref = (None, np.zeros(pset.n), np.zeros(pset.n))  # (position, reference, last values)
         self.span = None  # True once the line at target has its first point
         self.motion: set = set()  # (position, 1 | 0) logged on the motion timeline
         self.flushed = time.monotonic()
@@ -131,17 +132,18 @@ class RerunStream:
                     self.flush()
 
     def _static_labels(self):
-        for i, (n, u) in enumerate(zip(params.NAMES, params.UNITS)):
+        ps, gof = self.pset, self.pset.group_of
+        for i, (n, u) in enumerate(zip(ps.names, ps.units)):
             c = COLORS[i % len(COLORS)]
-            self.rec.log(state_entity(n), rr.SeriesLines(names=[f"{n} [{u}]", f"{n} +3σ", f"{n} -3σ"],
+            self.rec.log(state_entity(n, gof), rr.SeriesLines(names=[f"{n} [{u}]", f"{n} +3σ", f"{n} -3σ"],
                                                          colors=[c, c, c], widths=[2.0, 0.8, 0.8]), static=True)
-            self.rec.log(estimate_entity(n), rr.SeriesLines(
+            self.rec.log(estimate_entity(n, gof), rr.SeriesLines(
                 names=[f"{n}: change since the last position [{u}]", f"{n} +3σ", f"{n} -3σ"],
                 colors=[c, c, c], widths=[2.0, 0.8, 0.8]), static=True)
-        for gi, g in enumerate(params.GROUPS):
-            names = [n for n in g.names if not np.isnan(self.targets[params.INDEX[n]])]
+        for gi, g in enumerate(ps.groups):
+            names = [n for n in g.names if not np.isnan(self.targets[ps.index[n]])]
             for n, c in zip(names, _shades(COLORS[gi], len(names))):
-                self.rec.log(ratio_entity(n), rr.SeriesLines(names=[f"{n} log10(σ/target)"], colors=[c],
+                self.rec.log(ratio_entity(n, gof), rr.SeriesLines(names=[f"{n} log10(σ/target)"], colors=[c],
                                                              widths=[1.5]), static=True)
         self.rec.log(AT_TARGET, rr.SeriesLines(names=["at target (σ = target)"], colors=[[110, 110, 110]],
                                                widths=[2.5]), static=True)
@@ -247,15 +249,16 @@ class RerunStream:
             t = np.array([r[0] for r in self.rows])
             pos = np.array([r[1] for r in self.rows])
             vals, sig, rel = (np.array([r[k] for r in self.rows]) for k in (2, 3, 4))
-            for i, n in enumerate(params.NAMES):
+            gof = self.pset.group_of
+            for i, n in enumerate(self.pset.names):
                 band = np.column_stack([vals[:, i] + 3 * sig[:, i] * k for k in (0, 1, -1)])
-                self._send(state_entity(n), t, pos, band)
-                self._send(estimate_entity(n), t, pos, np.column_stack([rel[:, i] + 3 * sig[:, i] * k
+                self._send(state_entity(n, gof), t, pos, band)
+                self._send(estimate_entity(n, gof), t, pos, np.column_stack([rel[:, i] + 3 * sig[:, i] * k
                                                                         for k in (0, 1, -1)]))
             with np.errstate(divide="ignore"):
                 ratio = np.log10(sig[:, self.targeted] / self.targets[self.targeted])
             for j, i in enumerate(self.targeted):
-                self._send(ratio_entity(params.NAMES[i]), t, pos, ratio[:, j])
+                self._send(ratio_entity(self.pset.names[i], gof), t, pos, ratio[:, j])
             ends = [0, len(t) - 1] if self.span is None else [len(t) - 1]  # the line at 0 spans the data
             self.span = True
             self._send(AT_TARGET, t[ends], pos[ends], np.zeros(len(ends)))

@@ -1,0 +1,136 @@
+"""Sequences without a cube (conventions "Sequences without a cube"): a turntable's commanded attitudes and
+no fixture at all (hand placement), through the real command line, against the simulator's truth; and
+their bad input, refused in one line."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import one_line_error, run_cli
+from kfcal.api import DEMO_TRUTH
+from kfcal.models import params
+from kfcal.sequences.seqfile import parse_sequence
+from kfcal.sequences.simulate import SimConfig, simulate_log
+from kfcal.sequences.writer import write_log
+
+# PSINS' 19-position systematic calibration program (demos/test_system_calibration_19pos.m): the
+# rotations about the platform's axes, its initial attitude [pitch, roll, yaw]
+PSINS_19 = """
+[site]
+latitude_deg = 34.0
+
+[sequence]
+fixture = "turntable"
+initial_attitude_deg = [1.0, -91.0, -91.0]
+steps = [{ axis = "y", angle_deg = 90.0 }, { axis = "y", angle_deg = 90.0 }, { axis = "y", angle_deg = 90.0 },
+         { axis = "y", angle_deg = -90.0 }, { axis = "y", angle_deg = -90.0 }, { axis = "y", angle_deg = -90.0 },
+         { axis = "z", angle_deg = 90.0 }, { axis = "x", angle_deg = 90.0 }, { axis = "x", angle_deg = 90.0 },
+         { axis = "x", angle_deg = 90.0 }, { axis = "-x", angle_deg = 90.0 }, { axis = "-x", angle_deg = 90.0 },
+         { axis = "-x", angle_deg = 90.0 }, { axis = "z", angle_deg = 90.0 }, { axis = "z", angle_deg = 90.0 },
+         { axis = "-z", angle_deg = 90.0 }, { axis = "-z", angle_deg = 90.0 }, { axis = "-z", angle_deg = 90.0 }]
+accuracy_arcsec = 2.0
+"""
+NONE = """
+[site]
+latitude_deg = 34.0
+
+[sequence]
+fixture = "none"
+"""
+SENSORS = 24  # the sensor parameters, first in every model
+
+
+@pytest.fixture(scope="module")
+def table_log(tmp_path_factory):
+    """A log of the 19 attitudes at 50 Hz with 10 s rests, its truth (the paper's sensor errors, the three
+    accelerometer misalignments that the accelerometer frame holds at zero set to zero, so that the
+    turntable's and the hand placement's frames are one)."""
+    d = tmp_path_factory.mktemp("fixtures")
+    truth = dict(DEMO_TRUTH, alpha_z1=0.0, alpha_y1=0.0, beta_x1=0.0)
+    theta = params.from_dict(truth)
+    seq = parse_sequence(PSINS_19)
+    log, _ = simulate_log(theta, seq, SimConfig(seed=4, rate_hz=50, static_s=10, placement_arcsec=2.0))
+    write_log(d / "log.csv", log)
+    (d / "table.toml").write_text(PSINS_19)
+    (d / "none.toml").write_text(NONE)
+    return d, params.from_si(theta)[:SENSORS]
+
+
+def _z(res: dict, truth: np.ndarray) -> np.ndarray:
+    pr = res["parameters"]
+    names = list(pr)[:SENSORS]
+    z = np.array([(pr[n]["value"] - t) / pr[n]["sigma"] if pr[n]["sigma"] > 0 else 0.0 for n, t in zip(names, truth)])
+    return z
+
+
+@pytest.mark.parametrize("fixture,method", [("table", "filter"), ("table", "batch"), ("none", "filter")])
+def test_a_turntable_and_no_fixture_calibrate_within_their_sigmas(table_log, fixture, method):
+    d, truth = table_log
+    out = d / f"{fixture}-{method}.json"
+    run_cli("calibrate", d / "log.csv", "--sequence", d / f"{fixture}.toml", "-o", out, "--method", method, "--quiet")
+    res = json.loads(out.read_text())
+    pr = res["parameters"]
+    assert list(pr)[:SENSORS] == list(params.NAMES[:SENSORS]) and len(pr) == SENSORS  # no face or slab states
+    z = _z(res, truth)
+    assert np.max(np.abs(z)) < 4.0 and np.sqrt(np.mean(z**2)) < 1.5, z
+    assert res["health"]["trusted"], res["health"]
+    assert len(res["positions"]) == 19
+    if fixture == "none":  # the accelerometer frame holds three misalignments, said so
+        assert res["held"] == ["alpha_z1", "alpha_y1", "beta_x1"]
+        assert all(pr[n]["sigma"] == 0.0 and pr[n]["observability"] == "held" for n in res["held"])
+    else:
+        assert "commanded_C_b_n" in res["positions"][3]
+    show = run_cli("show", out).stdout
+    assert ("held" in show) == (fixture == "none")
+
+
+def test_the_turntable_filter_is_at_the_batch_bound(table_log):
+    d, _ = table_log
+    f, b = (json.loads((d / f"table-{m}.json").read_text())["parameters"] for m in ("filter", "batch"))
+    ratio = np.array([f[n]["sigma"] / b[n]["sigma"] for n in list(f)[:SENSORS]])
+    assert np.all(np.abs(ratio - 1) < 0.05), ratio
+
+
+def test_a_sequence_that_cannot_determine_the_sensors_is_not_trusted(tmp_path):
+    """Three attitudes about one axis cannot determine 21 sensor parameters: reported, not calibrated."""
+    seq = parse_sequence(PSINS_19.split("steps")[0] + 'steps = [{ axis = "z", angle_deg = 90.0 }, '
+                         '{ axis = "z", angle_deg = 90.0 }]\naccuracy_arcsec = 2.0\n')
+    log, _ = simulate_log(params.from_dict(DEMO_TRUTH), seq, SimConfig(seed=1, rate_hz=50, static_s=8,
+                                                                        placement_arcsec=2.0))
+    write_log(tmp_path / "log.csv", log)
+    (tmp_path / "s.toml").write_text(seq.to_toml())
+    run_cli("calibrate", tmp_path / "log.csv", "--sequence", tmp_path / "s.toml", "-o", tmp_path / "r.json", "--quiet")
+    res = json.loads((tmp_path / "r.json").read_text())
+    bad = [p for p in res["health"]["problems"] if p["check"] == "undetermined"]
+    assert not res["health"]["trusted"] and bad and "dKaz" in bad[0]["parameters"], res["health"]
+
+
+@pytest.mark.parametrize("change,needles", [
+    (('fixture = "turntable"', 'fixture = "tripod"'), ["tripod", "unknown", "hexahedron"]),
+    (('axis = "y", angle_deg = 90.0 }, { axis = "y", angle_deg = 90.0 }, { axis = "y", angle_deg = 90.0 }',
+      'axis = "w", angle_deg = 90.0 }'), ["step 1", "'w'"]),
+    (("accuracy_arcsec = 2.0", ""), ["accuracy_arcsec"]),
+    (("initial_attitude_deg = [1.0, -91.0, -91.0]", 'scheme = "24-position"'), ["scheme", "turntable"]),
+])
+def test_a_bad_turntable_sequence_is_refused_in_one_line(table_log, tmp_path, change, needles):
+    d, _ = table_log
+    (tmp_path / "s.toml").write_text(PSINS_19.replace(*change))
+    p = run_cli("calibrate", d / "log.csv", "--sequence", tmp_path / "s.toml", "-o", tmp_path / "r.json", check=False)
+    one_line_error(p, "s.toml", *needles)
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_rest_names_that_do_not_match_the_rests_found_are_refused_with_the_rests_times(table_log, tmp_path):
+    d, _ = table_log
+    (tmp_path / "s.toml").write_text(NONE + 'positions = ["a", "b", "c"]\n')
+    p = run_cli("calibrate", d / "log.csv", "--sequence", tmp_path / "s.toml", "-o", tmp_path / "r.json", check=False)
+    one_line_error(p, "log.csv", "names 3 rests", "19 were found", "s")
+    assert " s" in p.stderr and "-" in p.stderr  # the rests' times
+
+
+@pytest.mark.parametrize("flag", [["--auto-positions"], ["--model", "traditional"]])
+def test_the_cubes_options_are_refused_without_a_cube(table_log, tmp_path, flag):
+    d, _ = table_log
+    p = run_cli("calibrate", d / "log.csv", "--sequence", d / "none.toml", "-o", tmp_path / "r.json", *flag,
+                check=False)
+    one_line_error(p, "no cube", flag[0])
