@@ -1,4 +1,4 @@
-"""The command line: ``kfcal simulate | calibrate | show | apply | export | view | demo | bench``.
+"""The command line: ``kfcal simulate | calibrate | show | apply | export | noise | view | demo | bench``.
 
 Arguments in, printing out; the work is the library's.  Exit codes: EXIT_OK, EXIT_ERROR (a one-line
 error on bad input or usage), EXIT_INCOMPLETE (a result was written but does not cover the sequence),
@@ -515,6 +515,14 @@ def _export(a) -> int:
     return 0
 
 
+def _noise(a) -> int:
+    from kfcal.sequences.formats import load_log_format
+
+    from .noise import run
+
+    return run(a.log, load_log_format(a.log_format) if a.log_format else None, a.output)
+
+
 def _demo(a) -> int:
     """The built-in example: simulate a tumbling log, calibrate it, show it against its truth."""
     d = Path(a.out_dir)
@@ -673,6 +681,11 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", choices=["json", "txt", "h"], help="default: from the output's suffix")
     ex.add_argument("--force", action="store_true", help="export an incomplete or untrusted result anyway")
     ex.set_defaults(func=_export)
+    nz = sub.add_parser("noise", help="the Allan deviation and noise terms of a static recording, as a [noise] table")
+    nz.add_argument("log", help="a log of the unit at rest")
+    nz.add_argument("--log-format", metavar="FILE", help="a TOML file with the [log] table of LOG's format")
+    nz.add_argument("-o", "--output", required=True, metavar="DIR", help="noise.json, noise.toml, noise.png")
+    nz.set_defaults(func=_noise)
     return p
 
 
