@@ -129,6 +129,7 @@ def noise_table(fits: dict) -> tuple[dict, dict]:
                 source[key] = f"not resolved on any {triad} channel (below {up:.3g} on {c}): left out"
                 continue
             v, c = max(told)
+            poor = [ch for _, ch in told if not fits[ch].describes]
             if name == "bias_instability":
                 sigma, T = allan.gauss_markov_equivalent(v, tau_floor)
                 table[key] = float(f"{sigma:.4g}")
@@ -139,6 +140,8 @@ def noise_table(fits: dict) -> tuple[dict, dict]:
                 source[key] = f"the largest of the {triad}s' ({c})"
             if not_told:
                 source[key] += "; not resolved on " + ", ".join(c for _, c in not_told)
+            if poor:
+                source[key] += "; the terms do not describe the curve of " + ", ".join(poor)
     if tau_floor is not None:
         T = tau_floor / allan.GM_PEAK_X
         table["bias_time_constant_s"] = float(f"{T:.4g}")
@@ -212,7 +215,7 @@ def run(log_path: str, fmt, out_dir: str) -> int:
         i = CHANNELS.index(ch)
         inc = log.dtheta[:, i] if i < 3 else log.dvel[:, i - 3]
         channels[ch] = {"mean": float(inc.mean() / log.dt * scale), "adev_unit": TRIADS[triad]["adev_unit"],
-                        "terms": _figures(f, triad), "chi2_dof": f.chi2_dof, "fit_tau_s": list(f.fit_tau_s),
+                        "terms": _figures(f, triad), "chi2_dof": f.chi2_dof, "terms_describe_curve": f.describes, "fit_tau_s": list(f.fit_tau_s),
                         "tau_min_s": f.tau_min_s,
                         "floor_read": {"tau_s": f.floor_read["tau_s"], "adev": f.floor_read["adev"] * scale,
                                        "bias_instability": f.floor_read["bias_instability"] * scale,
@@ -248,6 +251,7 @@ def run(log_path: str, fmt, out_dir: str) -> int:
         t = channels[ch]["terms"]
         keys = list(TRIADS[ch.split('_')[0]]["terms"].values())
         cells = [f"{_fmt(t[k])} {u}" for (k, u, _) in (keys[1], keys[2], keys[3], keys[0])]
-        print(f"{ch:8} {cells[0]:>24} {cells[1]:>22} {cells[2]:>24} {cells[3]:>18}")
+        poor = "" if fits[ch].describes else f"  (the terms do not describe its curve: chi2/dof {fits[ch].chi2_dof:.2g})"
+        print(f"{ch:8} {cells[0]:>24} {cells[1]:>22} {cells[2]:>24} {cells[3]:>18}{poor}")
     print(f"wrote {', '.join(str(d / w) for w in wrote)}")
     return 0

@@ -9,8 +9,7 @@ unit at rest (a calibration log's rests, up to their length).
   degrees of freedom and its 68.3 % (one-sigma) chi-square band.  The degrees of freedom are the
   simple approximations for overlapping estimates of NIST SP 1065 (Riley 2008), Table 5 (after
   Howe, Allan and Barnes 1981), for the noise that dominates at that cluster time; the chi-square
-  quantiles are the Wilson-Hilferty approximation (numpy only; within 4 % of the exact band's edges
-  from one degree of freedom up, 1 % from four).
+  quantiles are Wilson-Hilferty's, refined to the exact ones by Newton's method (numpy only).
 - :func:`fit_noise`: the Allan variance fitted as the sum of the terms' closed forms (IEEE 952,
   C.1-C.4), by weighted least squares with non-negative coefficients, iterated so that each point's
   weight is the inverse variance of its estimate under the fitted model (var = 2 sigma^4 / edf);
@@ -30,11 +29,13 @@ unit at rest (a calibration log's rests, up to their length).
   -1/2 line at tau = 1 s, K on its +1/2 line at tau = 3 s, B the floor over 0.664.)
 
 The sigmas of the fit: weighted least squares takes the points as independent, and they are not
-(neighbouring cluster times' overlapping estimates share the data): a Monte Carlo of white, flicker
-and random-walk series found the least-squares sigmas' z-scores 1.1-1.2 rms for N, 1.2-1.4 for B,
-1.4-1.7 for K (octave points, 2^17-2^19 samples).  The sigmas reported are the least-squares ones
-times :data:`SIGMA_OVERLAP` (1.5), and times sqrt(chi2 per degree of freedom) where the model fits
-the curve worse than its band says; ``tests/test_allan.py`` checks them by a Monte Carlo of its own.
+(neighbouring cluster times' overlapping estimates share the data): Monte Carlos of white, flicker
+and random-walk series (octave points, 2^17-2^19 samples, two mixes) found the least-squares
+sigmas' z-scores 0.6-1.3 rms for N, 1.0-1.4 for B, 1.2-1.7 for K.  The sigmas reported are the
+least-squares ones times :data:`SIGMA_OVERLAP` (1, 1, 1.3, 1.5 for Q, N, B, K), and times sqrt(chi2
+per degree of freedom) where the model fits the curve worse than its band says: true within a
+factor of about 1.5 (N's can be overstated up to 1.6 times); ``tests/test_allan.py`` checks them
+by a Monte Carlo of its own.
 """
 from __future__ import annotations
 
@@ -52,7 +53,8 @@ TERMS = ("quantization", "random_walk", "bias_instability", "rate_random_walk")
 POWERS = np.array([-2.0, -1.0, 0.0, 1.0])  # the Allan variance of each term goes as tau**power
 FACTORS = np.array([3.0, 1.0, 2.0 * LN2 / math.pi, 1.0 / 3.0])  # avar = FACTOR * value**2 * tau**power
 ALPHAS = np.array([2, 0, -1, -2])  # each term's noise type for the degrees of freedom (SP 1065, f**alpha)
-SIGMA_OVERLAP = 1.5  # the least-squares sigmas' correction for the points' correlation (module docstring)
+# the least-squares sigmas' correction for the points' correlation, per term (module docstring)
+SIGMA_OVERLAP = np.array([1.0, 1.0, 1.3, 1.5])
 RESOLVED_Z = 2.0
 CHI2_OK = 3.0  # a fit whose chi2 per degree of freedom is at most this describes its points  # a term is told when its coefficient is this many sigmas above zero (and it dominates)
 
@@ -157,12 +159,45 @@ def edf_overlapping(n_phase: int, m, alpha) -> np.ndarray:
     return out
 
 
+def _gamma_p(a, x):
+    """The regularized lower incomplete gamma function P(a, x) by its series (a, x arrays; x up to a few
+    hundred), numpy only."""
+    from math import lgamma
+
+    lg = np.vectorize(lgamma)(a + 1.0)
+    term = np.ones_like(x)
+    total = np.ones_like(x)
+    for k in range(1, 2000):
+        term = term * x / (a + k)
+        total = total + term
+        if (term < 1e-17 * total).all():
+            break
+    return np.exp(a * np.log(np.maximum(x, 1e-300)) - x - lg) * total
+
+
 def chi2_quantile(p_z: float, nu) -> np.ndarray:
-    """The chi-square quantile of ``nu`` degrees of freedom at the normal quantile ``p_z`` (Wilson-Hilferty:
-    nu (1 - 2/(9 nu) + z sqrt(2/(9 nu)))^3, its base kept above 0.05 where nu is below one)."""
+    """The chi-square quantile of ``nu`` degrees of freedom (array, >= 0.5) at the normal quantile ``p_z``:
+    the Wilson-Hilferty approximation, nu (1 - 2/(9 nu) + z sqrt(2/(9 nu)))^3, refined by Newton's
+    method on the chi-square distribution function (within 1e-7 of the exact quantile; numpy
+    only)."""
     nu = np.asarray(nu, dtype=float)
+    p = 0.5 * (1.0 + math.erf(p_z / math.sqrt(2.0)))
     c = 2.0 / (9.0 * nu)
-    return nu * np.maximum(1.0 - c + p_z * np.sqrt(c), 0.05) ** 3
+    x = nu * np.maximum(1.0 - c + p_z * np.sqrt(c), 0.1) ** 3
+    a = nu / 2.0
+    big = nu > 1e4  # Wilson-Hilferty is exact enough there, and the series too long
+    from math import lgamma
+
+    lg = np.vectorize(lgamma)(a)
+    for _ in range(50):
+        xs = np.where(big, 1.0, x)
+        f = _gamma_p(a, xs / 2.0) - p
+        pdf = np.exp((a - 1.0) * np.log(xs / 2.0) - xs / 2.0 - lg) / 2.0
+        step = np.where(big, 0.0, f / np.maximum(pdf, 1e-300))
+        x = np.maximum(x - step, x / 4.0)
+        if (np.abs(step) <= 1e-12 * x).all():
+            break
+    return x
 
 
 def band(adev, edf, z: float = Z_ONE_SIGMA):
@@ -257,6 +292,12 @@ class NoiseFit:
     tau_min_s: float
     fit_tau_s: tuple = ()  # the cluster times fitted (s): from the first the terms describe
     floor_read: dict = field(default_factory=dict)
+
+    @property
+    def describes(self) -> bool:
+        """Whether the terms describe the fitted points (chi2 per degree of freedom at most CHI2_OK);
+        where not, the sigmas carry the misfit (times sqrt(chi2_dof)) and the figures are a reading only."""
+        return self.chi2_dof <= CHI2_OK
 
     def model_adev(self, tau) -> np.ndarray:
         """The fitted Allan deviation at ``tau`` (s)."""
@@ -361,7 +402,7 @@ def fit_noise(curve: AllanCurve, terms=TERMS, iterations: int = 20) -> NoiseFit:
     chi2_dof, start, (c, cov, alpha, _) = min(tried, key=lambda x: x[0]) if tried[-1][0] > CHI2_OK else tried[-1]
     curve = _points(octave, slice(start, None))
     tau = curve.tau
-    cov = cov * SIGMA_OVERLAP ** 2 * max(1.0, chi2_dof)
+    cov = cov * np.outer(SIGMA_OVERLAP, SIGMA_OVERLAP) * max(1.0, chi2_dof)
 
     dominant = np.argmax(_design(tau) * c[None, :], axis=1)
     # where the fitted deviation is lowest within the fitted range
