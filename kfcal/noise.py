@@ -131,7 +131,7 @@ def noise_table(fits: dict) -> tuple[dict, dict]:
             v, c = max(told)
             poor = [ch for _, ch in told if not fits[ch].describes]
             if name == "bias_instability":
-                sigma, T = allan.gauss_markov_equivalent(v, tau_floor)
+                sigma, _T = allan.gauss_markov_equivalent(v, tau_floor)
                 table[key] = float(f"{sigma:.4g}")
                 source[key] = (f"a Gauss-Markov bias matching the floor of {c} (B = {v:.3g} {terms[name][1]}, "
                                f"IEEE 952) at {tau_floor:.3g} s: sigma = 0.664 B / {allan.GM_PEAK_ADEV:.3f}")
@@ -147,8 +147,8 @@ def noise_table(fits: dict) -> tuple[dict, dict]:
         table["bias_time_constant_s"] = float(f"{T:.4g}")
         source["bias_time_constant_s"] = (f"the median floor's cluster time {tau_floor:.3g} s over "
                                           f"{allan.GM_PEAK_X:.2f} (where a Gauss-Markov deviation peaks)")
-    order = [k for ks in NOISE_KEYS.values() for k in ks] + ["bias_time_constant_s"]
-    order = sorted(order, key=lambda k: ("rw" in k, "instab" in k or "constant" in k))
+    order = ("gyro_arw_deg_rth", "accel_vrw_ug_rthz", "gyro_bias_instability_deg_h", "accel_bias_instability_ug",
+             "bias_time_constant_s", "gyro_bias_rw_deg_h_rth", "accel_bias_rw_ug_rth")
     return {k: table[k] for k in order if k in table}, source
 
 
