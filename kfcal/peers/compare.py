@@ -22,7 +22,7 @@ import numpy as np
 from kfcal.models.errors import KfcalError
 
 from . import imutk
-from .score import Calibrator, RawLog, held_out, split
+from .score import Calibrator, RawLog, held_out, nominal, split
 
 XSENS_REL = Path("shared") / "data" / "xsens-imu_tk" / "log_counts.csv"
 
@@ -75,8 +75,8 @@ def rests_of(log: RawLog) -> imutk.Detection:
 
 
 def compare(log: RawLog, rests, methods: dict[str, Calibrator] | None = None) -> list[dict]:
-    """Rows {method, fit, test, norm_rms, angle_rms, rests, moves}: every method (and the nominal
-    values) calibrated on each half and scored on the other."""
+    """Rows {method, fit, test, norm_rms, angle_rms, rests, moves, comp}: every method (and the
+    nominal values) calibrated on half ``fit`` (1 or 2) and scored on half ``test``."""
     methods = METHODS if methods is None else methods
     halves = split(log, rests)
     rows = []
@@ -85,8 +85,9 @@ def compare(log: RawLog, rests, methods: dict[str, Calibrator] | None = None) ->
             test = halves[1 - h.fit]
             base = dict(fit=h.fit + 1, test=2 - h.fit, rests=len(test.rests), moves=len(test.rests) - 1)
             if not any(r["method"] == "nominal" and r["fit"] == base["fit"] for r in rows):
-                rows.append(dict(method="nominal", norm_rms=h.nominal.norm_rms, angle_rms=h.nominal.angle_rms, **base))
-            rows.append(dict(method=name, norm_rms=h.scores.norm_rms, angle_rms=h.scores.angle_rms, **base))
+                rows.append(dict(method="nominal", norm_rms=h.nominal.norm_rms, angle_rms=h.nominal.angle_rms,
+                                 comp=nominal(log), **base))
+            rows.append(dict(method=name, norm_rms=h.scores.norm_rms, angle_rms=h.scores.angle_rms, comp=h.comp, **base))
     return rows
 
 

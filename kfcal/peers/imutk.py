@@ -69,32 +69,40 @@ def static_intervals(x: np.ndarray, threshold: float, win: int = WIN) -> list[tu
 @dataclass(frozen=True)
 class TriadFit:
     """One triad's least-squares fit: ``T`` (3, 3), ``k`` (3,) scale factors on the nominal values,
-    ``bias`` (3,) SI, the parameter vector ``x`` with its ``sigma`` (from the Jacobian and the rms
-    residual), the final ``cost`` (half the sum of squared residuals, as Ceres reports it) and the
-    number of residuals ``m``."""
+    ``bias`` (3,) SI, the parameter vector ``x`` with its covariance ``cov`` ((J^T J)^-1 times the
+    residuals' variance, m - n degrees of freedom), the final ``cost`` (half the sum of squared
+    residuals, as Ceres reports it) and the number of residuals ``m``."""
     T: np.ndarray
     k: np.ndarray
     bias: np.ndarray
     x: np.ndarray
-    sigma: np.ndarray
+    cov: np.ndarray
     cost: float
     m: int
     nfev: int
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov))
 
     def compensation(self, offset: float, scale: float) -> TriadCompensation:
         """As ``T K (raw - b)`` in counts, from the nominal offset and scale (SI per count)."""
         return TriadCompensation(self.T, self.k * scale, offset + self.bias / scale)
 
 
-def _sigma(res) -> np.ndarray:
-    """One-sigma of the parameters: (J^T J)^-1 times the residuals' variance (m - n degrees)."""
+def _cov(res) -> np.ndarray:
     m, n = res.jac.shape
-    s2 = 2.0 * res.cost / max(m - n, 1)
-    return np.sqrt(np.diag(np.linalg.inv(res.jac.T @ res.jac)) * s2)
+    return np.linalg.inv(res.jac.T @ res.jac) * (2.0 * res.cost / max(m - n, 1))
 
 
 def _accel_T(x) -> np.ndarray:
     return np.array([[1.0, x[0], x[1]], [0.0, 1.0, x[2]], [0.0, 0.0, 1.0]])
+
+
+def accel_model(x: np.ndarray, f_nom: np.ndarray) -> np.ndarray:
+    """f_b (N, 3) m/s^2 from the nominal f_nom (N, 3) m/s^2 and x = (T01, T02, T12, k_x, k_y, k_z,
+    b_x, b_y, b_z): ``T diag(k) (f_nom - b)``."""
+    return (f_nom - x[6:9]) * x[3:6] @ _accel_T(x).T
 
 
 def fit_accel(f_nom: np.ndarray, rests: Rests, gravity: float, n_samples: int = N_SAMPLES) -> TriadFit:
@@ -107,19 +115,24 @@ def fit_accel(f_nom: np.ndarray, rests: Rests, gravity: float, n_samples: int = 
     samples = np.concatenate([f_nom[a:a + n_samples] for a, _ in used])
 
     def residuals(x):
-        f_b = (samples - x[6:9]) * x[3:6] @ _accel_T(x).T
-        return gravity - np.linalg.norm(f_b, axis=1)
+        return gravity - np.linalg.norm(accel_model(x, samples), axis=1)
 
     x0 = np.array([0, 0, 0, 1, 1, 1, 0, 0, 0], dtype=float)
     res = least_squares(residuals, x0, method="lm", x_scale=np.r_[np.full(3, 1e-2), np.full(3, 1e-2), np.full(3, 0.1)])
     if not res.success:
         raise KfcalError(f"imu_tk: the accelerometer fit did not converge ({res.message})")
     x = res.x
-    return TriadFit(_accel_T(x), x[3:6].copy(), x[6:9].copy(), x, _sigma(res), float(res.cost), len(samples), res.nfev)
+    return TriadFit(_accel_T(x), x[3:6].copy(), x[6:9].copy(), x, _cov(res), float(res.cost), len(samples), res.nfev)
 
 
 def _gyro_T(x) -> np.ndarray:
     return np.array([[1.0, x[0], x[1]], [x[2], 1.0, x[3]], [x[4], x[5], 1.0]])
+
+
+def gyro_model(x: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """omega_b (N, 3) rad/s from the nominal rate less its bias, omega (N, 3) rad/s, and x = (T01, T02,
+    T10, T12, T20, T21, k_x, k_y, k_z): ``T diag(k) omega``."""
+    return omega * x[6:9] @ _gyro_T(x).T
 
 
 def fit_gyro(t: np.ndarray, omega_nom: np.ndarray, f_b: np.ndarray, rests: Rests, bias: np.ndarray) -> TriadFit:
@@ -136,8 +149,7 @@ def fit_gyro(t: np.ndarray, omega_nom: np.ndarray, f_b: np.ndarray, rests: Rests
     t_m, w_m = t[span], omega_nom[span] - bias
 
     def residuals(x):
-        omega_b = w_m * x[6:9] @ _gyro_T(x).T
-        C = carried(t_m, omega_b, local)
+        C = carried(t_m, gyro_model(x, w_m), local)
         return (np.einsum("nij,nj->ni", C, u[:-1]) - u[1:]).ravel()
 
     x0 = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1], dtype=float)
@@ -145,7 +157,7 @@ def fit_gyro(t: np.ndarray, omega_nom: np.ndarray, f_b: np.ndarray, rests: Rests
     if not res.success:
         raise KfcalError(f"imu_tk: the gyro fit did not converge ({res.message})")
     x = res.x
-    return TriadFit(_gyro_T(x), x[6:9].copy(), np.asarray(bias, float).copy(), x, _sigma(res), float(res.cost),
+    return TriadFit(_gyro_T(x), x[6:9].copy(), np.asarray(bias, float).copy(), x, _cov(res), float(res.cost),
                     3 * len(moves), res.nfev)
 
 
@@ -163,7 +175,7 @@ def calibrate(log: RawLog, rests: Rests, init: tuple[int, int] | None = None,
     used = [r for r in rests if r[1] - r[0] >= n_samples]  # imu_tk: the gyro stage uses the same intervals
     i0, i1 = init if init is not None else rests[0]
     bias = omega_nom[i0:i1].mean(axis=0)
-    f_b = (f_nom - acc.bias) * acc.k @ acc.T.T
+    f_b = accel_model(acc.x, f_nom)
     gyr = fit_gyro(log.t, omega_nom, f_b, used, bias)
     return Compensation(gyr.compensation(log.offset, log.gyro_scale), acc.compensation(log.offset, log.accel_scale),
                         "imu_tk", {"accel": acc, "gyro": gyr, "rests": used, "left_out": len(rests) - len(used)})
