@@ -8,7 +8,7 @@ import pytest
 from kfcal.models.errors import KfcalError
 from kfcal.models.rotations import exp_so3
 from kfcal.peers import compare, imutk
-from kfcal.peers.score import (Compensation, RawLog, TriadCompensation, carried, held_out, moves_of, nominal, score,
+from kfcal.peers.score import (Compensation, RawLog, TriadCompensation, carried, held_out, moves_of, score,
                                split)
 
 # A MEMS unit like the Xsens (its README): counts centred at 32768, datasheet scale factors, noise in counts
@@ -182,7 +182,6 @@ def test_split_and_held_out_with_any_calibrator(sim):
     assert seen == [(len(h1.log.t), len(h1.rests)), (len(h2.log.t), len(h2.rests))]
     for h, test in zip(out, (h2, h1)):
         np.testing.assert_array_equal(h.scores.norm_mps2, score(test.log, truth, test.rests).norm_mps2)
-        assert h.scores.norm_rms < h.nominal.norm_rms / 100
 
 
 def _jacobian(fun, x, h):
@@ -226,7 +225,8 @@ def test_held_out_imutk_on_the_simulated_log_is_the_truth_plus_its_own_uncertain
         D = np.column_stack([(imutk.fit_gyro(fit.log.t, fit_rate, f_b, h.comp.info["rests"], gyr.bias + d * e).x
                               - gyr.x) / d for e in np.eye(3)])  # the refit's answer to a bias error
         J_b = J[:, :, :9] @ D + J[:, :, 9:]
-        spread = np.einsum("nij,jk,nik->n", J[:, :, :9], gyr.cov, J[:, :, :9]) + sigma_b ** 2 * np.sum(J_b ** 2, axis=(1, 2))
+        spread = (np.einsum("nij,jk,nik->n", J[:, :, :9], gyr.cov, J[:, :, :9])
+                  + sigma_b ** 2 * np.sum(J_b ** 2, axis=(1, 2)))
         s = score(test.log, truth, test.rests)
         assert h.scores.angle_rms < s.angle_rms + 4 * np.degrees(np.sqrt(spread.mean()))
 
@@ -239,7 +239,7 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     log, _, rests = simulate()
     with pytest.raises(KfcalError, match="each half needs at least two"):
         split(log, rests[:2])
-    with pytest.raises(KfcalError, match="accelerometer cost has 9 unknowns"):
+    with pytest.raises(KfcalError, match="simulated: imu_tk: 5 rests .* accelerometer cost has 9 unknowns"):
         imutk.calibrate(log, rests[:5])
     assert compare.main([str(tmp_path / "missing.csv")]) == 2
     err = capsys.readouterr().err
@@ -279,5 +279,6 @@ def test_held_out_on_the_xsens_recording(xsens):
         assert ours["norm_rms"] < nom["norm_rms"] and ours["angle_rms"] < nom["angle_rms"]
         assert ours["rests"] >= 12
         comp = ours["comp"]
-        assert np.all(np.abs(comp.accel.K / ACCEL_SCALE - 1) < 0.05) and np.all(np.abs(comp.gyro.K / GYRO_SCALE - 1) < 0.05)
+        assert np.all(np.abs(comp.accel.K / ACCEL_SCALE - 1) < 0.05)
+        assert np.all(np.abs(comp.gyro.K / GYRO_SCALE - 1) < 0.05)
     print("\n" + compare.table(rows))  # the README's table (pytest -s shows it)

@@ -57,8 +57,7 @@ def read_counts(path: str | Path, offset: float, gyro_scale: float, accel_scale:
         raise KfcalError(f"{path}: line 1: expected the columns {','.join(want)}, got {','.join(header)}")
     if not np.all(np.isfinite(data)) or np.any(np.diff(data[:, 0]) <= 0):
         raise KfcalError(f"{path}: a non-finite value or a stamp not increasing")
-    return RawLog(data[:, 0], data[:, 1:4], data[:, 4:7], source=str(path), **XSENS_NOMINAL | dict(
-        offset=offset, gyro_scale=gyro_scale, accel_scale=accel_scale, gravity=gravity))
+    return RawLog(data[:, 0], data[:, 1:4], data[:, 4:7], offset, gyro_scale, accel_scale, gravity, str(path))
 
 
 def read_xsens(path: str | Path | None = None) -> RawLog:
@@ -75,25 +74,23 @@ def rests_of(log: RawLog) -> imutk.Detection:
 
 
 def compare(log: RawLog, rests, methods: dict[str, Calibrator] | None = None) -> list[dict]:
-    """Rows {method, fit, test, norm_rms, angle_rms, rests, moves, comp}: every method (and the
-    nominal values) calibrated on half ``fit`` (1 or 2) and scored on half ``test``."""
-    methods = METHODS if methods is None else methods
+    """Rows {method, fit, test, norm_rms, angle_rms, rests, moves, comp}: the nominal values and every
+    method calibrated on half ``fit`` (1 or 2) and scored on half ``test``, by half."""
+    methods = {"nominal": nominal, **(METHODS if methods is None else methods)}
     halves = split(log, rests)
     rows = []
     for name, calibrate in methods.items():
         for h in held_out(log, rests, calibrate):
-            test = halves[1 - h.fit]
-            base = dict(fit=h.fit + 1, test=2 - h.fit, rests=len(test.rests), moves=len(test.rests) - 1)
-            if not any(r["method"] == "nominal" and r["fit"] == base["fit"] for r in rows):
-                rows.append(dict(method="nominal", norm_rms=h.nominal.norm_rms, angle_rms=h.nominal.angle_rms,
-                                 comp=nominal(log), **base))
-            rows.append(dict(method=name, norm_rms=h.scores.norm_rms, angle_rms=h.scores.angle_rms, comp=h.comp, **base))
-    return rows
+            n = len(halves[1 - h.fit].rests)
+            rows.append(dict(method=name, fit=h.fit + 1, test=2 - h.fit, rests=n, moves=n - 1,
+                             norm_rms=h.scores.norm_rms, angle_rms=h.scores.angle_rms, comp=h.comp))
+    return sorted(rows, key=lambda r: r["fit"])  # stable: nominal first in each half
 
 
 def table(rows: list[dict]) -> str:
     """The rows as a Markdown table."""
-    out = ["| method | calibrated on | scored on (rests, moves) | gravity norm rms (m/s²) | gravity direction rms (°) |",
+    out = ["| method | calibrated on | scored on (rests, moves) | gravity norm rms (m/s²) "
+           "| gravity direction rms (°) |",
            "|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['method']} | half {r['fit']} | half {r['test']} ({r['rests']}, {r['moves']}) | "

@@ -105,12 +105,14 @@ def accel_model(x: np.ndarray, f_nom: np.ndarray) -> np.ndarray:
     return (f_nom - x[6:9]) * x[3:6] @ _accel_T(x).T
 
 
-def fit_accel(f_nom: np.ndarray, rests: Rests, gravity: float, n_samples: int = N_SAMPLES) -> TriadFit:
+def fit_accel(f_nom: np.ndarray, rests: Rests, gravity: float, n_samples: int = N_SAMPLES,
+              where: str = "imu_tk") -> TriadFit:
     """The accelerometer cost over the first ``n_samples`` samples of each rest.  f_nom (N, 3) m/s^2
-    (nominal), gravity m/s^2.  x = (T01, T02, T12, k_x, k_y, k_z, b_x, b_y, b_z)."""
+    (nominal), gravity m/s^2; ``where`` begins an error's line.  x = (T01, T02, T12, k_x, k_y, k_z,
+    b_x, b_y, b_z)."""
     used = [r for r in rests if r[1] - r[0] >= n_samples]
     if len(used) < 9:
-        raise KfcalError(f"imu_tk: {len(used)} rests of at least {n_samples} samples: the accelerometer "
+        raise KfcalError(f"{where}: {len(used)} rests of at least {n_samples} samples: the accelerometer "
                          "cost has 9 unknowns")
     samples = np.concatenate([f_nom[a:a + n_samples] for a, _ in used])
 
@@ -120,7 +122,7 @@ def fit_accel(f_nom: np.ndarray, rests: Rests, gravity: float, n_samples: int = 
     x0 = np.array([0, 0, 0, 1, 1, 1, 0, 0, 0], dtype=float)
     res = least_squares(residuals, x0, method="lm", x_scale=np.r_[np.full(3, 1e-2), np.full(3, 1e-2), np.full(3, 0.1)])
     if not res.success:
-        raise KfcalError(f"imu_tk: the accelerometer fit did not converge ({res.message})")
+        raise KfcalError(f"{where}: the accelerometer fit did not converge ({res.message})")
     x = res.x
     return TriadFit(_accel_T(x), x[3:6].copy(), x[6:9].copy(), x, _cov(res), float(res.cost), len(samples), res.nfev)
 
@@ -135,12 +137,13 @@ def gyro_model(x: np.ndarray, omega: np.ndarray) -> np.ndarray:
     return omega * x[6:9] @ _gyro_T(x).T
 
 
-def fit_gyro(t: np.ndarray, omega_nom: np.ndarray, f_b: np.ndarray, rests: Rests, bias: np.ndarray) -> TriadFit:
+def fit_gyro(t: np.ndarray, omega_nom: np.ndarray, f_b: np.ndarray, rests: Rests, bias: np.ndarray,
+             where: str = "imu_tk") -> TriadFit:
     """The gyro cost over the moves between consecutive rests.  t (N,) s, omega_nom (N, 3) rad/s
-    (nominal), f_b (N, 3) m/s^2 (calibrated), bias (3,) rad/s held.  x = (T01, T02, T10, T12, T20,
-    T21, k_x, k_y, k_z)."""
+    (nominal), f_b (N, 3) m/s^2 (calibrated), bias (3,) rad/s held; ``where`` begins an error's line.
+    x = (T01, T02, T10, T12, T20, T21, k_x, k_y, k_z)."""
     if len(rests) < 4:
-        raise KfcalError(f"imu_tk: {len(rests)} rests give {len(rests) - 1} moves: the gyro cost has 9 unknowns")
+        raise KfcalError(f"{where}: {len(rests)} rests give {len(rests) - 1} moves: the gyro cost has 9 unknowns")
     mean = rest_means(f_b, rests)
     u = mean / np.linalg.norm(mean, axis=1)[:, None]
     moves = moves_of(rests)
@@ -155,7 +158,7 @@ def fit_gyro(t: np.ndarray, omega_nom: np.ndarray, f_b: np.ndarray, rests: Rests
     x0 = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1], dtype=float)
     res = least_squares(residuals, x0, method="lm", x_scale=np.full(9, 1e-2))
     if not res.success:
-        raise KfcalError(f"imu_tk: the gyro fit did not converge ({res.message})")
+        raise KfcalError(f"{where}: the gyro fit did not converge ({res.message})")
     x = res.x
     return TriadFit(_gyro_T(x), x[6:9].copy(), np.asarray(bias, float).copy(), x, _cov(res), float(res.cost),
                     3 * len(moves), res.nfev)
@@ -171,12 +174,13 @@ def calibrate(log: RawLog, rests: Rests, init: tuple[int, int] | None = None,
     ``init`` (default: the first rest, as imu_tk takes its initial static interval)."""
     rests = [(int(a), int(b)) for a, b in rests]
     omega_nom, f_nom = _nominal_si(log)
-    acc = fit_accel(f_nom, rests, log.gravity, n_samples)
+    where = f"{log.source}: imu_tk"
+    acc = fit_accel(f_nom, rests, log.gravity, n_samples, where)
     used = [r for r in rests if r[1] - r[0] >= n_samples]  # imu_tk: the gyro stage uses the same intervals
     i0, i1 = init if init is not None else rests[0]
     bias = omega_nom[i0:i1].mean(axis=0)
     f_b = accel_model(acc.x, f_nom)
-    gyr = fit_gyro(log.t, omega_nom, f_b, used, bias)
+    gyr = fit_gyro(log.t, omega_nom, f_b, used, bias, where)
     return Compensation(gyr.compensation(log.offset, log.gyro_scale), acc.compensation(log.offset, log.accel_scale),
                         "imu_tk", {"accel": acc, "gyro": gyr, "rests": used, "left_out": len(rests) - len(used)})
 
@@ -214,7 +218,7 @@ def detect(log: RawLog, init_s: float = 50.0, win: int = WIN, n_samples: int = N
         if len(used) < min_rests:
             costs[mult] = None
             continue
-        fit = fit_accel(f_nom, used, log.gravity, n_samples)
+        fit = fit_accel(f_nom, used, log.gravity, n_samples, f"{log.source}: imu_tk")
         costs[mult] = fit.cost
         if best is None or fit.cost < best[0]:
             best = (fit.cost, mult, used, len(found) - len(used))

@@ -77,8 +77,9 @@ class Compensation:
 Calibrator = Callable[[RawLog, Rests], Compensation]
 
 
-def nominal(log: RawLog) -> Compensation:
-    """The datasheet's compensation: offset and nominal scale factors, nothing else."""
+def nominal(log: RawLog, rests: Rests = ()) -> Compensation:
+    """The datasheet's compensation: offset and nominal scale factors, nothing else (a Calibrator
+    that ignores the rests)."""
     one = np.full(3, float(log.offset))
     return Compensation(TriadCompensation(np.eye(3), np.full(3, log.gyro_scale), one),
                         TriadCompensation(np.eye(3), np.full(3, log.accel_scale), one), "nominal")
@@ -177,7 +178,6 @@ class HeldOut:
     fit: int
     comp: Compensation
     scores: Scores
-    nominal: Scores  # the nominal compensation on the same held-out half
 
 
 def held_out(log: RawLog, rests: Rests, calibrate: Calibrator) -> list[HeldOut]:
@@ -187,5 +187,5 @@ def held_out(log: RawLog, rests: Rests, calibrate: Calibrator) -> list[HeldOut]:
     for fit in (0, 1):
         comp = calibrate(halves[fit].log, halves[fit].rests)
         test = halves[1 - fit]
-        out.append(HeldOut(fit, comp, score(test.log, comp, test.rests), score(test.log, nominal(log), test.rests)))
+        out.append(HeldOut(fit, comp, score(test.log, comp, test.rests)))
     return out
