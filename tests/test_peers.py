@@ -86,6 +86,15 @@ def sim():
     return log, truth, rests, comp, det
 
 
+def test_a_compensation_of_the_nominal_si_values_is_one_of_counts():
+    """kfcal's form (M, B on the nominal SI values) and the counts' form give the same input."""
+    rng = np.random.default_rng(3)
+    M, B = np.eye(3) + 0.01 * rng.normal(size=(3, 3)), rng.normal(size=3)
+    raw = OFFSET + 1000 * rng.normal(size=(5, 3))
+    want = ((raw - OFFSET) * ACCEL_SCALE - B) @ M.T
+    np.testing.assert_allclose(TriadCompensation.from_si(M, B, OFFSET, ACCEL_SCALE)(raw), want, rtol=1e-12)
+
+
 def test_carried_is_the_closed_form_of_a_constant_rate():
     """A constant rate about a fixed axis: the rotation is exp(-omega T) in the moved frame, whatever the stamps."""
     t = np.cumsum(np.r_[0.0, np.random.default_rng(1).uniform(0.009, 0.011, 300)])
@@ -231,11 +240,28 @@ def test_held_out_imutk_on_the_simulated_log_is_the_truth_plus_its_own_uncertain
         assert h.scores.angle_rms < s.angle_rms + 4 * np.degrees(np.sqrt(spread.mean()))
 
 
+def test_a_half_written_reads_back(tmp_path):
+    log, _, rests = simulate()
+    half = split(log, rests)[1].log
+    compare.write_counts(half, tmp_path / "half.csv")
+    back = compare.read_counts(tmp_path / "half.csv", OFFSET, GYRO_SCALE, ACCEL_SCALE, G)
+    np.testing.assert_allclose(back.t, half.t, atol=5e-7)
+    np.testing.assert_array_equal(back.gyro, half.gyro)
+    np.testing.assert_array_equal(back.accel, half.accel)
+
+
 def test_bad_input_is_one_line(tmp_path, capsys):
     bad = tmp_path / "log.csv"
     bad.write_text("t,gx,gy,gz,ax,ay,az\n0,1,2,3,4,5,6\n")
     with pytest.raises(KfcalError, match=r"log\.csv: line 1: expected the columns"):
         compare.read_xsens(bad)
+    head = "time,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z\n0,1,2,3,4,5,6\n"
+    for body, says in (("0.01,1,2,x,4,5,6\n", "line 3: could not convert"), ("0.01,1,2,3,4,5\n", "line 3: 6 values"),
+                       ("0.01,1,2,nan,4,5,6\n", "line 3: a value not finite"),
+                       ("0.01,1,2,3,4,5,6\n0.01,1,2,3,4,5,6\n", "line 4: time 0.01 s does not follow 0.01 s")):
+        bad.write_text(head + body)
+        with pytest.raises(KfcalError, match=says):
+            compare.read_xsens(bad)
     log, _, rests = simulate()
     with pytest.raises(KfcalError, match="each half needs at least two"):
         split(log, rests[:2])

@@ -43,21 +43,51 @@ XSENS_INIT_S = 50.0  # the first rest's length IMU-TK's example gives its calibr
 METHODS: dict[str, Calibrator] = {"imu_tk": imutk.calibrator}
 
 
+def _bad_line(path: Path) -> str:
+    """Where np.loadtxt failed, said as the file's line (found again, the slow way, only on failure)."""
+    with open(path) as fh:
+        for n, line in enumerate(fh, start=1):
+            if n == 1 or not line.strip():
+                continue
+            fields = line.strip().split(",")
+            try:
+                if len(fields) != 7:
+                    raise ValueError(f"{len(fields)} values, not 7")
+                [float(f) for f in fields]
+            except ValueError as e:
+                return f"line {n}: {e}"
+    return "unreadable"
+
+
 def read_counts(path: str | Path, offset: float, gyro_scale: float, accel_scale: float, gravity: float) -> RawLog:
     """A CSV ``time,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z`` (s, counts) with its nominal values."""
     path = Path(path)
+    want = ["time", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"]
     try:
         with open(path) as fh:
             header = fh.readline().strip().split(",")
+            if header != want:
+                raise KfcalError(f"{path}: line 1: expected the columns {','.join(want)}, got {','.join(header)}")
             data = np.loadtxt(fh, delimiter=",", ndmin=2)
-    except (OSError, ValueError) as e:
-        raise KfcalError(f"{path}: {e}") from None
-    want = ["time", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"]
-    if header != want or data.shape[1] != 7:
-        raise KfcalError(f"{path}: line 1: expected the columns {','.join(want)}, got {','.join(header)}")
-    if not np.all(np.isfinite(data)) or np.any(np.diff(data[:, 0]) <= 0):
-        raise KfcalError(f"{path}: a non-finite value or a stamp not increasing")
+    except OSError as e:
+        raise KfcalError(f"{path}: {e.strerror}") from None
+    except ValueError:
+        raise KfcalError(f"{path}: {_bad_line(path)}") from None
+    bad = np.flatnonzero(~np.all(np.isfinite(data), axis=1))
+    if bad.size:
+        raise KfcalError(f"{path}: line {bad[0] + 2}: a value not finite")
+    back = np.flatnonzero(np.diff(data[:, 0]) <= 0)
+    if back.size:
+        raise KfcalError(f"{path}: line {back[0] + 3}: time {data[back[0] + 1, 0]:g} s does not follow "
+                         f"{data[back[0], 0]:g} s")
     return RawLog(data[:, 0], data[:, 1:4], data[:, 4:7], offset, gyro_scale, accel_scale, gravity, str(path))
+
+
+def write_counts(log: RawLog, path: str | Path) -> None:
+    """``log``'s samples as the CSV :func:`read_counts` reads (a half given to a method that reads files)."""
+    data = np.column_stack([log.t, log.gyro, log.accel])
+    np.savetxt(path, data, delimiter=",", fmt=["%.6f"] + ["%.10g"] * 6,
+               header="time,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z", comments="")
 
 
 def read_xsens(path: str | Path | None = None) -> RawLog:

@@ -60,6 +60,12 @@ class TriadCompensation:
         """(N, 3) counts -> (N, 3) compensated input (SI) in b."""
         return ((np.asarray(raw, dtype=float) - self.b) * self.K) @ np.asarray(self.T).T
 
+    @classmethod
+    def from_si(cls, M: np.ndarray, B: np.ndarray, offset: float, scale: float) -> "TriadCompensation":
+        """From a compensation of the nominal SI values, ``input = M (y - B)`` with ``y = (raw - offset)
+        * scale`` (as kfcal.compensate.matrices gives M and B for a result): B in SI."""
+        return cls(np.asarray(M, float), np.full(3, float(scale)), offset + np.asarray(B, float) / scale)
+
 
 @dataclass(frozen=True)
 class Compensation:
