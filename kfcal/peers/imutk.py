@@ -18,8 +18,8 @@ same for the gyros), the frame b the accelerometer frame.
   with T_g unit diagonal and six free off-diagonals, 9 unknowns; for each move k -> k+1, rest k's
   gravity direction (its calibrated accelerometers' mean, normalised) carried by the calibrated gyros
   through the move, minus rest k+1's: three residuals.  imu_tk integrates with RK4 on quaternions;
-  here each sample interval is one exact rotation (kfcal.peers.score.carried), the same to far below
-  the noise at 100 Hz.
+  here each sample interval is one exact rotation (kfcal.peers.score.carried): on the Xsens
+  recording's moves (up to 178°) the two differ by 0.006° at most, a hundredth of the residuals.
 
 :func:`calibrator` is the plug-in form (a half's log and rests -> Compensation, see
 kfcal.peers.score); :func:`imutk` runs the whole method (rests found, then both triads).
