@@ -293,12 +293,18 @@ def test_imutk_on_the_xsens_recording_finds_its_38_rests(xsens):
     assert log.t[a] - log.t[0] < 1.0 and 49.0 < log.t[b - 1] - log.t[a] < 52.0
 
 
-def test_held_out_on_the_xsens_recording(xsens):
+@pytest.fixture(scope="module")
+def xsens_rows(xsens):
+    """compare.compare's rows on the recording, {(method, half calibrated on): row}, computed once (a
+    test of another method against imu_tk's figures reuses them)."""
+    log, det = xsens
+    return {(r["method"], r["fit"]): r for r in compare.compare(log, det.rests)}
+
+
+def test_held_out_on_the_xsens_recording(xsens_rows):
     """Each half calibrates, converges to plausible values (scale factors within 5 % of the datasheet's),
     and explains the other half's rests and moves better than the nominal values do."""
-    log, det = xsens
-    rows = compare.compare(log, det.rests)
-    by = {(r["method"], r["fit"]): r for r in rows}
+    by = xsens_rows
     for fit in (1, 2):
         ours, nom = by["imu_tk", fit], by["nominal", fit]
         assert np.isfinite([ours["norm_rms"], ours["angle_rms"]]).all()
@@ -307,4 +313,4 @@ def test_held_out_on_the_xsens_recording(xsens):
         comp = ours["comp"]
         assert np.all(np.abs(comp.accel.K / ACCEL_SCALE - 1) < 0.05)
         assert np.all(np.abs(comp.gyro.K / GYRO_SCALE - 1) < 0.05)
-    print("\n" + compare.table(rows))  # the README's table (pytest -s shows it)
+    print("\n" + compare.table(list(by.values())))  # the README's table (pytest -s shows it)
