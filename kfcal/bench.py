@@ -41,7 +41,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from kfcal.models.errors import KfcalError
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
+
+from .outputs import check_outputs
 
 
 FORMAT_CASES = ("end_to_end_psins", "end_to_end_vendor")  # the readers of other formats (a [log] table)
@@ -422,6 +425,12 @@ def main(argv=None) -> int:
     ap.add_argument("--make", nargs=3, metavar=("RATE", "N", "DIR"), help=argparse.SUPPRESS)
     ap.add_argument("--make-formats", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    try:  # before the hours of work: the rows' file can be written, and is not the start rows' log
+        check_outputs([("--startup-log", Path(a.startup_log) / n) for n in ("log.csv", "sequence.toml")]
+                      if a.startup_log else [], [("--json", a.json)])
+    except KfcalError as e:
+        print(f"kfcal bench: error: {e}", file=sys.stderr)
+        return 2
     if a.case:
         print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat)))
         return 0

@@ -40,6 +40,8 @@ def _check_modes(a) -> None:
 
 
 def _simulate(a) -> int:
+    _check_files([], _in_dir("OUT_DIR", a.out_dir, "log.csv", "sequence.toml", "truth.json"),
+                 [("OUT_DIR", a.out_dir)])
     from kfcal.sequences.simulate import SimConfig
 
     from .api import simulate
@@ -54,6 +56,19 @@ def _simulate(a) -> int:
     return 0
 
 
+def _check_files(inputs, outputs, folders=()) -> None:
+    """Before a command's work: no output is an input or another output, each can be written where it
+    goes (kfcal.outputs; a --checkpoint may replace the --resume it continues)."""
+    from .outputs import check_outputs
+
+    check_outputs(inputs, outputs, folders, supersedes={("--checkpoint", "--resume")})
+
+
+def _in_dir(role: str, d, *names) -> list:
+    """The files a command writes in the folder ``d`` it creates, as outputs of ``role``."""
+    return [(role, Path(d) / n) for n in names]
+
+
 def _started() -> None:
     """The end of a run's start-up: the collector back on (see :func:`_calibrate`), the objects made so
     far (modules, numba's registries) frozen, so that its full collections do not walk them again."""
@@ -63,6 +78,9 @@ def _started() -> None:
 
 def _calibrate(a) -> int:
     _check_modes(a)
+    _check_files([("log", a.log), ("--sequence", a.sequence), ("--log-format", a.log_format), ("--prior", a.prior),
+                  ("--resume", a.resume)],
+                 [("-o", a.output), ("--checkpoint", a.checkpoint), ("--rerun-save", a.rerun_save)])
     # the imports and numba's start (its registries, at the first kernel) make about a million objects:
     # collecting as they come costs 0.1 s of a 1.2 s run; on again once the log is read (_started)
     gc.disable()
@@ -210,6 +228,7 @@ def _plan(a) -> int:
         for flag, v in (("-o", a.output), ("--beam", a.beam), ("--max-positions", a.max_positions)):
             if v is not None:
                 raise KfcalError(f"{flag} is an option of --optimize")
+    _check_files([("sequence", a.sequence), ("--prior", a.prior)], [("-o", a.output), ("--json", a.json)])
     seq = load_sequence(a.sequence)
     fixture = _fixture(a)
     if fixture is not None:
@@ -281,6 +300,9 @@ def _numbers(text: str, flag: str) -> list:
 
 def _study(a) -> int:
     """A Monte Carlo study on Dask: tolerance (face errors) or scheme (schemes against time spent)."""
+    schemes = [a.scheme] if a.kind == "tolerance" else a.schemes.split(",")
+    _check_files([(f"--scheme{'s' * (a.kind != 'tolerance')}", x.strip()) for x in schemes],
+                 _in_dir("-o", a.output, "study.json", "study.csv", "study.png"), [("-o", a.output)])
     from . import study
 
     st = study.StudySettings(runs=a.runs, rate_hz=a.rate, static_s=a.static_s, seed=a.seed,
@@ -381,26 +403,50 @@ def _event_printer(status):
     return show
 
 
+RRD_MAGIC = b"RRF"  # a Rerun recording's first bytes (rerun 0.41 writes RRF2, then its header)
+
+
+def _head(path: Path) -> bytes:
+    """The first bytes of a file ``kfcal view`` is to open."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(64)
+    except FileNotFoundError:
+        raise KfcalError("no such file", path=str(path)) from None
+    except OSError as e:
+        raise KfcalError(f"cannot read: {e.strerror}", path=str(path)) from None
+
+
 def _view(a) -> int:
+    import os
     import shutil
     import subprocess
 
     path = Path(a.path)
-    if path.suffix == ".json":
+    head = _head(path)
+    if not head.startswith(RRD_MAGIC):
+        if path.suffix != ".json" and not head.lstrip().startswith(b"{"):
+            raise KfcalError("neither a Rerun recording (a .rrd file starts with RRF2) nor a kfcal result (.json)",
+                             path=str(path))
         from .result import load_result
 
         rec = load_result(path).extra.get("recording")
         if not rec:
             raise KfcalError("this result has no recording (calibrate with --rerun-save FILE.rrd)", path=str(path))
         path = Path(rec)
-    if not path.exists():
-        raise KfcalError("no such file", path=str(path))
+        if not _head(path).startswith(RRD_MAGIC):
+            raise KfcalError(f"the recording of {a.path} is not a Rerun recording (it does not start with RRF2)",
+                             path=str(path))
     beside = Path(sys.executable).with_name("rerun")  # the venv's, when its bin folder is not on PATH
     exe = shutil.which("rerun") or (str(beside) if beside.exists() else None)
     if exe is None:
         raise KfcalError("the rerun viewer is not installed: pip install 'kfcal[viz]'")
     if not a.web and (a.web_port or a.grpc_port):
         raise KfcalError("--web-port and --grpc-port apply to --web")
+    if not a.web and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                               or os.environ.get("WAYLAND_DISPLAY")):
+        raise KfcalError(f"no display to open the viewer on (DISPLAY and WAYLAND_DISPLAY are unset): kfcal view "
+                         f"--web {a.path} serves it to a browser")
     if a.web:
         a.web_port, a.grpc_port = a.web_port or 9090, a.grpc_port or 9876
         cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(a.web_port), "--port",
@@ -477,6 +523,7 @@ def _apply(a) -> int:
     from .compensate import compensate, refusal
     from .result import load_result
 
+    _check_files([("result", a.result), ("log", a.log), ("--log-format", a.log_format)], [("-o", a.output)])
     res = load_result(a.result)
     why = refusal(res)
     if why and not a.force:
@@ -498,6 +545,7 @@ def _apply(a) -> int:
 
 
 def _export(a) -> int:
+    _check_files([("result", a.result)], [("-o", a.output)])
     from .export import FORMATS, write_export
     from .compensate import refusal
     from .result import load_result
@@ -518,6 +566,8 @@ def _export(a) -> int:
 def _demo(a) -> int:
     """The built-in example: simulate a tumbling log, calibrate it, show it against its truth."""
     d = Path(a.out_dir)
+    _check_files([], _in_dir("OUT_DIR", d, "log.csv", "sequence.toml", "truth.json", "result.json"),
+                 [("OUT_DIR", d)])
     for argv in (["simulate", str(d)],
                  ["calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"), "-o", str(d / "result.json")],
                  ["show", str(d / "result.json"), "--truth", str(d / "truth.json")]):

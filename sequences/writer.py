@@ -3,28 +3,78 @@ files in general (atomically)."""
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from kfcal.models.errors import KfcalError
+
 from .imulog import HEADERS, ImuLog
+
+
+class WriteError(KfcalError, OSError):
+    """A file that cannot be written: a :class:`KfcalError` (one line, exit 2) and an OSError, for
+    callers that skip a file they cannot write (the kernels' stamp)."""
+
+
+def _umask() -> int:
+    """The process's umask: read where Linux shows it (setting it to read it back would change it, for an
+    instant, for every thread of the process)."""
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 @contextmanager
 def atomic_open(path: str | Path, mode: str = "w"):
     """Open ``path`` for writing atomically: a temporary file in the same folder, renamed over ``path``
     when the block ends without an error (removed if it fails), so that an interrupted run never leaves
-    a half-written file where a good one was.  ``mode``: "w" (text, UTF-8) or "wb"."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent or ".")
+    a half-written file where a good one was.  ``mode``: "w" (text, UTF-8) or "wb".
+
+    The file gets the permissions a plain ``open`` would give it: those of the file it replaces, else
+    0666 less the umask (not the temporary file's 0600).  A symbolic link is followed (its target is
+    replaced, the link stays); a device or a pipe (/dev/null) is written into.  A file that cannot be
+    written raises :class:`WriteError` naming it."""
+    path = Path(os.path.realpath(path)) if os.path.islink(path) else Path(path)
+    kw = {} if "b" in mode else {"encoding": "utf-8"}
     try:
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+        st = os.stat(path)
+    except FileNotFoundError:
+        st = None
+    except OSError as e:
+        raise WriteError(f"cannot write: {e.strerror}", path=str(path)) from None
+    if st is not None and not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):
+        try:
+            f = open(path, mode, **kw)  # nothing to replace atomically
+        except OSError as e:
+            raise WriteError(f"cannot write: {e.strerror}", path=str(path)) from None
+        with f:
+            yield f
+        return
+    perm = stat.S_IMODE(st.st_mode) & 0o777 if st is not None else 0o666 & ~_umask()
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent or ".")
+    except OSError as e:
+        raise WriteError(f"cannot write in {path.parent}: {e.strerror}", path=str(path)) from None
+    try:
+        os.chmod(tmp, perm)
+        with os.fdopen(fd, mode, **kw) as f:
             yield f
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError) and not isinstance(e, KfcalError):  # a full disk, a folder put there
+            raise WriteError(f"cannot write: {e.strerror or e}", path=str(path)) from None
         raise
 
 
