@@ -186,7 +186,9 @@ def _calibrate(a) -> int:
         emit({"event": "done", "result": str(a.output), "complete": res.complete, "warnings": res.warnings})
     rc = EXIT_OK
     if not res.complete:
-        why = "interrupted" if STOP.is_set() else "the log ended before the sequence"
+        ch = res.extra.get("follow", {}).get("log_changed")  # truncated or replaced while followed
+        why = "interrupted" if STOP.is_set() else f"{a.log} {ch['reason']} at {ch['at']}" if ch else \
+            "the log ended before the sequence"
         print(f"kfcal: {why}; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
         rc = EXIT_INTERRUPTED if STOP.is_set() else EXIT_INCOMPLETE
     if viewer is not None and a.rerun_serve and _interactive():
@@ -216,6 +218,7 @@ def _add_prior_options(p) -> None:
 
 def _plan(a) -> int:
     """Predicted 1-sigma of a sequence with no log; with --optimize the shortest sequence to the targets."""
+    _check_files([("sequence", a.sequence), ("--prior", a.prior)], [("-o", a.output), ("--json", a.json)])
     import json
 
     from kfcal.sequences.seqfile import load_sequence
@@ -228,7 +231,6 @@ def _plan(a) -> int:
         for flag, v in (("-o", a.output), ("--beam", a.beam), ("--max-positions", a.max_positions)):
             if v is not None:
                 raise KfcalError(f"{flag} is an option of --optimize")
-    _check_files([("sequence", a.sequence), ("--prior", a.prior)], [("-o", a.output), ("--json", a.json)])
     seq = load_sequence(a.sequence)
     fixture = _fixture(a)
     if fixture is not None:
@@ -300,8 +302,8 @@ def _numbers(text: str, flag: str) -> list:
 
 def _study(a) -> int:
     """A Monte Carlo study on Dask: tolerance (face errors) or scheme (schemes against time spent)."""
-    schemes = [a.scheme] if a.kind == "tolerance" else a.schemes.split(",")
-    _check_files([(f"--scheme{'s' * (a.kind != 'tolerance')}", x.strip()) for x in schemes],
+    flag, schemes = ("--scheme", [a.scheme]) if a.kind == "tolerance" else ("--schemes", a.schemes.split(","))
+    _check_files([(flag, x.strip()) for x in schemes],
                  _in_dir("-o", a.output, "study.json", "study.csv", "study.png"), [("-o", a.output)])
     from . import study
 
@@ -400,6 +402,8 @@ def _event_printer(status):
                          f"to do ({len(d['open'])} states open)")
         elif d["event"] == "early_stop":
             status.print(f"early stop after {d['positions']} positions at t={d['t']:.1f} s")
+        elif d["event"] == "log_changed":
+            status.print(f"the log {d['reason']} at {d['at']}: ending with the result so far")
     return show
 
 
@@ -512,6 +516,7 @@ def _show(a) -> int:
 
 
 def _apply(a) -> int:
+    _check_files([("result", a.result), ("log", a.log), ("--log-format", a.log_format)], [("-o", a.output)])
     import numpy as np
 
     from kfcal.sequences.formats import load_log_format
@@ -523,7 +528,6 @@ def _apply(a) -> int:
     from .compensate import compensate, refusal
     from .result import load_result
 
-    _check_files([("result", a.result), ("log", a.log), ("--log-format", a.log_format)], [("-o", a.output)])
     res = load_result(a.result)
     why = refusal(res)
     if why and not a.force:

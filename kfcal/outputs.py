@@ -67,8 +67,8 @@ def check_outputs(inputs, outputs, folders=(), supersedes=()) -> None:
         if st is not None and not stat.S_ISREG(st.st_mode):
             continue  # a device or a pipe: written into, as a plain open would
         if st is not None and not os.access(p, os.W_OK):
-            raise KfcalError(f"{role} {p} is read-only: kfcal does not replace it (make it writable, or write "
-                             "elsewhere)")
+            raise KfcalError(f"{role} {p}: permission denied (the file is read-only or another user's: kfcal "
+                             "does not replace it)")
         parent = os.path.dirname(p) or "."
         if os.path.realpath(parent) not in made:
             _check_parent(role, p, parent)
@@ -85,6 +85,12 @@ def check_outputs(inputs, outputs, folders=(), supersedes=()) -> None:
 
 def _check_parent(role: str, p: str, parent: str) -> None:
     """The folder an output file goes in: there, a folder, one the user can write in."""
+    try:
+        os.stat(parent)
+    except PermissionError:  # a folder on the way the user may not look in: it may well exist
+        raise KfcalError(f"{role} {p}: cannot write in {parent} (permission denied)") from None
+    except OSError:
+        pass
     up = _existing(parent)
     if not os.path.isdir(up):
         raise KfcalError(f"{role} {p}: {up} is a file, not a folder")

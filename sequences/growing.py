@@ -3,6 +3,7 @@ as they arrive, a thread reading the bytes.  Any format a [log] table describes,
 from __future__ import annotations
 
 import hashlib
+import os
 import queue
 import sys
 import threading
@@ -21,6 +22,7 @@ from .spikes import SPIKE_STAT_SAMPLES, output_quanta
 
 READ_PIECE = 1 << 18  # bytes read at a time
 POLL_CHUNKS = 4  # pieces queued and taken at a time (1 MB): what the loop holds beyond its rests and moves
+HEAD_BYTES = 4096  # a followed file's first bytes, kept to tell a file rewritten from its start
 
 
 class GrowingLog:
@@ -40,6 +42,8 @@ class GrowingLog:
         # file, not in memory
         self.q: queue.Queue = queue.Queue(maxsize=POLL_CHUNKS)
         self.eof = False  # standard input closed
+        self.changed: dict | None = None  # the file truncated or replaced under the reader (see _changed)
+        self.head = b""  # the file's first HEAD_BYTES as read
         self.buf = b""
         self.consumed = 0  # bytes of complete lines taken
         self.lines = 0  # lines taken, preamble included
@@ -64,20 +68,55 @@ class GrowingLog:
             if not piece:
                 break
             resume_bytes -= len(piece)
+            self._keep_head(piece)
             self.q.put(piece)
             self.poll()
         threading.Thread(target=self._reader, args=(src,), daemon=True).start()
 
+    def _keep_head(self, piece: bytes) -> None:
+        if len(self.head) < HEAD_BYTES:
+            self.head += piece[:HEAD_BYTES - len(self.head)]
+
     def _reader(self, src):
+        watch = not self.complete  # a file being written: is it still the one being read?
         while True:
+            taken = src.tell() if watch else 0
             chunk = src.read1(READ_PIECE) if hasattr(src, "read1") else src.read(READ_PIECE)
+            why = self._changed(src, taken) if watch else None
+            if why:  # this piece may be of the new file: left out, the loop told
+                self.q.put(why)
+                return
             if chunk:
+                self._keep_head(chunk)
                 self.q.put(chunk)
             elif self.complete:
                 self.q.put(None)
                 return
             else:
                 time.sleep(0.01)
+
+    def _changed(self, src, taken: int) -> dict | None:
+        """The file being read truncated (its size below what was read, or its first bytes not the ones
+        read: copy-truncate, a logger restarted) or replaced (another file at the path); None if not.
+        Looked at after every read, so that a piece read after the change is left out; ``taken``: the
+        bytes read before it."""
+        st = os.fstat(src.fileno())
+        kind = why = None
+        if st.st_size < src.tell():
+            kind, why = "truncated", f"shrank to {st.st_size} bytes, below the {src.tell()} bytes read"
+        elif self.head and hasattr(os, "pread") and os.pread(src.fileno(), len(self.head), 0) != self.head:
+            kind, why = "truncated", "was rewritten from its start (its first bytes changed)"
+        else:
+            try:
+                now = os.stat(self.path)
+            except OSError:  # moved away (rotated by renaming): its writer may go on in it, as this reader does
+                return None
+            if (now.st_dev, now.st_ino) != (st.st_dev, st.st_ino):
+                kind, why = "replaced", "was replaced by another file (another inode at its path)"
+        if kind is None:
+            return None
+        return {"kind": kind, "reason": why, "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "bytes_read": taken, "size": st.st_size}
 
     def poll(self) -> int:
         """Take the bytes that arrived; returns the number of new samples."""
@@ -89,6 +128,9 @@ class GrowingLog:
                 break
             if c is None:
                 self.eof = True
+                break
+            if isinstance(c, dict):
+                self.changed = c
                 break
             chunks.append(c)
         if not chunks:
@@ -131,7 +173,7 @@ class GrowingLog:
     def flush_pending(self):
         """At the end: samples still waiting for the sample interval; a last line cut off."""
         if self.buf.strip():
-            if self.strict:
+            if self.strict and self.changed is None:  # a line cut by a truncation is no error of the log
                 raise KfcalError(f"truncated last line {self.buf.decode('utf-8', 'replace')!r}", path=self.path,
                                  line=self.lines + 1)
             if self.cleaner is not None:

@@ -1,5 +1,6 @@
 """Following a growing log: the same result as the whole file, early stop, checkpoints and resume."""
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from kfcal.sequences.growing import POLL_CHUNKS, READ_PIECE
+from kfcal.sequences.growing import POLL_CHUNKS, READ_PIECE, GrowingLog
 from kfcal.result import load_result, load_truth
 from kfcal.models import params
 
@@ -151,3 +152,79 @@ def test_follow_memory_is_bounded_by_the_moves_not_the_log(tmp_path):
     assert n40 > n10 + 24 * 25 * 100  # the long log is longer by the 24 rests' extra 30 s
     assert h40 < h10 + 1.2 * 30 * 100 + poll_rows  # but holds more only by the rest in progress (and a poll)
     assert h40 < 0.3 * n40  # a quarter of the samples: the moves, the rests' edges, one rest, one poll
+
+
+def test_a_followed_log_truncated_and_rewritten_is_said_at_once(tmp_path, sim):
+    """A logger restarted under a followed run (or a copy-truncate rotation): the file is truncated and
+    written again from its start with other rows.  Said at once, not at the idle timeout: the result so
+    far is written, marked incomplete with the reason and the time, exit 3."""
+    d, _ = sim
+    data = (d / "log.csv").read_bytes()
+    live = tmp_path / "live.csv"
+    live.write_bytes(data[: len(data) * 3 // 4])
+    p = subprocess.Popen(_follow_cmd(d, live, tmp_path / "r.json", "--idle-timeout", "30", "--json-events"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:  # a few positions in
+        e = json.loads(line)
+        if e["event"] == "position" and e["index"] == 3:
+            break
+    lines = data.split(b"\n")
+    with open(live, "r+b") as f:  # the restarted logger: its header, then rows from another time
+        f.truncate(0)
+        f.write(lines[0] + b"\n" + b"\n".join(lines[5000:]))
+    t = time.monotonic()
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 3, err
+    assert time.monotonic() - t < 15  # said when it happened, not after the 30 s idle timeout
+    changed = [e for e in map(json.loads, out.splitlines()) if e["event"] == "log_changed"]
+    assert len(changed) == 1 and changed[0]["kind"] == "truncated"
+    assert err.strip().count("\n") == 0 and str(live) in err and "marked incomplete" in err
+    assert any(w in err for w in ("shrank to", "rewritten from its start")), err
+    res = load_result(tmp_path / "r.json")
+    info = res.extra["follow"]
+    assert not res.complete and info["stop_reason"] == "log_truncated"
+    assert info["log_changed"]["at"].endswith("Z") and info["log_changed"]["at"] in res.warnings[0]
+    assert 3 <= info["positions_done"] < 24 and len(res.positions) == info["positions_done"]
+    # only the rows read before the change: times from the first file's, in order
+    assert res.log["samples"] <= data[: info["log_changed"]["bytes_read"]].count(b"\n")
+
+
+def _grown(path):
+    gl = GrowingLog(str(path))
+    end = time.monotonic() + 10
+    while gl.consumed + len(gl.buf) < path.stat().st_size and time.monotonic() < end:
+        gl.poll()
+        time.sleep(0.01)
+    return gl
+
+
+def _changed(gl):
+    end = time.monotonic() + 10
+    while gl.changed is None and time.monotonic() < end:
+        gl.poll()
+        time.sleep(0.01)
+    return gl.changed
+
+
+def test_a_followed_file_replaced_or_rewritten_in_place_is_told(tmp_path, sim):
+    """Another file renamed onto the path (another inode), and a file written again from its start
+    without shrinking (its first bytes changed): both told, and no byte of the new file is taken."""
+    d, _ = sim
+    data = (d / "log.csv").read_bytes()
+    lines = data.split(b"\n")
+    other = lines[0] + b"\n" + b"\n".join(lines[3000:])  # a restarted logger's: the same header, other rows
+    live = tmp_path / "live.csv"
+    live.write_bytes(data[:200_000])
+    gl = _grown(live)
+    (tmp_path / "new.csv").write_bytes(other)
+    os.replace(tmp_path / "new.csv", live)
+    ch = _changed(gl)
+    assert ch is not None and ch["kind"] == "replaced" and "another inode" in ch["reason"], ch
+    assert gl.consumed + len(gl.buf) == 200_000  # the new file's bytes left out
+    live.write_bytes(data[:200_000])
+    gl = _grown(live)
+    with open(live, "r+b") as f:  # from the start, never shorter than what was read
+        f.write(other[:300_000])
+    ch = _changed(gl)
+    assert ch is not None and ch["kind"] == "truncated" and "rewritten from its start" in ch["reason"], ch
+    assert gl.consumed + len(gl.buf) == 200_000 and ch["bytes_read"] == 200_000

@@ -1,5 +1,6 @@
 """The viewer's command-line paths: kfcal view (a result with no recording, a recording served to a
 browser) and --rerun-connect to a running Rerun server, read back."""
+import json
 import os
 import shutil
 import signal
@@ -13,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import one_line_error, run_cli
+from kfcal.cli import RRD_MAGIC
 from kfcal.models import params
 from kfcal.result import load_result
 
@@ -54,6 +56,36 @@ def test_view_refuses_a_result_without_a_recording(tmp_path, sim):
     assert p.returncode == 2 and "no recording" in p.stderr
     p = run_cli("view", tmp_path / "r.json", "--web-port", "9999", check=False)
     assert p.returncode == 2
+    doc = json.loads((tmp_path / "r.json").read_text())  # a result naming a recording that is not one
+    doc.setdefault("extra", {})["recording"] = str(tmp_path / "r.json")
+    (tmp_path / "r2.json").write_text(json.dumps(doc))
+    p = run_cli("view", tmp_path / "r2.json", "--web", check=False)
+    one_line_error(p, "is not a Rerun recording", "RRF2")
+
+
+def test_view_checks_what_it_opens_and_the_display(tmp_path):
+    """Random bytes are neither a recording nor a result (exit 2, with or without --web, no viewer
+    started); a real recording (what rerun writes starts with the bytes the check looks for), on a
+    machine without a display and without --web: one line suggesting --web."""
+    import rerun as rr
+
+    noise = tmp_path / "noise.rrd"
+    noise.write_bytes(np.random.default_rng(3).bytes(4096))
+    for extra in ([], ["--web"]):
+        one_line_error(run_cli("view", noise, *extra, check=False), str(noise), "neither a Rerun recording")
+    rec = tmp_path / "rec.rrd"
+    stream = rr.RecordingStream("kfcal-test")
+    stream.save(rec)
+    stream.log("x", rr.Scalars(1.0))
+    stream.flush()
+    stream.disconnect()
+    assert rec.read_bytes().startswith(RRD_MAGIC)
+    if not sys.platform.startswith("linux"):
+        return  # elsewhere a desktop always has its display
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = subprocess.run([sys.executable, "-m", "kfcal", "view", str(rec)], env=env, capture_output=True, text=True,
+                       timeout=60)
+    one_line_error(p, "no display", f"kfcal view --web {rec}")
 
 
 def test_view_web_serves_the_recording_to_a_browser(tmp_path, sim):

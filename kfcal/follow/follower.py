@@ -342,8 +342,10 @@ class Follower:
                         f"{es['seconds_saved_estimate']:.0f} s of tumbling"
                         + (f"; settled short of their targets: {', '.join(short)}" if short else ""))
         elif not done_all:
+            ch = info.get("log_changed")
             warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
-                        f"({info['stop_reason']})")
+                        f"({info['stop_reason']})" + (f": the log {ch['reason']} at {ch['at']}; what came after "
+                                                      "is not used (calibrate the new log on its own)" if ch else ""))
         return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, opts.model,
                            "filter", warn, {"follow": info},
                            complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior)
@@ -357,19 +359,23 @@ class Follower:
             now = time.monotonic()
             if new:
                 last_growth = now
-            ended = gl.eof or (now - last_growth > fs.idle_s) or STOP.is_set()
+            if gl.changed is not None and self.stop_reason is None:  # said at once; the run ends with it
+                self.stop_reason = "log_" + gl.changed["kind"]
+                self.emit({"event": "log_changed", **gl.changed})
+            ended = gl.eof or self.stop_reason is not None or (now - last_growth > fs.idle_s) or STOP.is_set()
             if ended:
                 gl.flush_pending()
             if gl.cleaner is None or gl.cleaner.dt is None or gl.n < 10:
                 if ended:
-                    raise KfcalError("the log holds no samples", path=self.path)
+                    raise KfcalError("the log holds no samples" + (f" (it {gl.changed['reason']})" if gl.changed
+                                                                   else ""), path=self.path)
                 time.sleep(fs.poll_s)
                 continue
             stop = self._step(ended)
             if stop is None and len(self.intervals) == len(seq.positions) and self.live["p"] is None:
                 stop = "end_of_sequence"
             if stop is None and ended:
-                stop = "interrupted" if STOP.is_set() else ("end_of_input" if gl.eof else "idle")
+                stop = self.stop_reason or ("interrupted" if STOP.is_set() else "end_of_input" if gl.eof else "idle")
             if stop is not None:
                 self.stop_reason = stop
                 return self._used()
@@ -402,6 +408,8 @@ class Follower:
                 "positions_total": len(seq.positions), "t_end": float(log.t[-1]),
                 "filter_seconds_per_position_median": float(np.median(self.latencies)) if self.latencies else None,
                 "samples": len(log), "samples_held_max": max(self.held["max"], gl.samples.kept())}
+        if gl.changed is not None:  # what happened to the file, when (UTC), and how much of it was read
+            info["log_changed"] = gl.changed
         if self.early is not None:
             info["early_stop"] = {k: v for k, v in self.early.items() if k != "stop"}
             if self.stop_reason == "early_stop":
