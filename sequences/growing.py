@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import os
 import queue
+import stat
 import sys
 import threading
 import time
@@ -74,11 +75,13 @@ class GrowingLog:
         threading.Thread(target=self._reader, args=(src,), daemon=True).start()
 
     def _keep_head(self, piece: bytes) -> None:
+        """The file's first HEAD_BYTES as they were read (:meth:`_changed` compares the file with them)."""
         if len(self.head) < HEAD_BYTES:
             self.head += piece[:HEAD_BYTES - len(self.head)]
 
     def _reader(self, src):
-        watch = not self.complete  # a file being written: is it still the one being read?
+        # a file being written: is it still the one being read? (a pipe has no size or start to look at)
+        watch = not self.complete and stat.S_ISREG(os.fstat(src.fileno()).st_mode)
         while True:
             taken = src.tell() if watch else 0
             chunk = src.read1(READ_PIECE) if hasattr(src, "read1") else src.read(READ_PIECE)
