@@ -2,11 +2,12 @@
 and every output can be written where it is to go.
 
 Every command that writes calls :func:`check_outputs` first, with what it reads and what it writes,
-each as ``(role, path)``: the role is how the user named it (``"-o"``, ``"--prior"``, ``"the log"``), so
-that the one-line refusal (a :class:`KfcalError`, exit 2) names both files as the user gave them::
+each as ``(role, path)``: the role is how the user named it (``"-o"``, ``"--prior"``, ``"log"`` for a
+positional argument), so that the one-line refusal (a :class:`KfcalError`, exit 2) names both files as
+the user gave them (``-o unit.csv is the log unit.csv (the same file): ...``).  A new command does the
+same, e.g. a report of a result against previous ones::
 
-    check_outputs([("the result", a.result), *(("--previous", p) for p in a.previous)],
-                  [("-o", a.output)])
+    check_outputs([("result", a.result), *(("--previous", p) for p in a.previous)], [("-o", a.output)])
 """
 from __future__ import annotations
 

@@ -35,6 +35,10 @@ def _umask() -> int:
     return mask
 
 
+def _failed(e: OSError, path: Path, where: str = "") -> WriteError:
+    return WriteError(f"cannot write{where}: {e.strerror or e}", path=str(path))
+
+
 @contextmanager
 def atomic_open(path: str | Path, mode: str = "w"):
     """Open ``path`` for writing atomically: a temporary file in the same folder, renamed over ``path``
@@ -52,12 +56,12 @@ def atomic_open(path: str | Path, mode: str = "w"):
     except FileNotFoundError:
         st = None
     except OSError as e:
-        raise WriteError(f"cannot write: {e.strerror}", path=str(path)) from None
+        raise _failed(e, path) from None
     if st is not None and not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):
         try:
             f = open(path, mode, **kw)  # nothing to replace atomically
         except OSError as e:
-            raise WriteError(f"cannot write: {e.strerror}", path=str(path)) from None
+            raise _failed(e, path) from None
         with f:
             yield f
         return
@@ -65,7 +69,7 @@ def atomic_open(path: str | Path, mode: str = "w"):
     try:
         fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent or ".")
     except OSError as e:
-        raise WriteError(f"cannot write in {path.parent}: {e.strerror}", path=str(path)) from None
+        raise _failed(e, path, f" in {path.parent}") from None
     try:
         os.chmod(tmp, perm)
         with os.fdopen(fd, mode, **kw) as f:
@@ -74,7 +78,7 @@ def atomic_open(path: str | Path, mode: str = "w"):
     except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
         if isinstance(e, OSError) and not isinstance(e, KfcalError):  # a full disk, a folder put there
-            raise WriteError(f"cannot write: {e.strerror or e}", path=str(path)) from None
+            raise _failed(e, path) from None
         raise
 
 
