@@ -53,6 +53,8 @@ def _check_fixture(a, seq) -> None:
 
 
 def _simulate(a) -> int:
+    _check_files([], _in_dir("OUT_DIR", a.out_dir, "log.csv", "sequence.toml", "truth.json"),
+                 [("OUT_DIR", a.out_dir)])
     from kfcal.sequences.simulate import SimConfig
 
     from .api import simulate
@@ -67,6 +69,19 @@ def _simulate(a) -> int:
     return 0
 
 
+def _check_files(inputs, outputs, folders=()) -> None:
+    """Before a command's work: no output is an input or another output, each can be written where it
+    goes (kfcal.outputs; a --checkpoint may replace the --resume it continues)."""
+    from .outputs import check_outputs
+
+    check_outputs(inputs, outputs, folders, supersedes={("--checkpoint", "--resume")})
+
+
+def _in_dir(role: str, d, *names) -> list:
+    """The files a command writes in the folder ``d`` it creates, as outputs of ``role``."""
+    return [(role, Path(d) / n) for n in names]
+
+
 def _started() -> None:
     """The end of a run's start-up: the collector back on (see :func:`_calibrate`), the objects made so
     far (modules, numba's registries) frozen, so that its full collections do not walk them again."""
@@ -76,6 +91,9 @@ def _started() -> None:
 
 def _calibrate(a) -> int:
     _check_modes(a)
+    _check_files([("log", a.log), ("--sequence", a.sequence), ("--log-format", a.log_format), ("--prior", a.prior),
+                  ("--resume", a.resume)],
+                 [("-o", a.output), ("--checkpoint", a.checkpoint), ("--rerun-save", a.rerun_save)])
     # the imports and numba's start (its registries, at the first kernel) make about a million objects:
     # collecting as they come costs 0.1 s of a 1.2 s run; on again once the log is read (_started)
     gc.disable()
@@ -185,7 +203,9 @@ def _calibrate(a) -> int:
         emit({"event": "done", "result": str(a.output), "complete": res.complete, "warnings": res.warnings})
     rc = EXIT_OK
     if not res.complete:
-        why = "interrupted" if STOP.is_set() else "the log ended before the sequence"
+        ch = res.extra.get("follow", {}).get("log_changed")  # truncated or replaced while followed
+        why = "interrupted" if STOP.is_set() else f"{a.log} {ch['reason']} at {ch['at']}" if ch else \
+            "the log ended before the sequence"
         print(f"kfcal: {why}; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
         rc = EXIT_INTERRUPTED if STOP.is_set() else EXIT_INCOMPLETE
     if viewer is not None and a.rerun_serve and _interactive():
@@ -215,6 +235,7 @@ def _add_prior_options(p) -> None:
 
 def _plan(a) -> int:
     """Predicted 1-sigma of a sequence with no log; with --optimize the shortest sequence to the targets."""
+    _check_files([("sequence", a.sequence), ("--prior", a.prior)], [("-o", a.output), ("--json", a.json)])
     import json
 
     from kfcal.sequences.seqfile import load_sequence
@@ -298,6 +319,9 @@ def _numbers(text: str, flag: str) -> list:
 
 def _study(a) -> int:
     """A Monte Carlo study on Dask: tolerance (face errors) or scheme (schemes against time spent)."""
+    flag, schemes = ("--scheme", [a.scheme]) if a.kind == "tolerance" else ("--schemes", a.schemes.split(","))
+    _check_files([(flag, x.strip()) for x in schemes],
+                 _in_dir("-o", a.output, "study.json", "study.csv", "study.png"), [("-o", a.output)])
     from . import study
 
     st = study.StudySettings(runs=a.runs, rate_hz=a.rate, static_s=a.static_s, seed=a.seed,
@@ -395,29 +419,55 @@ def _event_printer(status):
                          f"to do ({len(d['open'])} states open)")
         elif d["event"] == "early_stop":
             status.print(f"early stop after {d['positions']} positions at t={d['t']:.1f} s")
+        elif d["event"] == "log_changed":
+            status.print(f"the log {d['reason']} at {d['at']}: ending with the result so far")
     return show
 
 
+RRD_MAGIC = b"RRF"  # a Rerun recording's first bytes (rerun 0.41 writes RRF2, then its header)
+
+
+def _head(path: Path) -> bytes:
+    """The first bytes of a file ``kfcal view`` is to open."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(64)
+    except FileNotFoundError:
+        raise KfcalError("no such file", path=str(path)) from None
+    except OSError as e:
+        raise KfcalError(f"cannot read: {e.strerror}", path=str(path)) from None
+
+
 def _view(a) -> int:
+    import os
     import shutil
     import subprocess
 
     path = Path(a.path)
-    if path.suffix == ".json":
+    head = _head(path)
+    if not head.startswith(RRD_MAGIC):
+        if path.suffix != ".json" and not head.lstrip().startswith(b"{"):
+            raise KfcalError("neither a Rerun recording (a .rrd file starts with RRF2) nor a kfcal result (.json)",
+                             path=str(path))
         from .result import load_result
 
         rec = load_result(path).extra.get("recording")
         if not rec:
             raise KfcalError("this result has no recording (calibrate with --rerun-save FILE.rrd)", path=str(path))
         path = Path(rec)
-    if not path.exists():
-        raise KfcalError("no such file", path=str(path))
+        if not _head(path).startswith(RRD_MAGIC):
+            raise KfcalError(f"the recording of {a.path} is not a Rerun recording (it does not start with RRF2)",
+                             path=str(path))
     beside = Path(sys.executable).with_name("rerun")  # the venv's, when its bin folder is not on PATH
     exe = shutil.which("rerun") or (str(beside) if beside.exists() else None)
     if exe is None:
         raise KfcalError("the rerun viewer is not installed: pip install 'kfcal[viz]'")
     if not a.web and (a.web_port or a.grpc_port):
         raise KfcalError("--web-port and --grpc-port apply to --web")
+    if not a.web and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                               or os.environ.get("WAYLAND_DISPLAY")):
+        raise KfcalError(f"no display to open the viewer on (DISPLAY and WAYLAND_DISPLAY are unset): kfcal view "
+                         f"--web {a.path} serves it to a browser")
     if a.web:
         a.web_port, a.grpc_port = a.web_port or 9090, a.grpc_port or 9876
         cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(a.web_port), "--port",
@@ -483,6 +533,7 @@ def _show(a) -> int:
 
 
 def _apply(a) -> int:
+    _check_files([("result", a.result), ("log", a.log), ("--log-format", a.log_format)], [("-o", a.output)])
     import numpy as np
 
     from kfcal.sequences.formats import load_log_format
@@ -515,6 +566,7 @@ def _apply(a) -> int:
 
 
 def _export(a) -> int:
+    _check_files([("result", a.result)], [("-o", a.output)])
     from .export import FORMATS, write_export
     from .compensate import refusal
     from .result import load_result
@@ -543,6 +595,8 @@ def _noise(a) -> int:
 def _demo(a) -> int:
     """The built-in example: simulate a tumbling log, calibrate it, show it against its truth."""
     d = Path(a.out_dir)
+    _check_files([], _in_dir("OUT_DIR", d, "log.csv", "sequence.toml", "truth.json", "result.json"),
+                 [("OUT_DIR", d)])
     for argv in (["simulate", str(d)],
                  ["calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"), "-o", str(d / "result.json")],
                  ["show", str(d / "result.json"), "--truth", str(d / "truth.json")]):
