@@ -95,7 +95,7 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
             viewer.guidance(guide.position_done(of, p, prep.intervals))
     eng, stats, passes = run_filter(prep, opts, on_update, on_note, on_position)
     if viewer is not None:
-        viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
+        viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, eng.layout.params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
     if method == "batch":
         from .batch import solve_batch

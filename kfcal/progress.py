@@ -5,8 +5,9 @@ import json
 import sys
 import time
 
+import numpy as np
 
-from kfcal.models import params
+from kfcal.models.cube import contact_C_b_s
 
 
 class NullViewer:
@@ -16,7 +17,7 @@ class NullViewer:
 
     guided = False
 
-    def position(self, t0, t1, index, face_on_slab, face_on_block):
+    def position(self, t0, t1, index, what, C_b_w=None):
         pass
 
     def update(self, t, position, values, sigmas, kind, nis, gate, accepted):
@@ -180,7 +181,7 @@ def viewer_hooks(viewer):
 
     def on_update(t, p, eng, kind, parts, ok, gate):
         last["t"], last["p"] = t, p
-        viewer.update(t, p, params.from_si(eng.theta), eng.sigma, kind, parts, gate, ok)
+        viewer.update(t, p, eng.layout.params.from_si(eng.theta), eng.sigma, kind, parts, gate, ok)
 
     def on_note(t, text):
         viewer.event(last["t"] if t is None else t, last["p"], text)
@@ -189,6 +190,12 @@ def viewer_hooks(viewer):
 
 
 def show_position(viewer, seq, intervals, i):
-    a, b = seq.positions[i]
-    iv = intervals[i]
-    viewer.position(iv.t0, iv.t1, i, a, b)
+    """Position i to the viewer: what it is and the attitude to draw (the fixture's, ideal)."""
+    iv, q = intervals[i], seq.positions[i]
+    if seq.fixture_name == "hexahedron":
+        viewer.position(iv.t0, iv.t1, i, f"face {q[0]} on slab, face {q[1]} on block", contact_C_b_s(np.zeros(9), *q))
+    elif seq.fixture_name == "turntable":
+        viewer.position(iv.t0, iv.t1, i, f"commanded attitude {q + 1}", seq.fixture().C[q])
+    else:
+        names = seq.fixture_options.get("names")
+        viewer.position(iv.t0, iv.t1, i, f"rest {q + 1}" + (f" ({names[q]})" if names else ""))

@@ -13,7 +13,7 @@ from kfcal.sequences.spikes import repair_spikes
 from kfcal.models.fixtures import FIXTURES
 from kfcal.sequences.seqfile import Sequence, load_sequence, prior_sigmas
 from kfcal.sequences.matching import (Chain, drop_pauses, identify_positions, match_commanded, match_named,
-                                      match_positions, rest_means)
+                                      match_positions, rests_as_positions)
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
@@ -119,26 +119,14 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
     return Prepared(log, seq, intervals, plan, noise)
 
 
-EARTH_RATE_SEEN = 0.1  # the gyros see the Earth rate when their bias prior and a rest's noise are below this share of it
-
-
 def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
     """The sequence of a turntable or of no fixture, checked against the rests found (every rest a
-    position); with no fixture, the first rest's mean outputs (its level) and whether the gyros see the
-    Earth rate there (its heading: from the prior of the gyro biases and the first rest's noise)."""
+    position; :func:`kfcal.sequences.matching.rests_as_positions`)."""
     if seq.fixture_name == "turntable":
         match_commanded(log, seq, intervals)
         return seq
     match_named(log, seq, intervals)
-    f_b, w_b = rest_means(log, intervals[0])
-    w_h = 7.2921151467e-5 * np.cos(seq.site.latitude_rad)  # the Earth rate's horizontal part, rad/s
-    bias = prior_sigmas(seq.prior)["gyro_bias"] * params.DEG_PER_H
-    iv = intervals[0]
-    sd = np.std(log.dtheta[iv.i0:iv.i1], axis=0).max() / log.dt / np.sqrt(iv.n)  # the mean's white noise, rad/s
-    seen = bool(max(bias, sd) < EARTH_RATE_SEEN * w_h)
-    return replace(seq, positions=list(range(len(intervals))),
-                   fixture_options={**seq.fixture_options, "first_rest": (f_b, w_b), "heading_known": seen,
-                                    "rests": len(intervals)})
+    return rests_as_positions(log, seq, intervals)
 
 
 def block_length(log, opts: Options) -> float:

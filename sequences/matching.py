@@ -2,6 +2,8 @@
 the face on the slab from gravity, the rotation between rests from the integrated gyros."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from kfcal.models import params
@@ -13,7 +15,7 @@ from kfcal.models.rotations import exp_so3, log_so3
 
 from .imulog import ImuLog
 from .schemes import position_problem, turn_quarters
-from .seqfile import Sequence
+from .seqfile import Sequence, prior_sigmas
 from .static import Interval, StaticConfig, block_sums, gap_between, off_face_deg
 
 _RAW = (np.zeros(params.N_PARAMS), np.zeros(3))  # no compensation, no noise: (theta, gyro psd)
@@ -126,6 +128,8 @@ def pause_angle(log: ImuLog, seq: Sequence, iv: Interval, prev: Interval | None 
     off every face (``cfg.face_angle_deg``); after rest ``prev`` at position ``prev_pos`` (no gap
     between), the gyros' rotation since then says it when no position is within PAUSE_ANGLE_DEG (an
     operator holding the cube half-way through a turn is on a face, 45 deg from the next heading)."""
+    if seq.fixture_name != "hexahedron":
+        return None  # a pause is a rest at no position of the cube; other fixtures have no such test
     cfg = cfg or StaticConfig()
     off = off_face_deg(log, iv)
     if off > cfg.face_angle_deg:
@@ -208,21 +212,30 @@ def match_commanded(log: ImuLog, seq: Sequence, intervals: list[Interval], max_a
         detail = ", ".join(f"{iv.t0:.1f}-{iv.t1:.1f} s" for iv in intervals[:60])
         raise KfcalError(f"found {len(intervals)} rests in the log but the turntable's program has {P} attitudes "
                          f"(initial_attitude_deg and {P - 1} steps; rests at: {detail})", path=log.path)
-    table = seq.fixture()
-    w_ie = omega_ie_n(seq.site.latitude_rad)
     for i in range(1, P):
-        prev, iv = intervals[i - 1], intervals[i]
-        if gap_between(log, prev.i1, iv.i0):
-            continue  # the chain restarts there (the table's attitude is known): nothing to check
-        T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
-        C_gyro = exp_so3(-w_ie * T) @ table.C[i - 1] @ _integrate_gyro(log, prev.i1, iv.i0)
-        err = np.degrees(np.linalg.norm(log_so3(table.C[i].T @ C_gyro)))
-        if err > max_angle_deg:
-            axis, ang = seq.fixture_options["steps"][i - 1]
-            turned = np.degrees(np.linalg.norm(log_so3(table.C[i - 1].T @ C_gyro)))
-            raise KfcalError(f"step {i} ({ang:+g} deg about {axis}): the gyros show a rotation of {turned:.1f} deg "
-                             f"between rests {i} and {i + 1}, {err:.1f} deg from the commanded attitude",
-                             path=log.path, time=iv.t0)
+        check_step(log, seq, intervals, i, max_angle_deg)
+
+
+def check_step(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, max_angle_deg: float = 10.0,
+               table=None) -> None:
+    """A turntable's rest i against its program: the rotation the raw gyros show since rest i-1 against
+    the commanded step (KfcalError naming the step and the time)."""
+    if i >= len(seq.positions):
+        raise KfcalError(f"rest {i + 1} found but the turntable's program has only {len(seq.positions)} attitudes",
+                         path=log.path, time=intervals[i].t0)
+    prev, iv = intervals[i - 1], intervals[i]
+    if i == 0 or gap_between(log, prev.i1, iv.i0):
+        return  # the chain (re)starts there (the table's attitude is known): nothing to check
+    table = table or seq.fixture()
+    T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
+    C_gyro = exp_so3(-omega_ie_n(seq.site.latitude_rad) * T) @ table.C[i - 1] @ _integrate_gyro(log, prev.i1, iv.i0)
+    err = np.degrees(np.linalg.norm(log_so3(table.C[i].T @ C_gyro)))
+    if err > max_angle_deg:
+        axis, ang = seq.fixture_options["steps"][i - 1]
+        turned = np.degrees(np.linalg.norm(log_so3(table.C[i - 1].T @ C_gyro)))
+        raise KfcalError(f"step {i} ({ang:+g} deg about {axis}): the gyros show a rotation of {turned:.1f} deg "
+                         f"between rests {i} and {i + 1}, {err:.1f} deg from the commanded attitude",
+                         path=log.path, time=iv.t0)
 
 
 def match_named(log: ImuLog, seq: Sequence, intervals: list[Interval]) -> None:
@@ -240,3 +253,48 @@ def match_named(log: ImuLog, seq: Sequence, intervals: list[Interval]) -> None:
             raise KfcalError(f"samples are missing while the unit moved before rest {i + 1}: with no fixture the "
                              "gyros alone carry the attitude, so the rests after a gap cannot be placed",
                              path=log.path, time=intervals[i].t0)
+
+
+EARTH_RATE_SEEN = 0.1  # the gyros see the Earth rate when their bias prior and a rest's noise are below this share of it
+
+
+def rests_as_positions(log: ImuLog, seq: Sequence, intervals: list[Interval]) -> Sequence:
+    """No fixture: the sequence with every rest found a position (0, 1, ...), the first rest's mean raw
+    outputs (which level it at any parameters) and whether the gyros see the Earth rate there (its
+    heading: when the prior of the gyro biases and the first rest's noise are below EARTH_RATE_SEEN of the
+    Earth rate's horizontal part; else free)."""
+    f_b, w_b = rest_means(log, intervals[0])
+    w_h = 7.2921151467e-5 * np.cos(seq.site.latitude_rad)  # rad/s
+    bias = prior_sigmas(seq.prior)["gyro_bias"] * params.DEG_PER_H
+    iv = intervals[0]
+    sd = np.std(log.dtheta[iv.i0:iv.i1], axis=0).max() / log.dt / np.sqrt(iv.n)  # the mean's white noise, rad/s
+    seen = bool(max(bias, sd) < EARTH_RATE_SEEN * w_h)
+    return replace(seq, positions=list(range(len(intervals))),
+                   fixture_options={**seq.fixture_options, "first_rest": (f_b, w_b), "heading_known": seen,
+                                    "rests": len(intervals)})
+
+
+def check_hand_placed(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int) -> Sequence:
+    """No fixture, rest i (a followed log's newest): a position if the names allow one more and no gap
+    broke the chain before it; the sequence with it (:func:`rests_as_positions`)."""
+    n = seq.expected_positions
+    if n is not None and i >= n:
+        raise KfcalError(f"rest {i + 1} found but [sequence] positions names {n} rests", path=log.path,
+                         time=intervals[i].t0)
+    if i > 0 and gap_between(log, intervals[i - 1].i1, intervals[i].i0):
+        raise KfcalError(f"samples are missing while the unit moved before rest {i + 1}: with no fixture the "
+                         "gyros alone carry the attitude, so the rests after a gap cannot be placed",
+                         path=log.path, time=intervals[i].t0)
+    return rests_as_positions(log, seq, intervals[:i + 1])
+
+
+def check_rest(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int) -> Sequence:
+    """Rest i of a followed log against the sequence, as its fixture has it (the cube's position, a
+    turntable's step, a hand placement); returns the sequence (with no fixture: grown by that rest)."""
+    if seq.fixture_name == "hexahedron":
+        check_position(log, seq, intervals, i)
+    elif seq.fixture_name == "turntable":
+        check_step(log, seq, intervals, i)
+    else:
+        return check_hand_placed(log, seq, intervals, i)
+    return seq

@@ -50,6 +50,14 @@ class Sequence:
     fixture_options: dict = field(default_factory=dict)  # the fixture's own keywords (turntable, none)
     prior: dict = field(default_factory=dict)  # the [prior] table: grade and per-group sigmas
 
+    @property
+    def expected_positions(self) -> int | None:
+        """How many positions the sequence has; None: as many as the log's rests (no fixture, no names)."""
+        if self.fixture_name == "none":
+            names = self.fixture_options.get("names")
+            return None if names is None else len(names)
+        return len(self.positions)
+
     def fixture(self, pset=None):
         """The fixture model of this sequence for the parameter set ``pset`` (default: the paper's)."""
         pset = params.HEXAHEDRON if pset is None else pset

@@ -56,6 +56,15 @@ def table_log(tmp_path_factory):
     return d, params.from_si(theta)[:SENSORS]
 
 
+def _result(d, fixture: str, method: str = "filter") -> dict:
+    """The whole file's result with that sequence and method (run once per module)."""
+    out = d / f"{fixture}-{method}.json"
+    if not out.exists():
+        run_cli("calibrate", d / "log.csv", "--sequence", d / f"{fixture}.toml", "-o", out, "--method", method,
+                "--quiet")
+    return json.loads(out.read_text())
+
+
 def _z(res: dict, truth: np.ndarray) -> np.ndarray:
     pr = res["parameters"]
     names = list(pr)[:SENSORS]
@@ -66,9 +75,8 @@ def _z(res: dict, truth: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("fixture,method", [("table", "filter"), ("table", "batch"), ("none", "filter")])
 def test_a_turntable_and_no_fixture_calibrate_within_their_sigmas(table_log, fixture, method):
     d, truth = table_log
+    res = _result(d, fixture, method)
     out = d / f"{fixture}-{method}.json"
-    run_cli("calibrate", d / "log.csv", "--sequence", d / f"{fixture}.toml", "-o", out, "--method", method, "--quiet")
-    res = json.loads(out.read_text())
     pr = res["parameters"]
     assert list(pr)[:SENSORS] == list(params.NAMES[:SENSORS]) and len(pr) == SENSORS  # no face or slab states
     z = _z(res, truth)
@@ -86,7 +94,7 @@ def test_a_turntable_and_no_fixture_calibrate_within_their_sigmas(table_log, fix
 
 def test_the_turntable_filter_is_at_the_batch_bound(table_log):
     d, _ = table_log
-    f, b = (json.loads((d / f"table-{m}.json").read_text())["parameters"] for m in ("filter", "batch"))
+    f, b = (_result(d, "table", m)["parameters"] for m in ("filter", "batch"))
     ratio = np.array([f[n]["sigma"] / b[n]["sigma"] for n in list(f)[:SENSORS]])
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
 
@@ -134,3 +142,18 @@ def test_the_cubes_options_are_refused_without_a_cube(table_log, tmp_path, flag)
     p = run_cli("calibrate", d / "log.csv", "--sequence", d / "none.toml", "-o", tmp_path / "r.json", *flag,
                 check=False)
     one_line_error(p, "no cube", flag[0])
+
+
+@pytest.mark.parametrize("fixture", ["table", "none"])
+def test_a_followed_log_without_a_cube_gives_the_whole_files_result(table_log, fixture):
+    """--follow on the same log: every rest found as it comes (with no fixture, the sequence grows by
+    them), the same estimates as the whole file's run, complete."""
+    d, truth = table_log
+    out = d / f"{fixture}-follow.json"
+    run_cli("calibrate", d / "log.csv", "--sequence", d / f"{fixture}.toml", "-o", out, "--follow",
+            "--idle-timeout", "1", "--quiet")
+    f, w = json.loads(out.read_text()), _result(d, fixture)
+    assert f["complete"] and len(f["positions"]) == 19, f["extra"]["follow"]
+    for n, p in w["parameters"].items():
+        assert abs(f["parameters"][n]["value"] - p["value"]) <= 0.05 * max(p["sigma"], 1e-12), n
+        assert f["parameters"][n]["sigma"] == pytest.approx(p["sigma"], rel=0.02, abs=1e-12), n

@@ -183,12 +183,15 @@ class RerunStream:
     def _cube(self, path: str, C_b_s, translation=None):
         self.rec.log(path, rr.Transform3D(mat3x3=C_b_s, translation=translation))
 
-    def position(self, t0: float, t1: float, index: int, face_on_slab: int, face_on_block: int):
-        """A rest: the motion timeline, its label and the cube's attitude (an ideal cube, in slab axes)."""
+    def position(self, t0: float, t1: float, index: int, what: str, C_b_w=None):
+        """A rest: the motion timeline, its label (``what`` the position is) and the unit's attitude in the
+        drawing's axes (``C_b_w``: the ideal cube in slab axes; a turntable's commanded C_b^n; None: not
+        known, nothing drawn)."""
         self._motion(t0, index, 1)
-        label = f"position {index + 1}: face {face_on_slab} on slab, face {face_on_block} on block"
+        label = f"position {index + 1}: {what}"
         self.rec.log("positions", rr.TextLog(label))
-        self._cube("world/cube", contact_C_b_s(_IDEAL, face_on_slab, face_on_block))
+        if C_b_w is not None:
+            self._cube("world/cube", np.asarray(C_b_w))
         self.rec.log("events", rr.TextLog(f"matched {label}"))
         self._motion(t1, index, 0)
 

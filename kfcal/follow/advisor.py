@@ -85,8 +85,11 @@ def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s
     log(sigma before / sigma after) from the current covariance (the rest's
     accelerometer and gyro means for ``rest_s`` and its contact geometry; the
     turn that leads there is not counted), computed by the design's engine
-    (:func:`kfcal.design.rest_gain`).  Returns [(gain, index, position)], best first.
+    (:func:`kfcal.design.rest_gain`).  Returns [(gain, index, position)], best first; none but for the
+    cube (a turntable's program is fixed, a hand placement's next attitude unknown).
     """
+    if seq.fixture_name != "hexahedron":
+        return []
     from ..design import rest_gain  # design imports the early-stop rule of this package
 
     idx = [of.layout.index[n] for n in open_states]

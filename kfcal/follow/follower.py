@@ -15,10 +15,9 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from kfcal.models import params
 from kfcal.models.errors import KfcalError
 from kfcal.sequences.growing import GrowingLog
-from kfcal.sequences.matching import check_position, pause_angle, record_pause
+from kfcal.sequences.matching import check_rest, pause_angle, record_pause
 from kfcal.sequences.seqfile import Sequence
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES, repair_spikes, spike_limits
 from kfcal.sequences.static import Interval, RestReference, StaticConfig, detect_static, rest_reference
@@ -111,7 +110,9 @@ class Follower:
         self.held = {"max": 0, "before": 0}  # samples held in memory: the most, and before the last release
         self.live = {"p": None, "next": None}  # the rest being processed while it goes on; its first unused sample
         # the operator's guidance, against the early-stop rule in force (the default targets without one)
-        self.guide = Guide(seq, fs.early_stop, stops=fs.early_stop is not None)
+        # (the guidance is the cube's: which face to set down next; a turntable or a hand placement has none)
+        self.guide = Guide(seq, fs.early_stop, stops=fs.early_stop is not None) if seq.fixture_name == "hexahedron" \
+            else None
         self.advice = None  # the advisor's best (index, position) after the last position
         self.shown_t = -np.inf  # log time of the last guidance shown
         if ckpt is not None:
@@ -167,26 +168,29 @@ class Follower:
         log, seq = self.gl.log, self.seq
         self.intervals.append(iv)
         p = len(self.intervals) - 1
-        check_position(log, seq, self.intervals, p)
-        if self.of is None:
+        self.seq = seq = check_rest(log, seq, self.intervals, p)  # with no fixture, the sequence grows by the rest
+        if self.of is not None:
+            self.of.seq = seq
+        else:
             self.nb = max(1, int(round(block_length(log, self.opts) / log.dt)))
             self.of = OnlineFilter(log, seq, noise_for(log, self.intervals, seq), self.opts, self.on_update,
                                    self.on_note)
-        ev, _, re = position_events(log, self.intervals, p, self.nb)
+        ev, _, re = position_events(log, self.intervals, p, self.nb, fixture=self.of.fixture)
         if re:
             self.reanchored.append(p)
         self.of.log = log
         self.live["p"], self.live["next"] = p, iv.i0
         ok = self.of.add([e for e in ev if not isinstance(e, RestBlock)], position_done=False)
         if ok:
-            self._show(self.guide.rest_started(self.of, p, self.intervals, iv.t1))
+            self._show(self.guide and self.guide.rest_started(self.of, p, self.intervals, iv.t1))
         return ok
 
     def _rest_blocks(self, iv, final: bool) -> bool:
         """Blocks of the current rest not yet used: the complete ones while it goes on, all at its end."""
         p, nb = self.live["p"], self.nb
         self.intervals[p] = iv
-        ev, sp, _ = position_events(self.gl.log, self.intervals, p, nb, blocks_from=self.live["next"], fold=final)
+        ev, sp, _ = position_events(self.gl.log, self.intervals, p, nb, blocks_from=self.live["next"], fold=final,
+                                    fixture=self.of.fixture)
         blocks = [e for e in ev if isinstance(e, RestBlock)]
         if not final:  # complete blocks that end inside the part of the rest that is certain
             blocks = [e for e in blocks if e.i1 - e.i0 == nb and e.i1 <= iv.i1 - 1]
@@ -199,11 +203,13 @@ class Follower:
         if blocks:
             self.latencies.append(time.monotonic() - tic)
         if ok and not final and iv.t1 - self.shown_t >= GUIDANCE_PERIOD_S:  # the rest so far, as the log grows
-            self._show(self.guide.resting(iv.t1))
+            self._show(self.guide and self.guide.resting(iv.t1))
         return ok
 
     def _show(self, g):
-        """The guidance to the viewer and as an event (the CLI prints it)."""
+        """The guidance to the viewer and as an event (the CLI prints it); None: no guidance."""
+        if g is None:
+            return
         self.shown_t = g.t
         if getattr(self.viewer, "guidance", None) is not None:  # a viewer of the interface before guidance: none
             self.viewer.guidance(g)
@@ -228,9 +234,9 @@ class Follower:
         self.live["p"] = None
         if self.viewer is not None:
             show_position(self.viewer, seq, self.intervals, p)
-        self.emit({"event": "position", "index": p + 1, "face_on_slab": seq.positions[p][0],
-                   "face_on_block": seq.positions[p][1], "t_start": iv.t0, "t_end": iv.t1,
-                   "sigma": dict(zip(params.NAMES, map(float, self.of.eng.sigma)))})
+        self.emit({"event": "position", "index": p + 1, **seq.fixture(self.of.layout.params).describe(seq.positions[p]),
+                   "t_start": iv.t0, "t_end": iv.t1,
+                   "sigma": dict(zip(self.of.layout.params.names, map(float, self.of.eng.sigma)))})
         return ok
 
     def _update_noise(self):
@@ -250,8 +256,8 @@ class Follower:
         """After a position: the early-stop rule and the advised next position. True: stop."""
         of, seq, viewer = self.of, self.seq, self.viewer
         n = len(self.intervals)
-        self.early = early = self.fs.early_stop.status(of.sigma_history, of.fixed,
-                                                       {seq.positions[i][0] for i in range(n)})
+        faces = {seq.positions[i][0] for i in range(n)} if seq.fixture_name == "hexahedron" else None
+        self.early = early = self.fs.early_stop.status(of.sigma_history, of.fixed, faces)
         adv = advise(of, seq, n, early["open"]) if not early["stop"] else []
         self.advice = (adv[0][1] + 1, adv[0][2]) if adv else None
         if adv:
@@ -299,7 +305,7 @@ class Follower:
                     record_pause(self.pauses, log.faults, iv, ang)  # its samples stay the move's
                     self.search = end_raw + 1
                     continue
-                if len(self.intervals) >= len(seq.positions):
+                if seq.expected_positions is not None and len(self.intervals) >= seq.expected_positions:
                     raise KfcalError(f"more rests in the log than the {len(seq.positions)} positions of the "
                                      "sequence", path=self.path, time=iv.t0)
                 if not self._start_rest(iv):
@@ -310,7 +316,8 @@ class Follower:
             if not self._end_rest(iv):
                 return "interrupted"
             stop = self.fs.early_stop is not None and self._early_stop_and_advice(iv)
-            self._show(self.guide.position_done(self.of, len(self.intervals) - 1, self.intervals, self.advice))
+            self._show(self.guide and self.guide.position_done(self.of, len(self.intervals) - 1, self.intervals,
+                                                               self.advice))
             if stop:
                 return "early_stop"
             if self.fs.checkpoint:
@@ -324,7 +331,7 @@ class Follower:
         eng, stats, passes = of.finish()
         prep.noise = of.noise
         if viewer is not None:
-            viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta),
+            viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, eng.layout.params.from_si(eng.theta),
                          eng.sigma, f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
         done_all = info["positions_done"] == info["positions_total"]
         warn = []
@@ -333,7 +340,7 @@ class Follower:
             short = es["settled_short"]
             # the rule was met on the live sigmas; the final passes (all rests' noise) may move them a little
             tgt = self.fs.early_stop.state_targets()
-            es["above_target_after_final"] = [n for n, s_, t_ in zip(params.NAMES, eng.sigma, tgt)
+            es["above_target_after_final"] = [n for n, s_, t_ in zip(eng.layout.params.names, eng.sigma, tgt)
                                               if np.isfinite(t_) and s_ > t_ and n not in short]
             if es["above_target_after_final"]:
                 warn.append("the early-stop rule was met on the live sigmas; after the final passes these are "
@@ -373,7 +380,7 @@ class Follower:
                 time.sleep(fs.poll_s)
                 continue
             stop = self._step(ended)
-            if stop is None and len(self.intervals) == len(seq.positions) and self.live["p"] is None:
+            if stop is None and len(self.intervals) == seq.expected_positions and self.live["p"] is None:
                 stop = "end_of_sequence"
             if stop is None and ended:
                 stop = self.stop_reason or ("interrupted" if STOP.is_set() else "end_of_input" if gl.eof else "idle")
@@ -403,10 +410,11 @@ class Follower:
         of.replay_first = True
         plan = Plan(events=of.events, spikes=self.spikes, reanchored=self.reanchored,
                     unused_samples=unused_samples(log, intervals))
-        prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise),
+        prep = Prepared(log, replace(seq, positions=list(seq.positions[:len(intervals)]), early_stop={}, log_format=None),
                         intervals, plan, of.noise)
+        total = seq.expected_positions or len(intervals)  # no fixture, no names: the rests the log held
         info = {"stop_reason": self.stop_reason, "positions_done": len(intervals),
-                "positions_total": len(seq.positions), "t_end": float(log.t[-1]),
+                "positions_total": total, "t_end": float(log.t[-1]),
                 "filter_seconds_per_position_median": float(np.median(self.latencies)) if self.latencies else None,
                 "samples": len(log), "samples_held_max": max(self.held["max"], gl.samples.kept())}
         if gl.changed is not None:  # what happened to the file, when (UTC), and how much of it was read
@@ -414,5 +422,5 @@ class Follower:
         if self.early is not None:
             info["early_stop"] = {k: v for k, v in self.early.items() if k != "stop"}
             if self.stop_reason == "early_stop":
-                info["early_stop"].update(saved(intervals, len(seq.positions)))
+                info["early_stop"].update(saved(intervals, total))
         return prep, info
