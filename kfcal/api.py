@@ -104,5 +104,5 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
         theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
                                        prior_cov=prior_covariance(model, opts.prior, prep.layout, prep.seq))
         return make_result(prep, theta, cov, stats, [info], model, method, batch=info, fixture=opts.prior)
-    return make_result(prep, eng.theta, eng.P[eng.layout.par, eng.layout.par].copy(), stats, passes, model, method,
+    return make_result(prep, *eng.estimate(), stats, passes, model, method,
                        fixture=opts.prior)

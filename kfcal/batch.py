@@ -24,6 +24,7 @@ from .filter import PLACEMENT_FLOOR_ARCSEC
 from .measurements import StaticMeasurement
 from .plan import merge_rests
 from kfcal.models.attitude import compose, move_sums, prefetch
+from kfcal.models.drift import interval_mean_covariance
 
 ARC = params.ARCSEC
 
@@ -70,6 +71,40 @@ class BatchProblem:
         self.place_sigma = np.array([fx.contact_sigma_arcsec(self.place) for _ in fx.positions])  # (P, 3) arcsec
         self.moves = [(e.i0, e.i1, e.position) for e in ev if isinstance(e, Move)]
         self._carried = None  # the untied positions' nominal attitudes (carried_attitudes)
+        self._drift_unknowns()
+
+    def _drift_unknowns(self) -> None:
+        """Drifting biases (the layout's drift channels): per channel its mean over each rest block and over
+        the whole span (first rest's start to last rest's end), unknowns after the placements, with their
+        exact joint prior (:func:`kfcal.models.drift.interval_mean_covariance`), whitened by its Cholesky
+        factor.  A rest's mean then has B + its drift mean; the result's bias is B + the span's mean, as
+        the filter's (B + s / T)."""
+        self.nd, self.drift = 0, []  # (sensor, axis, first unknown, L^-1 of its prior)
+        chans = self.layout.channels
+        if not chans or not self.blocks:
+            return
+        t = self.prep.log.t
+        t0 = self.prep.intervals[0].t0 if self.prep.intervals else float(t[self.blocks[0].i0])
+        a = np.array([float(t[b.i0]) for b in self.blocks] + [t0]) - t0
+        b = np.array([float(b.t_end) for b in self.blocks] + [float(self.blocks[-1].t_end)]) - t0
+        a[:-1] = np.maximum(a[:-1], 0.0)
+        nb = len(self.blocks)
+        for sensor, axis, ch, _ in chans:
+            K = interval_mean_covariance(ch, a, b)
+            Li = np.linalg.inv(np.linalg.cholesky(K + 1e-12 * np.trace(K) / len(K) * np.eye(len(K))))
+            self.drift.append((sensor, axis, self.nf + 3 * self.P + self.nd, Li))
+            self.nd += nb + 1
+        self.n += self.nd
+
+    def reported(self) -> np.ndarray:
+        """The map (n params x unknowns) to the reported parameters: the free ones, each drifting bias plus
+        its span's mean drift (display units; the held ones are not unknowns)."""
+        T = np.zeros((self.layout.params.n, self.n))
+        T[self.free, np.arange(self.nf)] = 1.0
+        nb = len(self.blocks)
+        for sensor, axis, k0, _ in self.drift:
+            T[self.layout.params.triad(sensor)[3 + axis], k0 + nb] = 1.0
+        return T
 
     def carried_attitudes(self) -> dict:
         """C_b^n of each position the fixture does not tie, carried by the gyros (at theta_nom) from the one
@@ -115,7 +150,7 @@ class BatchProblem:
         place = r[i:i + npl]
         i += npl
         blocks = r[i:i + 6 * nb].reshape(nb, 2, 3) if nb else np.zeros((0, 2, 3))
-        moves = r[i + 6 * nb:]
+        moves = r[i + 6 * nb:i + 6 * nb + 3 * len(self.moves)]
         n_c = max(1, (len(moves) + len(place)) // 3 - P)  # residual 3-vectors left by the placement unknowns
         return {"accel": {"count": nb, "dof": 3, "mean_nis": float(np.sum(blocks[:, 0] ** 2) / max(nb, 1))},
                 "gyro": {"count": nb, "dof": 3, "mean_nis": float(np.sum(blocks[:, 1] ** 2) / max(nb, 1))},
@@ -124,7 +159,7 @@ class BatchProblem:
     def residuals_and_jacobian(self, u):
         prep, nf, P = self.prep, self.nf, self.P
         th = self.theta_of(u)
-        eps = u[nf:].reshape(P, 3)
+        eps = u[nf:nf + 3 * P].reshape(P, 3)
         rows_r, rows_J = [], []
         # prior on free parameters
         J = np.zeros((nf, self.n))
@@ -156,7 +191,11 @@ class BatchProblem:
             dC.append(D)
         # static blocks
         dt = prep.log.dt
-        for blk in self.blocks:
+        drift_of = {}  # sensor -> [(axis, first unknown of its rest means)]
+        for sensor, axis, k0, _ in self.drift:
+            drift_of.setdefault(sensor, []).append((axis, k0))
+        block_at = {blk.position: bi for bi, blk in enumerate(self.blocks)}
+        for bi, blk in enumerate(self.blocks):
             T = blk.n * dt
             var_a, var_g = prep.noise.rest_var(T)
             for sensor, ref, z, var in (("accel", self.g_n, blk.accel_mean, var_a),
@@ -166,6 +205,10 @@ class BatchProblem:
                 h, H = m.linearize()  # at the block's attitude and th (x = 0)
                 Jb = H[:, L.att] @ dC[blk.position]
                 Jb[:, :nf] += H[:, L.par][:, self.free]
+                for axis, k0 in drift_of.get(sensor, ()):  # the rest's mean drift (display units, as h)
+                    h = h.copy()
+                    h[axis] += u[k0 + bi]
+                    Jb[axis, k0 + bi] = 1.0
                 rows_r.append((h - m.z) * w)
                 rows_J.append(Jb * w[:, None])
         # moves: integrated gyro against the geometry
@@ -180,12 +223,25 @@ class BatchProblem:
             r = log_so3(C[p] @ C_end.T) / ARC
             Jm = jac_left_inv(r * ARC) @ dC[p] - jac_right_inv(r * ARC) @ (A @ dC[p - 1])
             Gs = G * scale_g
+            Jr = jac_right_inv(r * ARC)
             for k, j in enumerate(gyro):
                 if j in col_of:
-                    Jm[:, col_of[j]] -= jac_right_inv(r * ARC) @ Gs[:, k]
-            L = np.linalg.cholesky(np.linalg.inv(Q / ARC**2))  # whitening: L^T r
-            rows_r.append(L.T @ r)
-            rows_J.append(L.T @ Jm)
+                    Jm[:, col_of[j]] -= Jr @ Gs[:, k]
+            b_prev = block_at.get(p - 1)
+            for axis, k0 in drift_of.get("gyro", ()) if b_prev is not None else ():
+                # a drifting gyro bias turns the move as the bias does (the previous rest's mean drift;
+                # the filter's: the drift at the move's start), to first order
+                r = r - Jr @ Gs[:, 3 + axis] * u[k0 + b_prev]
+                Jm[:, k0 + b_prev] -= Jr @ Gs[:, 3 + axis]
+            Lw = np.linalg.cholesky(np.linalg.inv(Q / ARC**2))  # whitening: L^T r
+            rows_r.append(Lw.T @ r)
+            rows_J.append(Lw.T @ Jm)
+        for _, _, k0, Li in self.drift:  # the drift means' joint prior, last (groups() and the kinds index before)
+            n = Li.shape[0]
+            J = np.zeros((n, self.n))
+            J[:, k0:k0 + n] = Li
+            rows_r.append(Li @ u[k0:k0 + n])
+            rows_J.append(J)
         return np.concatenate(rows_r), np.vstack(rows_J)
 
 
@@ -251,9 +307,10 @@ def batch_solution(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, st
                             ftol=1e-15, gtol=1e-15, max_nfev=200)
         r, J = both(sol.x)
     cov_u = np.linalg.inv(J.T @ J)
-    cov = np.zeros((prob.layout.params.n,) * 2)
-    cov[np.ix_(prob.free, prob.free)] = cov_u[:prob.nf, :prob.nf]
+    Tm = prob.reported()  # the free parameters, each drifting bias as its mean over the span
+    cov = Tm @ cov_u @ Tm.T
+    theta = prob.theta_of(sol.x) + (Tm @ sol.x - Tm[:, :prob.nf] @ sol.x[:prob.nf]) * prob.layout.params.scale
     info = {"cost": float(r @ r), "residuals": int(len(r)), "unknowns": int(prob.n), "nfev": int(sol.nfev),
             "status": int(sol.status), "success": bool(sol.success), "solver_message": str(sol.message),
             "residuals_by_kind": prob.residuals_by_kind(r)}
-    return BatchSolution(prob.theta_of(sol.x), cov, info, r, J, cov_u, prob)
+    return BatchSolution(theta, cov, info, r, J, cov_u, prob)

@@ -33,6 +33,7 @@ class Model:
 @dataclass(frozen=True)
 class Anchor:
     position: int  # 0-based
+    t: float | None = None  # s, the rest's start
     kind: ClassVar[str] = "anchor"
 
     def measurement(self, model: Model, theta_nom, placement_arcsec: float) -> ContactMeasurement:
@@ -42,7 +43,7 @@ class Anchor:
         return ContactMeasurement(model.layout, model.fixture, C, theta_nom, q, placement_arcsec)
 
     def to_data(self) -> list:
-        return ["anchor", int(self.position)]
+        return ["anchor", int(self.position), None if self.t is None else float(self.t)]
 
 
 @dataclass(frozen=True)
@@ -106,8 +107,8 @@ def time_of(ev, t: np.ndarray) -> float | None:
         return float(ev.t_end)
     if isinstance(ev, Move):
         return float(t[ev.i1 - 1])
-    if isinstance(ev, Contact):
-        return float(ev.t)
+    if isinstance(ev, (Contact, Anchor)):
+        return None if ev.t is None else float(ev.t)
     return None
 
 
@@ -127,7 +128,7 @@ def from_data(data: list) -> list:
         elif kind == "contact":
             out.append(Contact(int(ev[1]), float(ev[2])))
         elif kind == "anchor":
-            out.append(Anchor(int(ev[1])))
+            out.append(Anchor(int(ev[1]), None if len(ev) < 3 or ev[2] is None else float(ev[2])))
         elif kind == "move":
             out.append(Move(*(int(v) for v in ev[1:])))
         else:

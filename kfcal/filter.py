@@ -18,7 +18,7 @@ from kfcal.models.attitude import compose, move_sums, prefetch
 from kfcal.models.earth import omega_ie_n
 
 from . import chi2, kernels
-from .events import Anchor, Contact, Model, Move
+from .events import Anchor, Contact, Model, Move, time_of
 from .plan import Noise, Plan
 from .restupdate import update_with_S
 
@@ -39,9 +39,16 @@ def transition(x, P, A, Gs, Qd, gyro_cols):
 
 def move_blocks(layout, A, G, Q):
     """A move's transition (:func:`kfcal.models.attitude.compose`: A, G over the gyro triad in SI, Q in
-    rad^2) in the state's units: (A, G in arcsec per state unit, Q in arcsec^2, the gyro columns)."""
+    rad^2) in the state's units: (A, G in arcsec per state unit, Q in arcsec^2, the gyro columns).  A
+    drifting gyro bias enters the move as the bias does (its drift over a move of seconds, against a
+    correlation time of minutes, is left out)."""
     gyro = layout.triad_cols("gyro")
-    return A, G * layout.display(gyro), Q / params.ARCSEC**2, gyro
+    Gs = G * layout.display(gyro)
+    terms = layout.drift_terms("gyro")
+    if terms:
+        Gs = np.hstack([Gs, Gs[:, [3 + axis for axis, _ in terms]]])
+        gyro = np.concatenate([gyro, [c for _, c in terms]]).astype(np.int64)
+    return A, Gs, Q / params.ARCSEC**2, gyro
 
 
 ANCHOR_SIGMA_ARCSEC = 3600.0 * 5  # attitude sigma before the first anchor (replaced by it)
@@ -78,13 +85,45 @@ class FastEngine:
         if np.any(fixed):
             self.theta_nom[fixed] = theta_prior[fixed]
             self.x[L.par][fixed] = 0.0
-        self.P = np.diag(np.concatenate([[ANCHOR_SIGMA_ARCSEC] * 3, s]) ** 2)
+        self.P = np.diag(np.concatenate([[ANCHOR_SIGMA_ARCSEC] * 3, s, np.zeros(L.N - L.par.stop)]) ** 2)
         if prior_cov is not None:
             Pp = np.array(prior_cov, dtype=float)
             Pp[fixed, :] = 0.0
             Pp[:, fixed] = 0.0
             self.P[L.par, L.par] = 0.5 * (Pp + Pp.T)
+        self.dcols = L.drift_cols
+        if len(self.dcols):
+            self.P[np.ix_(self.dcols, self.dcols)] = L.drift_initial()
         self.C_nom = np.eye(3)
+        self.t0 = self.t = None  # the log time (s) of the chain's start and of the state (drifting biases)
+
+    def advance(self, t: float | None) -> None:
+        """The drifting biases from the state's time to ``t`` (s): their exact transition, the identity
+        elsewhere (the parameters have no process noise).  Nothing without drift states."""
+        if not len(self.dcols) or t is None:
+            return
+        if self.t is None:
+            self.t0 = self.t = float(t)
+            return
+        dt = float(t) - self.t
+        if dt > 0:
+            F, Q = self.layout.drift_transition(dt)
+            g = self.dcols
+            self.x[g] = F @ self.x[g]
+            self.P[g, :] = F @ self.P[g, :]
+            self.P[:, g] = self.P[:, g] @ F.T
+            self.P[np.ix_(g, g)] += Q
+            self.P = 0.5 * (self.P + self.P.T)
+            self.t = float(t)
+
+    def estimate(self):
+        """(theta SI, covariance of the parameters, display units): with drifting biases, each bias its mean
+        over the chain's span (B + s / T) and the covariance of those means."""
+        L = self.layout
+        if not len(self.dcols) or self.t is None or self.t <= self.t0:
+            return self.theta, self.P[L.par, L.par].copy()
+        Lm = L.mean_bias(self.t - self.t0)
+        return self.theta_nom + (Lm @ self.x) * L.params.scale, Lm @ self.P @ Lm.T
 
     # -- the three operations -------------------------------------------------
     def anchor(self, contact) -> None:
@@ -260,7 +299,9 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
                 engine.propagate(*args)
             else:
                 engine.propagate(*args, sums=f.result())
+            engine.advance(time_of(ev, log.t))
             continue
+        engine.advance(time_of(ev, log.t))  # drifting biases to the event's time
         if isinstance(ev, Anchor):
             engine.anchor(ev.measurement(model, engine.theta_nom, placement))
             continue

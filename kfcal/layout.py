@@ -11,22 +11,40 @@ from __future__ import annotations
 import numpy as np
 
 from kfcal.models import params
+from kfcal.models.drift import initial_covariance, transition
 
 ATTITUDE_NAMES = ("phi_e", "phi_n", "phi_u")
 
 
 class Layout:
-    """The state vector of one model: ``att`` (3 attitude columns) then ``par`` (the parameters)."""
+    """The state vector of one model: ``att`` (3 attitude columns), ``par`` (the parameters), then the
+    drifting biases' states (``drift``: per triad a :class:`kfcal.models.drift.ChannelDrift` for each of
+    its three channels; a channel's states [gm, rw, s], named e.g. ``gm_Bax``, ``s_Bax``)."""
 
-    def __init__(self, pset: params.ParameterSet):
+    def __init__(self, pset: params.ParameterSet, drift: tuple = ()):
+        """``drift``: ((sensor, ChannelDrift), ...) for the triads whose biases drift."""
         self.params = pset
-        self.names = ATTITUDE_NAMES + pset.names
-        self.units = ("arcsec",) * 3 + pset.units
+        names, units, scale = list(ATTITUDE_NAMES + pset.names), ["arcsec"] * 3 + list(pset.units), \
+            [params.ARCSEC] * 3 + list(pset.scale)
+        self.par = slice(3, len(names))
+        self.drift = tuple(drift)
+        self.channels = []  # (sensor, axis, ChannelDrift, state columns of its parts)
+        for sensor, ch in self.drift:
+            tix = pset.triad(sensor)[3:6]  # the bias parameters
+            for axis in range(3):
+                b = pset.names[tix[axis]]
+                cols = []
+                for part in ch.parts:
+                    cols.append(len(names))
+                    names.append(f"{part}_{b}")
+                    units.append(pset.units[tix[axis]] + ("*s" if part == "s" else ""))
+                    scale.append(pset.scale[tix[axis]])
+                self.channels.append((sensor, axis, ch, np.array(cols, dtype=np.int64)))
+        self.names, self.units = tuple(names), tuple(units)
         self.N = len(self.names)
         self.att = slice(0, 3)
-        self.par = slice(3, self.N)
         self.index = {n: i for i, n in enumerate(self.names)}
-        self.scale = np.concatenate([[params.ARCSEC] * 3, pset.scale])  # SI per state unit
+        self.scale = np.array(scale)  # SI per state unit
 
     def __eq__(self, other) -> bool:
         return isinstance(other, Layout) and self.names == other.names
@@ -45,8 +63,56 @@ class Layout:
 
     @property
     def rest_cols(self) -> np.ndarray:
-        """The columns a rest's H touches: the attitude, then the accelerometer and gyro triads."""
-        return np.concatenate([np.arange(3), self.triad_cols("accel"), self.triad_cols("gyro")]).astype(np.int64)
+        """The columns a rest's H touches: the attitude, the accelerometer and gyro triads, then the drift
+        states that add to a channel's output (:attr:`drift_rows` gives their rows)."""
+        return np.concatenate([np.arange(3), self.triad_cols("accel"), self.triad_cols("gyro"),
+                               [c for _, _, ch, cols in self.channels for c in cols[:-1]]]).astype(np.int64)
+
+    @property
+    def drift_rows(self) -> np.ndarray:
+        """The row (0..5: accel x, y, z, gyro x, y, z) of a rest's update each drift column of
+        :attr:`rest_cols` adds to."""
+        return np.array([3 * (sensor == "gyro") + axis for sensor, axis, ch, cols in self.channels
+                         for _ in cols[:-1]], dtype=np.int64)
+
+    def drift_terms(self, sensor: str) -> list:
+        """(axis, column) of each drift state that adds to the ``sensor`` triad's output on that axis."""
+        return [(axis, int(c)) for s, axis, ch, cols in self.channels if s == sensor for c in cols[:-1]]
+
+    @property
+    def drift_cols(self) -> np.ndarray:
+        """Every drift state's column, in order."""
+        return np.array([c for *_, cols in self.channels for c in cols], dtype=np.int64)
+
+    def drift_transition(self, dt: float):
+        """(F, Q) over ``dt`` seconds on :attr:`drift_cols` (block diagonal by channel)."""
+        n = len(self.drift_cols)
+        F, Q, i = np.eye(n), np.zeros((n, n)), 0
+        for *_, ch, cols in self.channels:
+            f, q = transition(ch, dt)
+            k = len(cols)
+            F[i:i + k, i:i + k], Q[i:i + k, i:i + k] = f, q
+            i += k
+        return F, Q
+
+    def drift_initial(self) -> np.ndarray:
+        """The drift states' covariance at the start, on :attr:`drift_cols`."""
+        n = len(self.drift_cols)
+        P, i = np.zeros((n, n)), 0
+        for *_, ch, cols in self.channels:
+            k = len(cols)
+            P[i:i + k, i:i + k] = initial_covariance(ch)
+            i += k
+        return P
+
+    def mean_bias(self, T: float) -> np.ndarray:
+        """The map (n params x N) from the state to the parameters with each drifting bias its mean over
+        a log of T seconds (B + s / T), the other parameters as they are."""
+        Lm = np.zeros((self.params.n, self.N))
+        Lm[np.arange(self.params.n), np.arange(self.params.n) + 3] = 1.0
+        for sensor, axis, ch, cols in self.channels:
+            Lm[self.params.triad(sensor)[3 + axis], cols[-1]] = 1.0 / T
+        return Lm
 
     def display(self, sensor_cols: np.ndarray) -> np.ndarray:
         """SI per state unit of ``sensor_cols``, over an arcsec (rad -> arcsec of the attitude rows)."""

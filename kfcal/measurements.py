@@ -100,12 +100,17 @@ class StaticMeasurement:
         self.unit = params.UG if sensor == "accel" else params.DEG_PER_H
         self.tix = layout.params.triad(sensor)
         self.cols = self.tix + 3
+        self.drift = layout.drift_terms(sensor)
         self.ref_n, self.C_nom, self.theta_nom = ref_n, C_nom, theta_nom
         self.z = np.asarray(z_si) / self.unit
         self.R = np.asarray(R_si) / self.unit**2
 
     def h(self, x):
-        return self._hH(*_true_of(self.layout, x, self.C_nom, self.theta_nom), I3)[0]
+        x = np.asarray(x, dtype=float).ravel()
+        out = self._hH(*_true_of(self.layout, x, self.C_nom, self.theta_nom), I3)[0]
+        for axis, c in self.drift:  # a drifting bias (display units, as the output's)
+            out[axis] += x[c] * self.layout.scale[c] / self.unit
+        return out
 
     def linearize(self):
         """(h(0), H(0)): the update's linearisation at the nominal, without the general x path."""
@@ -124,6 +129,8 @@ class StaticMeasurement:
         # C_true^T ref = C^T Exp(-phi) ref ~ C^T (ref + ref x phi)
         Hm[:, self.layout.att] = (dK[:, None] + 1.0) * (M @ C.T @ skew(self.ref_n) @ Jl) * (ARCSEC / self.unit)
         Hm[:, self.cols] = J * (self.layout.scale[self.cols] / self.unit)
+        for axis, c in self.drift:
+            Hm[axis, c] = self.layout.scale[c] / self.unit
         return y / self.unit, Hm
 
 

@@ -63,12 +63,12 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, block_n: int
     events = []
     reanchored = False
     if p == 0:
-        events.append(Anchor(0))
+        events.append(Anchor(0, iv.t0))
     else:
         prev = intervals[p - 1]
         if gap_between(log, prev.i1, iv.i0):  # a gap while moving breaks the chain
             reanchored = True
-            events.append(Anchor(p))
+            events.append(Anchor(p, iv.t0))
         else:
             events.append(Move(prev.i1, iv.i0, p))
     if not isinstance(events[-1], Anchor) and (fixture is None or fixture.ties(p)):  # an anchor is its contact
@@ -112,13 +112,14 @@ def unused_samples(log: ImuLog, intervals: list[Interval]) -> int:
     return intervals[0].i0 + (len(log) - intervals[-1].i1)
 
 
-def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=frozenset()) -> list:
+def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=frozenset(), merge: bool = True) -> list:
     """The same events without the rejected rest blocks (by first sample) and contacts (by position),
-    and with each position's accepted rest blocks merged into one block.
+    and with each position's accepted rest blocks merged into one block (``merge``).
 
     For a filter linearised about a fixed point the rest blocks of a position
     share one H, so one update with their mean (weighted by length) carries
-    exactly the information of all of them.
+    exactly the information of all of them.  Not where the biases drift: a
+    block measures the drift at its time, a merged rest its mean over the rest.
     """
     out = []
     for ev in events:
@@ -129,7 +130,7 @@ def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=fro
             continue
         if ev.i0 in rejected_blocks:
             continue
-        last = out[-1] if out and isinstance(out[-1], RestBlock) else None
+        last = out[-1] if merge and out and isinstance(out[-1], RestBlock) else None
         if last is not None and last.position == ev.position:
             out[-1] = merged(last, ev)
         else:

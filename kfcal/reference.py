@@ -39,6 +39,11 @@ class ReferenceEngine(FastEngine):
         sc = L.display(gyro)
         C = self.C_nom
         F = np.eye(L.N)
+        Q = np.zeros((L.N, L.N))
+        terms = L.drift_terms("gyro")  # a drifting gyro bias turns the attitude as the bias does
+        g = self.dcols
+        if len(g) and self.t is not None:  # the drifting biases, sample by sample
+            F[np.ix_(g, g)], Q[np.ix_(g, g)] = L.drift_transition(dt)
         for y in dtheta:
             u = (y - B * dt) / (1.0 + dK)
             th = Minv @ u
@@ -52,7 +57,8 @@ class ReferenceEngine(FastEngine):
             W = C @ jac_right(th)
             F[L.att, L.att] = E
             F[L.att, gyro] = W @ J * sc
-            Q = np.zeros((L.N, L.N))
+            for axis, c in terms:
+                F[L.att, c] = F[L.att, gyro[3 + axis]]
             Q[L.att, L.att] = W @ Ng @ W.T / params.ARCSEC**2
             kf.F, kf.Q = F, Q
             kf.predict()
@@ -60,6 +66,8 @@ class ReferenceEngine(FastEngine):
             kf.P[L.att, L.att] += end_angle_noise(self.C_nom, C, angle_var) / params.ARCSEC**2
         self.C_nom = C
         self.x, self.P = kf.x.ravel().copy(), kf.P.copy()
+        if len(g) and self.t is not None:
+            self.t += len(dtheta) * dt  # the drift went with the samples (the fast engine's advance finds no time left)
 
     def update(self, meas, gate):
         """Every measurement through its objects' h and H and filterpy (a rest's kernel is not used)."""

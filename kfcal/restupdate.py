@@ -97,14 +97,15 @@ def kalman_update(x, P, y, S, PHt, gate, parts):
 
 
 @kernel("f8[::1] f8[:, ::1] f8[:, ::1] f8[::1] f8[::1] f8[::1] f8[::1] f8[::1] f8 f8[:, ::1] f8 f8 f8 i8[:, ::1] "
-        "i8[:, ::1] i8[::1] f8[::1]", cache=True, nogil=True)
-def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, arcsec, parts, tix, cols, colscale):
+        "i8[:, ::1] i8[::1] f8[::1] i8[::1]", cache=True, nogil=True)
+def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, arcsec, parts, tix, cols, colscale, drows):
     """In place on x, P if accepted. Returns (nis, nis_accel, nis_gyro, accepted).
 
     z: [accel mean / ug, gyro mean / (deg/h)]; Rdiag: their variances (same units); C = C_b^n;
     g_n, w_ie: gravity and Earth rate (n frame); parts: REST_PARTS; the layout (:func:`rest_update_args`):
-    tix (2, 12) the accelerometer and gyro triads' theta indices, cols (27,) the state columns a rest's
-    H touches (the attitude's 3, then the two triads' 12), colscale their SI per state unit.
+    tix (2, 12) the accelerometer and gyro triads' theta indices, cols the state columns a rest's H
+    touches (the attitude's 3, the two triads' 12, then drift states that add to one row's output),
+    colscale their SI per state unit, drows the row (0..5) of each drift column.
     """
     nc = cols.shape[0]
     H = np.zeros((6, nc))  # H on the columns ``cols`` of the state: attitude, accel triad, gyro triad
@@ -131,6 +132,9 @@ def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, arcsec
             for k in range(12):
                 c = 3 + 12 * tr + k
                 H[r0 + i, c] = J[i, k] * colscale[c] / unit
+    for k in range(drows.shape[0]):  # a drifting bias adds to its channel's output
+        r = drows[k]
+        H[r, 27 + k] = colscale[27 + k] / (ug if r < 3 else degh)
     y = np.zeros(6)
     for r in range(6):
         acc = z[r] - h[r]
@@ -190,4 +194,4 @@ def _rest_update_args(layout):
     tix = np.ascontiguousarray(np.stack([ps.triad("accel"), ps.triad("gyro")]), dtype=np.int64)
     cols = layout.rest_cols
     return (MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.ARCSEC, REST_PARTS, tix, cols,
-            np.ascontiguousarray(layout.scale[cols]))
+            np.ascontiguousarray(layout.scale[cols]), layout.drift_rows)

@@ -55,7 +55,7 @@ class Prepared:
     @property
     def layout(self):
         """The state layout of the sequence's model (:func:`kfcal.state.layout`)."""
-        return state.layout(self.seq.fixture_name)
+        return state.layout(self.seq.fixture_name, state.drift_of(self.seq.noise))
 
 
 def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
@@ -194,7 +194,7 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.layout = state.layout(seq.fixture_name)
+        self.layout = state.layout(seq.fixture_name, state.drift_of(seq.noise))
         self.fixture = seq.fixture(self.layout.params)
         self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout, seq)
         self.cov0 = prior_covariance(opts.model, opts.prior, self.layout, seq)  # None: diagonal
@@ -248,7 +248,8 @@ class OnlineFilter:
             new = self.events[upto:]
             if merged and isinstance(merged[-1], RestBlock):  # a rest may go on across the two parts
                 new = [merged.pop()] + new
-            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts)
+            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts,
+                                  merge=not self.layout.channels)
         self._merged_cache = (merged, len(self.events))
         return merged
 

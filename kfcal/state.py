@@ -10,13 +10,29 @@ from functools import lru_cache
 from kfcal.models import params
 from kfcal.models.fixtures import fixture_groups
 
+from kfcal.models.drift import ChannelDrift
+
 from .layout import Layout
 
 
 @lru_cache(maxsize=None)  # one object per model: the kernels' arguments are kept per layout
-def layout(fixture: str = "hexahedron") -> Layout:
-    """The state layout of a model held by ``fixture``: the sensors' groups, then the fixture's."""
-    return Layout(params.ParameterSet(params.SENSOR_GROUPS + fixture_groups(fixture)))
+def layout(fixture: str = "hexahedron", drift: tuple = ()) -> Layout:
+    """The state layout of a model held by ``fixture``: the sensors' groups, then the fixture's, then
+    the drifting biases' states (``drift``: ((sensor, kfcal.models.drift.ChannelDrift), ...))."""
+    return Layout(params.ParameterSet(params.SENSOR_GROUPS + fixture_groups(fixture)), drift)
+
+
+def drift_of(noise: dict) -> tuple:
+    """The bias drift a sequence's [noise] gives (conventions "Bias instability"), in the biases' display
+    units: ((sensor, ChannelDrift), ...) for the triads that drift."""
+    tau = float(noise.get("bias_time_constant_s", 0.0))
+    out = []
+    for sensor, gm, rw in (("accel", "accel_bias_instability_ug", "accel_bias_rw_ug_rth"),
+                           ("gyro", "gyro_bias_instability_deg_h", "gyro_bias_rw_deg_h_rth")):
+        sigma, q = float(noise.get(gm, 0.0)), float(noise.get(rw, 0.0)) ** 2 / 3600.0  # walk: unit^2/h -> /s
+        if sigma > 0 or q > 0:
+            out.append((sensor, ChannelDrift(sigma, tau if sigma > 0 else 0.0, q)))
+    return tuple(out)
 
 
 DEFAULT = layout()  # the paper's model (a cube on a slab, 39 states)

@@ -106,7 +106,13 @@ NOISE_KEYS = {
     "gyro_arw_deg_rth": "gyro angle random walk, deg/sqrt(h)",
     "accel_vrw_ug_rthz": "accelerometer velocity random walk, ug/sqrt(Hz)",
     "placement_arcsec": "placement repeatability against the block, arcsec (1 sigma per axis)",
+    "gyro_bias_instability_deg_h": "gyro bias instability, deg/h (a first-order Gauss-Markov bias's 1 sigma)",
+    "accel_bias_instability_ug": "accelerometer bias instability, ug (a first-order Gauss-Markov bias's 1 sigma)",
+    "bias_time_constant_s": "the Gauss-Markov biases' correlation time, s",
+    "gyro_bias_rw_deg_h_rth": "gyro bias random walk, (deg/h)/sqrt(h)",
+    "accel_bias_rw_ug_rth": "accelerometer bias random walk, ug/sqrt(h)",
 }
+INSTABILITY_KEYS = ("gyro_bias_instability_deg_h", "accel_bias_instability_ug")
 
 
 def _number(tbl: dict, key: str, path: str, default=None):
@@ -200,6 +206,8 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         if v < 0:
             raise KfcalError(f"[noise] {k} must be >= 0", path=path)
         noise[k] = v
+    if any(noise.get(k, 0) > 0 for k in INSTABILITY_KEYS) and not noise.get("bias_time_constant_s", 0) > 0:
+        raise KfcalError("[noise] a bias instability needs its bias_time_constant_s (> 0, seconds)", path=path)
     from kfcal.models.params import GROUPS
 
     groups = {g.key for g in GROUPS}

@@ -69,6 +69,7 @@ class SimTruth:
     config: SimConfig
     static_intervals: list = field(default_factory=list)  # (t_start, t_end) per position
     placement_rad: np.ndarray | None = None
+    bias_drift_mean: dict | None = None  # the bias drift's mean over the log, per triad (display units)
 
     def to_json(self, sequence: Sequence) -> dict:
         return {
@@ -76,7 +77,8 @@ class SimTruth:
             "version": 1,
             "parameters": {n: {"value": v, "unit": u} for (n, v), u in zip(params.to_dict(self.theta).items(), params.UNITS)},
             "site": asdict(sequence.site),
-            "positions": [list(p) for p in sequence.positions],
+            "positions": [list(p) if isinstance(p, tuple) else p for p in sequence.positions],
+            "bias_drift_mean": self.bias_drift_mean,
             "static_intervals_s": [list(iv) for iv in self.static_intervals],
             "placement_arcsec": (self.placement_rad / params.ARCSEC).tolist() if self.placement_rad is not None else None,
             "config": asdict(self.config),
@@ -172,9 +174,11 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     arw = cfg.gyro_arw_deg_rth * np.pi / 180.0 / 60.0  # rad/sqrt(s)
     vrw = cfg.accel_vrw_ug_rthz * params.UG  # (m/s^2)/sqrt(Hz)
     gyro_out = forward(theta, "gyro", d_theta, dt) + rng.normal(0.0, arw * np.sqrt(dt), (N, 3))
-    gyro_out += bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H) * dt
+    drift_g = bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H)
+    gyro_out += drift_g * dt
     acc_out = forward(theta, "accel", f_b * dt, dt) + rng.normal(0.0, vrw * np.sqrt(dt), (N, 3))
-    acc_out += bias_walk(cfg.accel_bias_instability_ug * params.UG) * dt
+    drift_a = bias_walk(cfg.accel_bias_instability_ug * params.UG)
+    acc_out += drift_a * dt
     for t0, t1, ug in cfg.accel_disturbances:
         acc_out[(t > t0) & (t <= t1)] += np.asarray(ug, dtype=float) * params.UG * dt
     if cfg.gyro_angle_noise_arcsec > 0:
@@ -187,7 +191,10 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
         t_start, t_end, tau = cfg.temperature_c
         temp = t_end + (t_start - t_end) * np.exp(-t / tau) + rng.normal(0.0, cfg.temperature_noise_c, N)
     log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>", temperature=temp)
-    return log, SimTruth(theta, cfg, intervals, eps)
+    # the drift's mean over the log: what a calibration that models it estimates besides the constant bias
+    drift_mean = {"accel_ug": (np.mean(drift_a, axis=0) / params.UG * np.ones(3)).tolist(),
+                  "gyro_deg_h": (np.mean(drift_g, axis=0) / params.DEG_PER_H * np.ones(3)).tolist()}
+    return log, SimTruth(theta, cfg, intervals, eps, drift_mean)
 
 
 # Two real units' formats (README, "Your own log"): a PSINS-style .imu pulse file and a vendor's CSV.

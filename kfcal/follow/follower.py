@@ -354,7 +354,7 @@ class Follower:
             warn.append(f"INCOMPLETE: {info['positions_done']} of {info['positions_total']} positions "
                         f"({info['stop_reason']})" + (f": the log {ch['reason']} at {ch['at']}; what came after "
                                                       "is not used (calibrate the new log on its own)" if ch else ""))
-        return make_result(prep, eng.theta, eng.P[eng.layout.par, eng.layout.par].copy(), stats, passes, opts.model,
+        return make_result(prep, *eng.estimate(), stats, passes, opts.model,
                            "filter", warn, {"follow": info},
                            complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior)
 
