@@ -45,8 +45,8 @@ def _check_fixture(a, seq) -> None:
         return
     f = f'fixture = "{seq.fixture_name}"'
     for flag, given, why in (
-            ("--auto-positions", a.auto_positions, "identifies the cube's positions from the data"),
-            ("--prior", a.prior, "starts the cube's faces and slab from a fixture certificate"),
+            ("--auto-positions", getattr(a, "auto_positions", False), "identifies the cube's positions from the data"),
+            ("--prior", getattr(a, "prior", None), "starts the cube's faces and slab from a fixture certificate"),
             ("--model traditional", a.model == "traditional", "is the ideal cube (its faces held at zero)")):
         if given:
             raise KfcalError(f"{flag} {why}: there is no cube in a sequence with {f}", path=a.sequence)
@@ -249,6 +249,10 @@ def _plan(a) -> int:
             if v is not None:
                 raise KfcalError(f"{flag} is an option of --optimize")
     seq = load_sequence(a.sequence)
+    _check_fixture(a, seq)
+    if a.optimize and seq.fixture_name != "hexahedron":
+        raise KfcalError(f"--optimize searches the cube's positions: not for fixture = \"{seq.fixture_name}\"",
+                         path=a.sequence)
     fixture = _fixture(a)
     if fixture is not None:
         fixture.check_site(seq.site)
@@ -260,7 +264,7 @@ def _plan(a) -> int:
     for flag, v, low in (("--beam", a.beam, 1), ("--max-positions", a.max_positions, 2)):
         if v is not None and v < low:
             raise KfcalError(f"{flag} must be at least {low}, got {v}")
-    d = design.Design(seq.site, noise, timing, a.model, fixture)
+    d = design.Design(seq.site, noise, timing, a.model, fixture, seq=seq)
     print("noise: " + ", ".join(f"{k} {v['value']:g} ({v['source']})" for k, v in levels.items()))
     if a.optimize:
         opt = design.optimize(d, seq.positions[0], targets, beam=a.beam or design.DEFAULT_BEAM,

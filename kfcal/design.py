@@ -87,6 +87,9 @@ class Timing:
             raise KfcalError(f"{self.rate_hz:g} Hz is too low a rate for {self.turn_s:g} s turns")
 
     def move_s(self, p, q) -> float:
+        """A cube's turn (the same face down) or tumble; a turntable's step takes turn_s."""
+        if not isinstance(p, tuple):
+            return self.turn_s
         return self.turn_s if p[0] == q[0] else self.tumble_s
 
     def duration_s(self, positions) -> float:
@@ -135,10 +138,11 @@ def _model(layout, site: Site) -> Model:
     return hit
 
 
-def rest_update(eng: FastEngine, site: Site, noise: Noise, rest_s: float) -> None:
+def rest_update(eng: FastEngine, site, noise: Noise, rest_s: float) -> None:
     """A rest of ``rest_s`` seconds at the engine's attitude: one block of the accelerometer and gyro
-    means (R = noise density / length), the values those of the nominal (only the covariance counts)."""
-    m = _model(eng.layout, site)
+    means (R = noise density / length), the values those of the nominal (only the covariance counts).
+    ``site``: a Site (the cube there) or the design's :class:`kfcal.events.Model`."""
+    m = site if isinstance(site, Model) else _model(eng.layout, site)
     C, th = eng.C_nom, eng.theta_nom
     tix = eng.layout.params.triad
     blk = RestBlock(-1, 0, 0, 0.0, 0, forward(th, "accel", C.T @ m.g_n, tix=tix("accel")),
@@ -146,10 +150,11 @@ def rest_update(eng: FastEngine, site: Site, noise: Noise, rest_s: float) -> Non
     eng.update(blk.measurement(m, C, th, *noise.rest_var(rest_s)), None)
 
 
-def contact(eng: FastEngine, site: Site, noise: Noise, q, anchor: bool = False) -> None:
-    """The contact of position ``q`` (``anchor``: the attitude fixed by it alone, as at a first position)."""
+def contact(eng: FastEngine, site, noise: Noise, q, anchor: bool = False) -> None:
+    """The contact of position ``q`` (``anchor``: the attitude fixed by it alone, as at a first position);
+    ``site``: a Site (the cube there) or the design's :class:`kfcal.events.Model`."""
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
-    m = _model(eng.layout, site)
+    m = site if isinstance(site, Model) else _model(eng.layout, site)
     if anchor:
         C = m.fixture.attitude(eng.theta_nom, q)
         eng.anchor(ContactMeasurement(m.layout, m.fixture, C, eng.theta_nom, q, placement))
@@ -167,6 +172,11 @@ def rest_gain(eng: FastEngine, site: Site, noise: Noise, q, rest_s: float, idx) 
     rest_update(e, site, noise, rest_s)
     before, after = np.diag(eng.P)[idx], np.maximum(np.diag(e.P)[idx], 1e-300)
     return float(0.5 * np.sum(np.log(before / after)))
+
+
+def _position(q):
+    """A position as the fixture takes it: the cube's (face, face) tuple, a turntable's rest index."""
+    return int(q) if isinstance(q, (int, np.integer)) else tuple(q)
 
 
 def nominal_move(C0: np.ndarray, C1: np.ndarray, n_move: int, n_pad: int, dt: float, w_ie: np.ndarray) -> np.ndarray:
@@ -197,13 +207,22 @@ class Design:
     """The filter's covariance over a sequence of positions at a site, with no log."""
 
     def __init__(self, site: Site, noise: Noise, timing: Timing | None = None, model: str = "hexahedron",
-                 fixture=None, theta_lin: np.ndarray | None = None):
-        self.site, self.noise, self.timing, self.model = site, noise, timing or Timing(), model
+                 fixture=None, theta_lin: np.ndarray | None = None, seq: Sequence | None = None):
+        """``fixture``: a fixture certificate (kfcal.fixture) as the cube's prior; ``seq``: the sequence
+        whose fixture (the cube by default; a turntable) gives the positions' attitudes, whose [prior] and
+        [noise] bias instability the design takes."""
+        self.site, self.noise, self.timing, self.model, self.seq = site, noise, timing or Timing(), model, seq
         self.timing.check()
-        self.layout = state.DEFAULT  # a design plans the cube's schemes (kfcal.sequences.schemes)
-        self.cube = make_fixture("hexahedron", self.layout.params, heading_rad=site.heading_rad)
-        self.theta0, self.sigma0, self.fixed = prior(model, fixture, self.layout)
-        self.cov0 = prior_covariance(model, fixture, self.layout)
+        name = seq.fixture_name if seq is not None else "hexahedron"
+        if name == "none":
+            raise KfcalError("a hand placement (fixture = \"none\") has no attitudes to plan: list them as a "
+                             "turntable's program, or plan the cube's")
+        self.layout = state.layout(name, state.drift_of(seq.noise) if seq is not None else ())
+        self.cube = seq.fixture(self.layout.params) if seq is not None else \
+            make_fixture("hexahedron", self.layout.params, heading_rad=site.heading_rad)
+        self.em = Model(self.layout, self.cube, np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
+        self.theta0, self.sigma0, self.fixed = prior(model, fixture, self.layout, seq)
+        self.cov0 = prior_covariance(model, fixture, self.layout, seq)
         self.lin = self.theta0.copy() if theta_lin is None else np.asarray(theta_lin, dtype=float).copy()
         self.lin[self.fixed] = self.theta0[self.fixed]
         self.dt = 1.0 / self.timing.rate_hz
@@ -227,21 +246,26 @@ class Design:
         return hit
 
     def start(self, q) -> Node:
+        q = _position(q)
         eng = FastEngine(self.layout, self.theta0, self.sigma0, self.fixed, theta_lin=self.lin, prior_cov=self.cov0)
-        contact(eng, self.site, self.noise, q, anchor=True)
-        rest_update(eng, self.site, self.noise, self.rest_s())
+        eng.advance(self.timing.trim_s)  # the chain's start (drifting biases from there)
+        contact(eng, self.em, self.noise, q, anchor=True)
+        eng.advance(self.timing.static_s - self.timing.trim_s)
+        rest_update(eng, self.em, self.noise, self.rest_s())
         t = self.timing.static_s
-        return Node((tuple(q),), eng, t, [eng.sigma.copy()], [t])
+        return Node((q,), eng, t, [eng.sigma.copy()], [t])
 
     def step(self, node: Node, q) -> Node:
         """``node`` followed by a move to ``q``, its contact and rest (``node`` is left as it was)."""
-        p, q = node.positions[-1], tuple(q)
+        p, q = node.positions[-1], _position(q)
         eng = fork(node.eng)
         raw, sums = self._move(p, q)
         eng.propagate(raw, self.dt, self.w_ie, self.noise.move_psd, self.noise.gyro_angle_var, sums=sums)
-        contact(eng, self.site, self.noise, q)
-        rest_update(eng, self.site, self.noise, self.rest_s())
         t = node.t + self.timing.move_s(p, q) + self.timing.static_s
+        eng.advance(t - self.timing.static_s + self.timing.trim_s)
+        contact(eng, self.em, self.noise, q)
+        eng.advance(t - self.timing.trim_s)
+        rest_update(eng, self.em, self.noise, self.rest_s())
         return Node(node.positions + (q,), eng, t, node.history + [eng.sigma.copy()], node.times + [t])
 
     def run(self, positions) -> Node:
@@ -251,13 +275,14 @@ class Design:
         return node
 
     def predict(self, positions) -> "Prediction":
-        positions = [tuple(p) for p in positions]
+        positions = [_position(p) for p in positions]
         node = self.run(positions)
-        cov = node.eng.P[3:, 3:].copy()
+        cov = node.eng.estimate()[1]
         sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
-        base = prior(self.model)[1]  # weakly observable against the default prior, as in a result
-        weak = [n for n, s, s0, f in zip(params.NAMES, sig, base, self.fixed) if not f and s > WEAK_RATIO * s0]
-        return Prediction(positions, sig, cov, node.t, node.history, node.times, weak, self.fixed.copy())
+        base = prior(self.model, layout=self.layout, seq=self.seq)[1]  # weakly observable: as in a result
+        ps = self.layout.params
+        weak = [n for n, s, s0, f in zip(ps.names, sig, base, self.fixed) if not f and s > WEAK_RATIO * s0]
+        return Prediction(positions, sig, cov, node.t, node.history, node.times, weak, self.fixed.copy(), ps)
 
 
 @dataclass
@@ -270,31 +295,34 @@ class Prediction:
     times: list  # time at the end of each position's rest, s
     weak: list
     fixed: np.ndarray
+    pset: params.ParameterSet = params.HEXAHEDRON  # the model's parameters (sigma's order)
 
     def first_reaching(self, targets: dict) -> int | None:
         """How many positions reach ``targets`` (None: the whole sequence does not)."""
-        tgt = state_targets(targets)
+        tgt = state_targets(targets, self.pset)
         for k, s in enumerate(self.history):
             if k >= 1 and meets(s, tgt, self.fixed):
                 return k + 1
         return None
 
     def to_json(self, targets: dict | None = None) -> dict:
-        d = {"parameters": {n: {"sigma": float(s), "unit": u, "group": params.GROUP_OF[n],
+        ps = self.pset
+        d = {"parameters": {n: {"sigma": float(s), "unit": u, "group": ps.group_of[n],
                                 **({"observability": "weak"} if n in self.weak else {})}
-                            for n, s, u in zip(params.NAMES, self.sigma, params.UNITS)},
+                            for n, s, u in zip(ps.names, self.sigma, ps.units)},
              "positions": len(self.positions), "duration_s": float(self.duration_s),
-             "sequence": [list(p) for p in self.positions], "weakly_observable": list(self.weak)}
+             "sequence": [list(p) if isinstance(p, tuple) else p for p in self.positions],
+             "weakly_observable": list(self.weak)}
         if targets is not None:
             k = self.first_reaching(targets)
-            d["groups"] = group_table(self.sigma, targets, self.fixed)
+            d["groups"] = group_table(self.sigma, targets, self.fixed, ps)
             d["reaches_targets"] = None if k is None else {"positions": k, "t_s": float(self.times[k - 1])}
         return d
 
 
-def state_targets(targets: dict) -> np.ndarray:
+def state_targets(targets: dict, pset: params.ParameterSet = params.HEXAHEDRON) -> np.ndarray:
     """Per-parameter targets (display units; NaN where none), as the early-stop rule reads them."""
-    return EarlyStop(dict(targets)).state_targets()
+    return EarlyStop(dict(targets), pset=pset).state_targets()
 
 
 def meets(sigma: np.ndarray, tgt: np.ndarray, fixed: np.ndarray) -> bool:
@@ -307,12 +335,13 @@ def shortfall(sigma: np.ndarray, tgt: np.ndarray, fixed: np.ndarray) -> float:
     return float(np.sum(np.maximum(0.0, np.log(sigma[k] / tgt[k]))))
 
 
-def group_table(sigma: np.ndarray, targets: dict, fixed: np.ndarray) -> dict:
+def group_table(sigma: np.ndarray, targets: dict, fixed: np.ndarray,
+                pset: params.ParameterSet = params.HEXAHEDRON) -> dict:
     """Per group: the largest sigma of its targeted parameters, the target, whether it is met."""
-    tgt = state_targets(targets)
+    tgt = state_targets(targets, pset)
     out = {}
-    for g in params.GROUPS:
-        sl = params.SLICES[g.key]
+    for g in pset.groups:
+        sl = pset.slices[g.key]
         k = ~np.isnan(tgt[sl]) & ~fixed[sl]
         s = sigma[sl][k]
         t = targets.get(g.key)

@@ -40,6 +40,8 @@ def mean_nis_problem(kind: str, mean_nis: float, count: int, noise, who: str = "
     factor = float(np.sqrt(ratio))  # the noise the data show over the noise used
     src = _source(noise, kind) if kind in _NOISE else "estimated"
     high = ratio > 1.0
+    if src == "floor" and not high:
+        return None  # a noise-free log at kfcal's noise floor: the sigmas are upper bounds (said in the warnings)
     if src == "given":
         todo = (f"the {what} given in [noise] ({key}) is about {1 / factor:.2g}x too large: lower it"
                 if not high else f"the {what} given in [noise] ({key}) is about {factor:.2g}x too small, or the "

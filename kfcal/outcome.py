@@ -10,7 +10,7 @@ from . import __version__
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .health import assess_batch, assess_filter, converged_problem, undetermined_problem
 from .result import CalibrationResult
-from .runner import WEAK_RATIO, prior
+from .runner import NOISE_FLOOR, WEAK_RATIO, prior
 
 def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
                 complete: bool = True, batch: dict | None = None, fixture=None) -> CalibrationResult:
@@ -52,6 +52,13 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         warnings.append(f"prior of {', '.join(fixture.groups)} from {fixture.path} (sha256 {fixture.sha256[:12]}...)")
     if weak:
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
+    floored = [k for k in ("gyro", "accel") if getattr(prep.noise, f"{k}_source") == "floor"]
+    if floored:
+        levels = {"gyro": f"{np.sqrt(NOISE_FLOOR['gyro']) * 180 / np.pi * 60:g} deg/rt(h)",
+                  "accel": f"{np.sqrt(NOISE_FLOOR['accel']) / params.UG:g} ug/rt(Hz)"}
+        warnings.append("noise: the rests show less " + " and ".join(floored) + " noise than kfcal's floor ("
+                        + ", ".join(levels[k] for k in floored) + "): a noise-free log (another tool's simulation?); "
+                        "its sigmas are those of the floor, upper bounds")
     held = FIXTURES[prep.seq.fixture_name].held
     if held:
         warnings.append(f"held at zero by the frame of fixture = \"{prep.seq.fixture_name}\" (b is the accelerometer "

@@ -129,6 +129,25 @@ def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
     return rests_as_positions(log, seq, intervals)
 
 
+# The smallest noise densities the filter uses: below the best units (0.0001 deg/rt(h) HRGs, 1 ug/rt(Hz)
+# accelerometers) by a hundred, above what double precision leaves of a noise-free log (another tool's
+# simulation), whose rests would otherwise give a singular covariance.
+NOISE_FLOOR = {"gyro": (1e-6 * np.pi / 180 / 60) ** 2, "accel": (0.01 * params.UG) ** 2}  # rad^2/s, (m/s^2)^2/s
+
+
+def _floor(noise: Noise) -> None:
+    """Estimated densities below NOISE_FLOOR raised to it, their source "floor" (said in the result)."""
+    for sensor in ("gyro", "accel"):
+        psd = getattr(noise, f"{sensor}_psd")
+        low = psd < NOISE_FLOOR[sensor]
+        if low.any():
+            setattr(noise, f"{sensor}_psd", np.where(low, NOISE_FLOOR[sensor], psd))
+            setattr(noise, f"{sensor}_source", "floor")
+            white = getattr(noise, f"{sensor}_white_psd")
+            if white is not None:
+                setattr(noise, f"{sensor}_white_psd", np.maximum(white, NOISE_FLOOR[sensor]))
+
+
 def block_length(log, opts: Options) -> float:
     """Rest blocks of at least opts.block_s and opts.block_samples: the live view's cadence at high
     rates, and a bounded number of updates a second of log at low rates."""
@@ -147,6 +166,7 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
         out.gyro_angle_var = (np.asarray(detail["gyro_angle_noise_arcsec"]) * params.ARCSEC) ** 2
         out.accel_white_psd = (np.asarray(detail["accel_white_vrw_ug_rthz"]) * params.UG) ** 2
         out.accel_velocity_var = (np.asarray(detail["accel_velocity_noise_ug_s"]) * params.UG) ** 2
+    _floor(out)
     if "gyro_arw_deg_rth" in nz:  # given: white, for the rests and the moves alike
         out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"
         out.gyro_white_psd = out.gyro_angle_var = None

@@ -192,8 +192,8 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
         temp = t_end + (t_start - t_end) * np.exp(-t / tau) + rng.normal(0.0, cfg.temperature_noise_c, N)
     log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>", temperature=temp)
     # the drift's mean over the log: what a calibration that models it estimates besides the constant bias
-    drift_mean = {"accel_ug": (np.mean(drift_a, axis=0) / params.UG * np.ones(3)).tolist(),
-                  "gyro_deg_h": (np.mean(drift_g, axis=0) / params.DEG_PER_H * np.ones(3)).tolist()}
+    drift_mean = {"accel_ug": (np.mean(np.broadcast_to(drift_a, (N, 3)), axis=0) / params.UG).tolist(),
+                  "gyro_deg_h": (np.mean(np.broadcast_to(drift_g, (N, 3)), axis=0) / params.DEG_PER_H).tolist()}
     return log, SimTruth(theta, cfg, intervals, eps, drift_mean)
 
 
