@@ -1,0 +1,100 @@
+"""Biases that drift (conventions "Bias instability"): the drift model's closed forms against numerical
+integrals, the filter against the batch solver (the bound) with drift states, and sigmas that hold under
+a simulated Gauss-Markov instability when [noise] gives it (and do not when it is left out)."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from kfcal.api import DEMO_TRUTH, calibrate, simulate
+from kfcal.models import params
+from kfcal.models.drift import ChannelDrift, initial_covariance, interval_mean_covariance, transition
+from kfcal.models.errors import KfcalError
+from kfcal.sequences.seqfile import parse_sequence
+from kfcal.sequences.simulate import SimConfig
+
+BIASES = ("Bax", "Bay", "Baz", "Bgx", "Bgy", "Bgz")
+
+
+def _cov_of_path(ch: ChannelDrift, t: np.ndarray) -> np.ndarray:
+    """The drift's covariance at times t (s): sigma^2 exp(-|t - u| / tau) + q min(t, u)."""
+    C = np.zeros((len(t), len(t)))
+    if ch.sigma > 0:
+        C += ch.sigma**2 * np.exp(-np.abs(t[:, None] - t[None, :]) / ch.tau)
+    if ch.q > 0:
+        C += ch.q * np.minimum(t[:, None], t[None, :])
+    return C
+
+
+@pytest.mark.parametrize("ch", [ChannelDrift(2.0, 40.0, 0.0), ChannelDrift(0.0, 0.0, 0.5), ChannelDrift(1.0, 15.0, 0.2)])
+def test_the_drifts_closed_forms_equal_numerical_integrals(ch):
+    """The transition of [gm, rw, s] over dt and the rests' interval-mean covariance against the same
+    quantities integrated numerically from the process's covariance function (midpoint rule, fine grid)."""
+    h, t0, dt = 0.01, 3.0, 6.0
+    t = np.arange(0.0, t0 + dt, h) + h / 2  # midpoints
+    C = _cov_of_path(ch, t)
+    # the integral s over [t0, t0 + dt] and the value at its end, from the path's covariance
+    w = np.where(t > t0, h, 0.0)
+    k_end = len(t) - 1
+    F, Q = transition(ch, dt)
+    var_s_num = w @ C @ w
+    # var(s_new - F_sd d0) etc.: compare the full covariance of [d(t0+dt), s] given the start through F, Q
+    P0 = initial_covariance(ch)
+    if ch.q > 0:  # the walk's variance at t0 (it starts at zero at t = 0)
+        P0[list(ch.parts).index("rw"), list(ch.parts).index("rw")] = ch.q * t0
+    P1 = F @ P0 @ F.T + Q
+    s_idx = -1
+    assert P1[s_idx, s_idx] == pytest.approx(var_s_num, rel=2e-3)
+    d_end = np.zeros(len(t))
+    d_end[k_end] = 1.0
+    parts = [i for i, p in enumerate(ch.parts) if p != "s"]
+    assert sum(P1[i, s_idx] for i in parts) == pytest.approx(d_end @ C @ w, rel=2e-3)
+    # interval means
+    a, b = np.array([0.5, 2.0, 5.0]), np.array([1.5, 4.0, 9.0])
+    W = np.array([np.where((t > x) & (t < y), h / (y - x), 0.0) for x, y in zip(a, b)])
+    np.testing.assert_allclose(interval_mean_covariance(ch, a, b), W @ C @ W.T, rtol=5e-3)
+
+
+def test_a_bias_instability_needs_its_time_constant():
+    text = "[site]\nlatitude_deg = 45.0\n[sequence]\nscheme = \"24-position\"\n[noise]\naccel_bias_instability_ug = 3.0\n"
+    with pytest.raises(KfcalError, match="bias_time_constant_s"):
+        parse_sequence(text)
+    seq = parse_sequence(text + "bias_time_constant_s = 300.0\ngyro_bias_rw_deg_h_rth = 0.001\n")
+    assert seq.noise["bias_time_constant_s"] == 300.0
+
+
+DRIFT = {"gyro_bias_instability_deg_h": 0.003, "accel_bias_instability_ug": 3.0, "bias_time_constant_s": 300.0}
+
+
+def _run(seed, model_drift: bool, method="filter", rate=25, static=10):
+    cfg = SimConfig(seed=seed, rate_hz=rate, static_s=static, gyro_bias_instability_deg_h=DRIFT["gyro_bias_instability_deg_h"],
+                    accel_bias_instability_ug=DRIFT["accel_bias_instability_ug"],
+                    bias_instability_tau_s=DRIFT["bias_time_constant_s"])
+    log, seq, tj = simulate(None, scheme="48-rotation", config=cfg)
+    truth = params.from_si(params.from_dict(DEMO_TRUTH))
+    for n, v in zip(BIASES, tj["bias_drift_mean"]["accel_ug"] + tj["bias_drift_mean"]["gyro_deg_h"]):
+        truth[params.INDEX[n]] += v  # a drifting bias's truth: its mean over the log
+    res = calibrate(log, replace(seq, noise=dict(DRIFT)) if model_drift else seq, method=method)
+    return res, truth
+
+
+def test_filter_with_drift_states_is_at_the_batch_bound():
+    (rf, truth), (rb, _) = _run(3, True), _run(3, True, "batch")
+    np.testing.assert_allclose(rf.sigma, rb.sigma, rtol=0.03)
+    assert np.max(np.abs(rf.values - rb.values) / rb.sigma) < 0.3
+    assert np.max(np.abs((rf.values - truth) / rf.sigma)) < 4.0
+
+
+def test_sigmas_hold_under_a_bias_instability_given_in_noise():
+    """Monte Carlo (8 seeds): z-scores against the truth (biases: their mean over the log) have an rms
+    within 0.8-1.25 with the drift in [noise]; without it (3 of the seeds) the sigmas are too small (rms
+    above 1.25)."""
+    z_drift, z_white = [], []
+    for seed in range(8):
+        for on, out in ((True, z_drift), (False, z_white)) if seed < 3 else ((True, z_drift),):
+            res, truth = _run(seed, on)
+            out.append((res.values - truth) / res.sigma)
+    rms = lambda z: float(np.sqrt(np.mean(np.square(z))))  # noqa: E731
+    print(f"rms z: drift modelled {rms(z_drift):.3f}, white {rms(z_white):.3f}")
+    assert 0.8 <= rms(z_drift) <= 1.25, rms(z_drift)
+    assert rms(z_white) > 1.25, rms(z_white)
