@@ -203,6 +203,15 @@ def parse_rows(body, layout=None, out: np.ndarray | None = None, factor: np.ndar
     else:
         delim, comment, dest, fac, width = layout.delimiter, layout.comment, layout.dest, layout.factor, layout.width
     fac = np.asarray(fac if factor is None else factor, dtype=np.float64)
+    res = _parse_all(body, delim, comment, dest, fac, width, out)
+    if layout is not None and layout.offset is not None:  # raw counts: (raw - offset) x factor
+        for c in np.flatnonzero(layout.offset):
+            res[0][:, dest[c]] -= layout.offset[c] * fac[c]
+    return res
+
+
+def _parse_all(body, delim, comment, dest, fac, width, out):
+    """:func:`parse_rows` without the offsets: one parser call, or two threads on a large body."""
     buf = np.frombuffer(body, dtype=np.uint8)
     if not buf.flags.writeable:  # bytes (a followed log's poll): one array type for the parser, not two
         buf = buf.copy()

@@ -31,7 +31,8 @@ WHITESPACE = 32  # the parser's delimiter code for "runs of blanks" (spaces and 
 DELIMITERS = {",": 44, ";": 59, "\t": 9, "whitespace": WHITESPACE}
 
 KEYS = ("delimiter", "comment", "skip_rows", "header", "rate_hz", "time", "gyro", "accel", "temperature", "axes")
-SUB_KEYS = {"time": ("column", "unit"), "gyro": ("columns", "unit", "scale"), "accel": ("columns", "unit", "scale"),
+SUB_KEYS = {"time": ("column", "unit"), "gyro": ("columns", "unit", "scale", "offset"),
+            "accel": ("columns", "unit", "scale", "offset"),
             "temperature": ("column", "unit", "scale")}
 AXIS_NAMES = ("x", "y", "z")
 
@@ -54,6 +55,7 @@ class Triad:
     scale: float = 1.0
     factor: float = 1.0  # SI per unit (rates: rad/s, m/s^2; increments: rad, m/s)
     is_rate: bool = True
+    offset: tuple = (0.0, 0.0, 0.0)  # raw value of the log's x, y, z subtracted before scale (raw counts)
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,7 @@ class Layout:
     width: int  # sample columns: 7, or 8 with temperature
     has_time: bool
     rate_mask: np.ndarray  # (6,) bool: which of [gyro, accel] columns hold rates (scaled by dt to increments)
+    offset: np.ndarray | None = None  # (ncells,) raw value subtracted before the factor; None: all 0
 
     def scaled_factor(self, dt: float) -> np.ndarray:
         """The factors with rates made increments over dt as they are parsed."""
@@ -133,6 +136,7 @@ class LogFormat:
 
         dest = np.full(ncells, -1, np.int64)
         factor = np.ones(ncells)
+        offset = np.zeros(ncells)
 
         def put(i, d, f, what):
             if dest[i] >= 0:
@@ -145,11 +149,13 @@ class LogFormat:
             log_cols = [index(c, f"{name} {AXIS_NAMES[k]}") for k, c in enumerate(tri.columns)]
             for i, (sign, k) in enumerate(self.axis_map()):
                 put(log_cols[k], cols[i], sign * tri.scale * tri.factor, f"{name} {AXIS_NAMES[k]}")
+                offset[log_cols[k]] = tri.offset[k]
         if self.temperature:
             put(index(self.temperature[0], "temperature"), TEMP_COL, self.temperature[2], "temperature")
         return Layout(ncells, dest, factor, DELIMITERS[self.delimiter],
                       ord(self.comment) if self.comment else -1, 8 if self.temperature else 7, bool(self.time),
-                      np.array([self.gyro.is_rate] * 3 + [self.accel.is_rate] * 3))
+                      np.array([self.gyro.is_rate] * 3 + [self.accel.is_rate] * 3),
+                      offset if offset.any() else None)
 
     def header_cells(self, line: str) -> list[str]:
         """The cells of a header (or any) line: blanks and a pair of double quotes around each left out;
@@ -184,7 +190,8 @@ class LogFormat:
         if self.time:
             out.append(f"time = {{ column = {q(self.time[0])}, unit = {q(self.time[1])} }}")
         for name, t in (("gyro", self.gyro), ("accel", self.accel)):
-            out.append(f"{name} = {{ columns = {cols(t.columns)}, unit = {q(t.unit)}, scale = {t.scale!r} }}")
+            off = "" if not any(t.offset) else f", offset = [{', '.join(repr(v) for v in t.offset)}]"
+            out.append(f"{name} = {{ columns = {cols(t.columns)}, unit = {q(t.unit)}, scale = {t.scale!r}{off} }}")
         if self.temperature:
             c, u, s = self.temperature
             out.append(f"temperature = {{ column = {q(c)}, unit = {q(u)}, scale = {s!r} }}")
@@ -267,7 +274,13 @@ def _triad(tbl, key, header, path) -> Triad:
     else:
         _err(f"{key}.unit {unit!r} is unknown ({_units_text(rates, incs)})", path)
     scale = _number(t.get("scale", 1.0), f"{key}.scale", path, nonzero=True)
-    return Triad(cols, unit, scale, factor, is_rate)
+    off = t.get("offset", 0.0)
+    if not isinstance(off, list):
+        off = [off] * 3
+    elif len(off) != 3:
+        _err(f"{key}.offset must be a number or three (the log's x, y, z), got {t['offset']!r}", path)
+    offset = tuple(_number(v, f"{key}.offset", path) for v in off)
+    return Triad(cols, unit, scale, factor, is_rate, offset)
 
 
 def _one_column(tbl: dict, key: str, default_unit: str, units, header: bool, path, why_column: str = ""):

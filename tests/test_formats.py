@@ -324,6 +324,8 @@ def _tbl(text):
     ("gyro = { columns = [1, 2], unit = \"rad\" }", "three columns"),
     ("gyro = { columns = [4, 2, 3], unit = \"rad\" }", "given for two quantities"),
     ("skip_rows = -1", "skip_rows must be"),
+    ("gyro = { columns = [1, 2, 3], unit = \"rad\", offset = [1, 2] }", "gyro.offset must be a number or three"),
+    ("accel = { columns = [4, 5, 6], unit = \"m/s\", offset = \"mid\" }", "accel.offset must be a finite number"),
 ])
 def test_log_table_errors_name_the_file_and_the_key(change, needle):
     base = EXAMPLE_FORMATS["psins"]
@@ -332,6 +334,43 @@ def test_log_table_errors_name_the_file_and_the_key(change, needle):
     with pytest.raises(KfcalError, match=needle.replace("(", r"\(").replace(".", r"\.")) as e:
         parse_log_table(_tbl("\n".join(lines + [change])), "unit.toml")
     assert str(e.value).startswith("unit.toml: [log]")
+
+
+COUNTS_TABLE = """[log]
+time = { column = "t", unit = "s" }
+gyro = { columns = ["gx", "gy", "gz"], unit = "rad/s", scale = 2e-4, offset = 32768 }
+accel = { columns = ["ax", "ay", "az"], unit = "m/s^2", scale = 0.0025, offset = [32768, 32000, 33000.5] }
+axes = ["-y", "x", "z"]
+"""
+
+
+def test_raw_counts_with_an_offset_read_as_the_outputs(tmp_path):
+    """16-bit counts: value = (raw - offset) x scale, per log axis, before the axes are relabelled."""
+    rng = np.random.default_rng(4)
+    n = 400
+    raw = rng.integers(0, 65536, size=(n, 6)).astype(float)
+    t = np.arange(1, n + 1) * 0.01
+    path = tmp_path / "counts.csv"
+    body = "\n".join(",".join([f"{ti:.2f}"] + [f"{v:.0f}" for v in r]) for ti, r in zip(t, raw))
+    path.write_text("t,gx,gy,gz,ax,ay,az\n" + body + "\n")
+    fmt = parse_log_table(_tbl(COUNTS_TABLE), "counts.toml")
+    assert parse_log_table(_tbl(fmt.to_toml()), "again.toml").accel.offset == (32768.0, 32000.0, 33000.5)
+    log = read_log(path, fmt=fmt)
+    gyro = (raw[:, :3] - 32768) * 2e-4
+    accel = (raw[:, 3:] - [32768, 32000, 33000.5]) * 0.0025
+    for got, want in ((log.gyro_rate, gyro), (log.accel_rate, accel)):
+        np.testing.assert_allclose(got, np.column_stack([-want[:, 1], want[:, 0], want[:, 2]]), rtol=1e-9,
+                                   atol=1e-12)
+
+
+def test_a_bad_offset_through_the_cli(tmp_path):
+    (tmp_path / "fmt.toml").write_text(COUNTS_TABLE.replace("offset = 32768", "offset = [1, 2]"))
+    (tmp_path / "log.csv").write_text("t,gx,gy,gz,ax,ay,az\n0.01,1,2,3,4,5,6\n")
+    seq = tmp_path / "seq.toml"
+    seq.write_text("[site]\nlatitude_deg = 45\n[sequence]\nscheme = '24-position'\n")
+    one_line_error(run_cli("calibrate", tmp_path / "log.csv", "--sequence", seq, "--log-format",
+                           tmp_path / "fmt.toml", "-o", tmp_path / "r.json", check=False),
+                   "fmt.toml", "gyro.offset")
 
 
 def test_no_time_column_needs_a_rate():
