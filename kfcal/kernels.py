@@ -277,7 +277,7 @@ def _warm_detect():
     from kfcal.sequences.static import _still_runs
 
     log = _log()
-    _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 9.8, 1.0)
+    _still_runs(log.dtheta, log.dvel, 1.0, 2, np.zeros(3), 1.0, 1.0)
     repair_spikes(log, 0, 10, (np.ones(3), np.ones(3)))
 
 
