@@ -12,9 +12,8 @@ import numpy as np
 
 from kfcal.models import params
 from kfcal.sequences.imulog import ImuLog
+from kfcal.sequences.spikes import rest_spike_limits, spike_bounds
 from kfcal.sequences.static import Interval, block_sums, gap_between
-
-SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike
 
 
 @dataclass
@@ -34,27 +33,6 @@ class Plan:
     spikes: int = 0
     reanchored: list = field(default_factory=list)  # positions where the attitude chain was restarted
     unused_samples: int = 0
-
-
-def _robust(x: np.ndarray, quanta=None) -> tuple[np.ndarray, np.ndarray]:
-    """(median, robust sigma) per column of x (m, 6) [accel, gyro]: 1.4826 median absolute deviations,
-    at least the outputs' quantum (``quanta`` [gyro, accel]: a pulse channel that is mostly one value has
-    a median deviation of zero); inf where it is still zero."""
-    med = np.median(x, axis=0)
-    mad = np.median(np.abs(x - med), axis=0) * 1.4826
-    if quanta is not None:
-        mad = np.maximum(mad, np.concatenate([quanta[3:], quanta[:3]]))
-    return med, np.where(mad > 0, mad, np.inf)
-
-
-def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray, quanta=None) -> tuple[np.ndarray, np.ndarray]:
-    """(median, SPIKE_SIGMAS robust sigmas) of a rest's samples, per channel [dvel, dtheta]
-    (statistics on <= 1000 samples: the 8-sigma limit to within about 5 %).  ``quanta``: the outputs'
-    quanta [gyro, accel] (:func:`kfcal.sequences.spikes.output_quanta`): a channel's robust sigma is at
-    least its quantum (a pulse channel that is mostly one value has a median deviation of zero)."""
-    k = max(1, len(dvel) // 1000)
-    med, sigma = _robust(np.hstack([dvel[::k], dtheta[::k]]), quanta)
-    return med, SPIKE_SIGMAS * sigma
 
 
 def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blocks_from: int | None = None,
@@ -83,7 +61,7 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, nb: int, blo
         events.append(("contact", p, iv.t0))
     dvel, dtheta = log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]
     # the spike statistics come from the whole rest, so a rest followed while it goes on gets the same
-    med, lim = _spike_limits(dvel, dtheta, log.quanta)
+    med, lim = rest_spike_limits(dvel, dtheta, log.quanta)
     # block edges: blocks of nb samples, a short tail folded into the last block
     b0 = 0 if blocks_from is None else blocks_from - iv.i0
     edges = list(range(b0, iv.n, nb))
@@ -221,8 +199,8 @@ def noise_terms(log: ImuLog, iv: Interval) -> np.ndarray:
         return out
     x = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, nb * m + 1, m),
                    np.zeros(6), np.full(6, np.inf))[0]
-    med, sigma = _robust(x, log.quanta)
-    x = np.where(np.abs(x - med) > NOISE_CLIP * sigma, med, x)
+    med, lim = spike_bounds(x, log.quanta, NOISE_CLIP)
+    x = np.where(np.abs(x - med) > lim, med, x)
     # a Hann taper: the bounded part's spectrum rises as u^2, and a plain window's sidelobes would leak it
     # into the low frequencies that tell the white part; the two lowest bins (the mean's) are left out
     w = np.sin(np.pi * (np.arange(nb) + 0.5) / nb) ** 2

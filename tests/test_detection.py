@@ -73,7 +73,9 @@ def test_sparse_pulses_are_not_glitches():
         return ImuLog(log.t, log.dt, log.dtheta.copy(), log.dvel.copy(), quanta=quanta)
 
     assert repair_spikes(copy(q)) == 0
-    assert repair_spikes(copy(np.zeros(6))) > 100  # the test as before: isolated pulses taken for glitches
+    # no quantum given: the sigma's 1 % tails still hold the pulses' spread (the median deviation alone, as
+    # before, took over 100 isolated pulses for glitches)
+    assert repair_spikes(copy(np.zeros(6))) == 0
     glitchy = copy(q)
     k = iv.i0 + 300
     glitchy.dtheta[k, 1] += 2000 * 0.1 * params.ARCSEC  # a real one-sample glitch
