@@ -36,6 +36,7 @@ class StaticConfig:
     # under 0.3 deg in any second of its 31 minutes, its bursts of 0.1-0.8 deg/s last up to 3 s)
     merge_gap_s: float = 5.0
     merge_angle_deg: float = 1.0
+    edge_run_s: float = 1.0  # a rest starts with a still run this long and ends with one
     resting_rate_s: float = 5.0  # at least these first seconds give the reference (with noise_samples)
 
 
@@ -261,14 +262,22 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
     # still runs cut by a burst of noise, a knock, a gap of missing samples: one rest if the attitude held
     merged: list = []
     max_gap = int(round(cfg.merge_gap_s * fs))
+    edge = int(round(cfg.edge_run_s * fs))
     for r in runs:
-        if merged and r[0] - merged[-1][1] <= max_gap and same_attitude(log, merged[-1], r, cfg):
-            merged[-1][1] = r[1]
+        long_run = r[1] - r[0] >= edge
+        if merged and r[0] - merged[-1][1] <= max_gap and same_attitude(log, merged[-1][:2], r, cfg):
+            m = merged[-1]
+            m[1] = r[1]
+            if long_run:
+                m[2] = r[0] if m[2] is None else m[2]
+                m[3] = r[1]
             continue
-        merged.append(r)
+        merged.append([r[0], r[1], r[0] if long_run else None, r[1] if long_run else None])
     out = []
     trim = int(round(cfg.trim_s * fs))
-    for s, e in merged:
+    # a rest runs from its first long still run to its last: the short ones before and after are the
+    # settling of the hand or the cube (a few tenths of a degree), not yet or no longer the rest
+    for s, e in ([m[2], m[3]] if m[2] is not None else m[:2] for m in merged):
         s2, e2 = s + trim, e - trim
         if (log.t[e - 1] - log.t[s]) < cfg.min_static_s or e2 - s2 < max(2, int(0.5 * cfg.min_static_s * fs)):
             if short is not None and log.t[e - 1] - log.t[s] >= 1.0:
