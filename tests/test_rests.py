@@ -11,6 +11,7 @@ import pytest
 from conftest import run_cli
 from kfcal.api import DEMO_TRUTH, simulate
 from kfcal.models import params
+from kfcal.events import RestBlock
 from kfcal.plan import build_plan
 from kfcal.result import load_result, load_truth
 from kfcal.sequences.formats import parse_log_table
@@ -139,10 +140,10 @@ def test_a_glitch_in_the_pattern_is_removed_and_counted(calibrated):
     rests = detect_static(log, 9.80665)
     plan = build_plan(log, rests)
     assert plan.spikes == 0
-    for ev in plan.events:
-        if ev[0] == "static":
-            b = ev[1]
-            np.testing.assert_allclose(b.accel_mean, log.dvel[b.i0:b.i1].mean(axis=0) / log.dt, rtol=0, atol=1e-12)
+    blocks = [ev for ev in plan.events if isinstance(ev, RestBlock)]
+    assert len(blocks) > 100
+    for b in blocks:
+        np.testing.assert_allclose(b.accel_mean, log.dvel[b.i0:b.i1].mean(axis=0) / log.dt, rtol=0, atol=1e-12)
     k = (rests[3].i0 + rests[3].i1) // 2
     log.dvel[k, 1] += 0.5 * 9.80665 * log.dt
     log.dtheta[k + 500, 0] += np.radians(2.0) * log.dt
