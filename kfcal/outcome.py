@@ -39,6 +39,9 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     if prep.log.pauses:
         warnings.append("rests at no position of the cube, taken as pauses in their moves: " + ", ".join(
             f"{t0:.1f}-{t1:.1f} s ({ang:.0f} deg from the nearest position)" for t0, t1, ang in prep.log.pauses))
+    if prep.log.short_rests:
+        warnings.append("rests too short to be positions, left out: " + ", ".join(
+            f"{t0:.1f}-{t1:.1f} s" for t0, t1 in prep.log.short_rests))
     if prep.plan.reanchored:
         warnings.append("attitude chain re-anchored at position(s) "
                         + ", ".join(str(p + 1) for p in prep.plan.reanchored) + " after a gap while moving")

@@ -89,7 +89,9 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         n = repair_spikes(log)
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
-    rests = detect_static(log, seq.site.gravity_mps2, opts.static)
+    rests = detect_static(log, seq.site.gravity_mps2, opts.static, short=log.short_rests)
+    if log.short_rests:
+        log.faults["short_rests_left_out"] = len(log.short_rests)
     kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
     kernels.ready("blocks")  # the rests' sums, the helper's next

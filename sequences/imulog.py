@@ -41,6 +41,7 @@ class ImuLog:
     quanta: np.ndarray | None = None  # (6,) output quanta [gyro, accel] in increments, 0: none (spikes.py)
     log_format: str = ""  # where the format came from
     pauses: list = field(default_factory=list)  # (t0 s, t1 s, deg from the nearest position): rests in moves
+    short_rests: list = field(default_factory=list)  # (t0 s, t1 s): rests too short to be positions (static.py)
     digest_future: object = field(default=None, repr=False, compare=False)  # the hash still running (filehash)
 
     def __post_init__(self):

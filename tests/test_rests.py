@@ -269,3 +269,15 @@ def test_the_xsens_rests_are_imu_tk_s(xsens):
     for r, (p0, p1) in zip(rests, peer):
         assert abs(r.t0 - p0) < 1.0 and abs(r.t1 - p1) < 1.0, ((r.t0, r.t1), (p0, p1))
     assert rests[0].t1 - rests[0].t0 > 50
+
+
+def test_a_short_pause_is_said_in_the_result():
+    """The operator holds the cube for 2 s half-way through a tumble: too short to be a position (and 45
+    deg from every face), left out, and the result says so with its times."""
+    from kfcal.api import calibrate
+
+    cfg = SimConfig(rate_hz=100, static_s=8, seed=6, pauses=((5, 2.0),))
+    log, seq, _ = simulate(None, scheme="24-position", config=cfg)
+    res = calibrate(log, seq)
+    said = [w for w in res.warnings if w.startswith("rests too short to be positions")]
+    assert len(said) == 1 and res.rejected["short_rests_left_out"] == 1, res.warnings
