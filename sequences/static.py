@@ -276,10 +276,14 @@ def detect_static(log: ImuLog, gravity: float, cfg: StaticConfig | None = None,
     out = []
     trim = int(round(cfg.trim_s * fs))
     # a rest runs from its first long still run to its last: the short ones before and after are the
-    # settling of the hand or the cube (a few tenths of a degree), not yet or no longer the rest
-    for s, e in ([m[2], m[3]] if m[2] is not None else m[:2] for m in merged):
+    # settling of the hand or the cube (a few tenths of a degree), not yet or no longer the rest; without
+    # a long run it is none (so that a followed log's rest, once seen, keeps its start)
+    for s0, e0, s, e in merged:
+        has_long = s is not None
+        if not has_long:
+            s, e = s0, e0
         s2, e2 = s + trim, e - trim
-        if (log.t[e - 1] - log.t[s]) < cfg.min_static_s or e2 - s2 < max(2, int(0.5 * cfg.min_static_s * fs)):
+        if not has_long or log.t[e - 1] - log.t[s] < cfg.min_static_s or e2 - s2 < max(2, int(0.5 * cfg.min_static_s * fs)):
             if short is not None and log.t[e - 1] - log.t[s] >= 1.0:
                 short.append((float(log.t[s]), float(log.t[e - 1])))
             continue

@@ -71,19 +71,25 @@ def test_the_laser_gyro_record_is_not_gaussian(record):
     assert np.all(a.std(axis=0) > 500)
 
 
-def test_one_rest_per_position_in_the_laser_gyro_record(record):
-    """The whole record's first 22 minutes (its bursts and the base's knocks included) on a 48-rotation
-    log: 54 rests for 54 positions, nothing taken for a spike, the pulses' quanta found from the steps
-    (the values are not whole pulses: the simulated truth is added), the noise figure the windows' rms."""
-    log, seq, tj = _overlay(record, "48-rotation", 20)
+@pytest.mark.parametrize("start_s", [0.0, 500.0])
+def test_one_rest_per_position_in_the_laser_gyro_record(record, start_s):
+    """22 minutes of the record (from its start or from 500 s, its bursts and the base's knocks included)
+    on a 48-rotation log: 54 rests for 54 positions, nothing taken for a spike, the pulses' quanta found
+    from the steps (the values are not whole pulses: the simulated truth is added), the noise figure the
+    windows' rms."""
+    log, seq, tj = _overlay(record, "48-rotation", 20, start_s=start_s)
     log.quanta = output_quanta(log.dtheta, log.dvel)
     np.testing.assert_allclose(log.quanta, [GYRO_PULSE] * 3 + [ACCEL_PULSE] * 3, rtol=1e-4)
     assert repair_spikes(log) == 0
     ref = rest_reference(log)
-    _inside(detect_static(log, 9.80665, rest_rate=ref), tj["static_intervals_s"])
+    # at most 4.5 s lost: the record's base is knocked at 1011-1015 s (0.18 deg, up to 0.35 deg/s), in
+    # the first seconds of a rest from 500 s on, which starts when the base settles (at 1015.0 s: its
+    # trimmed start is 1015.56 s); every other rest loses at most the trim and a second of a burst
+    _inside(detect_static(log, 9.80665, rest_rate=ref), tj["static_intervals_s"], lost_s=4.5)
     # the noise figure against the record's own windows over the same first 20000 samples (its first
-    # 200 s are its noisiest: 0.048 deg/s per axis, the whole record's 0.024)
-    g = record[:20000, :3].reshape(-1, 20, 3).sum(axis=1) * GYRO_PULSE / 0.2
+    # 200 s are its noisiest: 0.048 deg/s per axis, the whole record's 0.024); the moves add nothing
+    i0 = int(start_s * 100)
+    g = record[i0:i0 + 20000, :3].reshape(-1, 20, 3).sum(axis=1) * GYRO_PULSE / 0.2
     rms = np.sqrt(np.mean((g - g.mean(axis=0)) ** 2))
     assert 0.8 < ref.gyro_noise / rms < 1.25, (np.degrees(ref.gyro_noise), np.degrees(rms))
 
