@@ -71,8 +71,8 @@ def test_the_laser_gyro_record_is_not_gaussian(record):
     assert np.all(a.std(axis=0) > 500)
 
 
-@pytest.mark.parametrize("start_s", [0.0, 500.0])
-def test_one_rest_per_position_in_the_laser_gyro_record(record, start_s):
+@pytest.mark.parametrize("start_s, knock_s", [(0.0, ()), (500.0, (515.0, 525.0))])
+def test_one_rest_per_position_in_the_laser_gyro_record(record, start_s, knock_s):
     """22 minutes of the record (from its start or from 500 s, its bursts and the base's knocks included)
     on a 48-rotation log: 54 rests for 54 positions, nothing taken for a spike, the pulses' quanta found
     from the steps (the values are not whole pulses: the simulated truth is added), the noise figure the
@@ -90,6 +90,9 @@ def test_one_rest_per_position_in_the_laser_gyro_record(record, start_s):
     # 200 s are its noisiest: 0.048 deg/s per axis, the whole record's 0.024); the moves add nothing
     i0 = int(start_s * 100)
     g = record[i0:i0 + 20000, :3].reshape(-1, 20, 3).sum(axis=1) * GYRO_PULSE / 0.2
+    if knock_s:  # the base knocked (0.1-0.2 deg in a few seconds): motion, not noise, and no rest
+        t = start_s + 0.2 * np.arange(len(g))
+        g = g[(t < knock_s[0]) | (t >= knock_s[1])]
     rms = np.sqrt(np.mean((g - g.mean(axis=0)) ** 2))
     assert 0.8 < ref.gyro_noise / rms < 1.25, (np.degrees(ref.gyro_noise), np.degrees(rms))
 
