@@ -183,7 +183,7 @@ def rest_reference(log: ImuLog, cfg: StaticConfig | None = None) -> RestReferenc
     dg = np.linalg.norm(np.diff(g, axis=0), axis=1)
     na = np.linalg.norm(a, axis=1)
     mg, ma = np.median(dg), np.median(na)
-    quiet = (na[1:-1] < 4 * ma) & (dg[:-1] < 4 * mg) & (dg[1:] < 4 * mg)
+    quiet = (na[1:-1] <= 4 * ma) & (dg[:-1] <= 4 * mg) & (dg[1:] <= 4 * mg)  # <=: a noise-free log's are 0
     rate = np.median(g[1:-1][quiet], axis=0) if quiet.any() else np.zeros(3)
     # a first detection with thresholds from the medians (3-D norms: rms = sqrt(3) / 1.538 x median)
     k = cfg.noise_sigmas
@@ -211,6 +211,7 @@ def rest_reference(log: ImuLog, cfg: StaticConfig | None = None) -> RestReferenc
 
 
 def window_samples(log: ImuLog, cfg: StaticConfig) -> int:
+    """The detector's window in samples (two at least: the specific force's change needs two halves)."""
     return max(2, int(round(cfg.window_s * log.rate_hz)))
 
 
