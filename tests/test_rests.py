@@ -1,5 +1,5 @@
 """Rests and spikes on real units' outputs: PSINS' laser-gyro record (tests/data) overlaid on simulated
-tumbling, and imu_tk's Xsens recording (../shared/data) against imu_tk's own rule, implemented here."""
+tumbling, and imu_tk's Xsens recording (../shared/data) against imu_tk's own detector (kfcal.peers)."""
 import gzip
 import json
 import tomllib
@@ -227,53 +227,32 @@ accel = { columns = ["accel_x", "accel_y", "accel_z"], unit = "m/s^2", scale = 0
 """
 
 
-def _xsens_path():
-    """../shared beside the repository (as conftest's _shared_vectors finds it), or beside the folder of
-    worktrees that holds it."""
-    for base in (Path(__file__).resolve().parents[1], Path.cwd()):
-        for cand in (base.parent / "shared", base / "shared", base.parent.parent / "shared"):
-            if (cand / "data" / "xsens-imu_tk" / "log_counts.csv").exists():
-                return cand / "data" / "xsens-imu_tk" / "log_counts.csv"
-    return None
-
-
-def _imu_tk_rule(log, k=6.0, half=50, init_s=50.0, min_samples=100):
-    """imu_tk's static detector, as its paper describes it (written here, no code of it): the norm of
-    the accelerometers' variance over a window of 2 half + 1 samples, static below k times that norm over
-    the first init_s seconds (a rest by the protocol); static runs of at least min_samples.  Its window
-    (1 s) shortens each run by half of it at either end.  k = 6 hand-checked: 6, 8 and 10 all give 38
-    runs here (4 splits the last rest, 2 and 3 find 40-42)."""
-    a = log.dvel / log.dt
-    n = len(a)
-    c1 = np.cumsum(np.vstack([np.zeros(3), a]), axis=0)
-    c2 = np.cumsum(np.vstack([np.zeros(3), a * a]), axis=0)
-    i = np.arange(n)
-    lo, hi = np.clip(i - half, 0, n), np.clip(i + half + 1, 0, n)
-    m = (hi - lo)[:, None]
-    var = np.linalg.norm((c2[hi] - c2[lo]) / m - ((c1[hi] - c1[lo]) / m) ** 2, axis=1)
-    still = var < k * np.linalg.norm(a[:int(init_s / log.dt)].var(axis=0))
-    e = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(int), [0]])))
-    return [(log.t[s], log.t[t - 1]) for s, t in zip(e[::2], e[1::2]) if t - s >= min_samples]
-
-
 @pytest.fixture(scope="module")
 def xsens():
-    path = _xsens_path()
+    """The recording read through the [log] table (its offset), and imu_tk's rests there: the peer's
+    detector (kfcal.peers.imutk, written from imu_tk's paper and code: the accelerometers' window
+    variance against k times the first 50 s's, k chosen by its fit's cost), on its own reading."""
+    from kfcal.peers import compare
+
+    path = compare.find_xsens()
     if path is None:
-        pytest.skip("../shared/data/xsens-imu_tk/log_counts.csv is not beside the repository")
-    return read_log(path, fmt=parse_log_table(tomllib.loads(XSENS_LOG)["log"], "xsens.toml"))
+        pytest.skip(f"imu_tk's Xsens recording ({compare.XSENS_REL}) is not beside the repository")
+    raw = compare.read_xsens(path)
+    peer = [(raw.t[a], raw.t[b - 1]) for a, b in compare.rests_of(raw).rests]
+    return read_log(path, fmt=parse_log_table(tomllib.loads(XSENS_LOG)["log"], "xsens.toml")), peer
 
 
 def test_the_xsens_rests_are_imu_tk_s(xsens):
     """Raw 16-bit counts less 32768 (the [log] offset): a gyro bias of several deg/s, |f| at rest from 8
     to 11 m/s^2 by the nominal scale; kfcal finds imu_tk's 38 rests (the first, of 51 s, included; none
-    left out), each starting and ending within 1 s of the peer's."""
-    ref = rest_reference(xsens)
-    first = np.median(xsens.dtheta[:int(40 / xsens.dt)], axis=0) / xsens.dt  # inside the first rest
+    left out), each starting and ending within 1 s of the peer's (imu_tk's window of 1 s takes half of
+    it off each end, kfcal's trim 0.5 s)."""
+    log, peer = xsens
+    ref = rest_reference(log)
+    first = np.median(log.dtheta[:int(40 / log.dt)], axis=0) / log.dt  # inside the first rest
     assert np.degrees(np.abs(first).max()) > 3 and np.degrees(np.abs(ref.rate - first).max()) < 0.3
     short = []
-    rests = detect_static(xsens, 9.81744, rest_rate=ref, short=short)
-    peer = _imu_tk_rule(xsens)
+    rests = detect_static(log, 9.81744, rest_rate=ref, short=short)
     assert len(peer) == 38 and len(rests) == 38 and not short
     for r, (p0, p1) in zip(rests, peer):
         assert abs(r.t0 - p0) < 1.0 and abs(r.t1 - p1) < 1.0, ((r.t0, r.t1), (p0, p1))
