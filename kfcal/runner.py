@@ -13,7 +13,7 @@ from kfcal.sequences.spikes import repair_spikes
 from kfcal.models.fixtures import FIXTURES
 from kfcal.sequences.seqfile import Sequence, load_sequence, prior_sigmas
 from kfcal.sequences.matching import (Chain, drop_pauses, identify_positions, match_commanded, match_named,
-                                      match_positions, rest_means)
+                                      match_positions, rests_as_positions)
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
@@ -55,7 +55,7 @@ class Prepared:
     @property
     def layout(self):
         """The state layout of the sequence's model (:func:`kfcal.state.layout`)."""
-        return state.layout(self.seq.fixture_name)
+        return state.layout(self.seq.fixture_name, state.drift_of(self.seq.noise))
 
 
 def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
@@ -121,26 +121,33 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
     return Prepared(log, seq, intervals, plan, noise)
 
 
-EARTH_RATE_SEEN = 0.1  # the gyros see the Earth rate when their bias prior and a rest's noise are below this share of it
-
-
 def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
     """The sequence of a turntable or of no fixture, checked against the rests found (every rest a
-    position); with no fixture, the first rest's mean outputs (its level) and whether the gyros see the
-    Earth rate there (its heading: from the prior of the gyro biases and the first rest's noise)."""
+    position; :func:`kfcal.sequences.matching.rests_as_positions`)."""
     if seq.fixture_name == "turntable":
         match_commanded(log, seq, intervals)
         return seq
     match_named(log, seq, intervals)
-    f_b, w_b = rest_means(log, intervals[0])
-    w_h = 7.2921151467e-5 * np.cos(seq.site.latitude_rad)  # the Earth rate's horizontal part, rad/s
-    bias = prior_sigmas(seq.prior)["gyro_bias"] * params.DEG_PER_H
-    iv = intervals[0]
-    sd = np.std(log.dtheta[iv.i0:iv.i1], axis=0).max() / log.dt / np.sqrt(iv.n)  # the mean's white noise, rad/s
-    seen = bool(max(bias, sd) < EARTH_RATE_SEEN * w_h)
-    return replace(seq, positions=list(range(len(intervals))),
-                   fixture_options={**seq.fixture_options, "first_rest": (f_b, w_b), "heading_known": seen,
-                                    "rests": len(intervals)})
+    return rests_as_positions(log, seq, intervals)
+
+
+# The smallest noise densities the filter uses: below the best units (0.0001 deg/rt(h) HRGs, 1 ug/rt(Hz)
+# accelerometers) by a hundred, above what double precision leaves of a noise-free log (another tool's
+# simulation), whose rests would otherwise give a singular covariance.
+NOISE_FLOOR = {"gyro": (1e-6 * np.pi / 180 / 60) ** 2, "accel": (0.01 * params.UG) ** 2}  # rad^2/s, (m/s^2)^2/s
+
+
+def _floor(noise: Noise) -> None:
+    """Estimated densities below NOISE_FLOOR raised to it, their source "floor" (said in the result)."""
+    for sensor in ("gyro", "accel"):
+        psd = getattr(noise, f"{sensor}_psd")
+        low = psd < NOISE_FLOOR[sensor]
+        if low.any():
+            setattr(noise, f"{sensor}_psd", np.where(low, NOISE_FLOOR[sensor], psd))
+            setattr(noise, f"{sensor}_source", "floor")
+            white = getattr(noise, f"{sensor}_white_psd")
+            if white is not None:
+                setattr(noise, f"{sensor}_white_psd", np.maximum(white, NOISE_FLOOR[sensor]))
 
 
 def block_length(log, opts: Options) -> float:
@@ -161,6 +168,7 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
         out.gyro_angle_var = (np.asarray(detail["gyro_angle_noise_arcsec"]) * params.ARCSEC) ** 2
         out.accel_white_psd = (np.asarray(detail["accel_white_vrw_ug_rthz"]) * params.UG) ** 2
         out.accel_velocity_var = (np.asarray(detail["accel_velocity_noise_ug_s"]) * params.UG) ** 2
+    _floor(out)
     if "gyro_arw_deg_rth" in nz:  # given: white, for the rests and the moves alike
         out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"
         out.gyro_white_psd = out.gyro_angle_var = None
@@ -208,7 +216,7 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.layout = state.layout(seq.fixture_name)
+        self.layout = state.layout(seq.fixture_name, state.drift_of(seq.noise))
         self.fixture = seq.fixture(self.layout.params)
         self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout, seq)
         self.cov0 = prior_covariance(opts.model, opts.prior, self.layout, seq)  # None: diagonal
@@ -262,7 +270,8 @@ class OnlineFilter:
             new = self.events[upto:]
             if merged and isinstance(merged[-1], RestBlock):  # a rest may go on across the two parts
                 new = [merged.pop()] + new
-            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts)
+            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts,
+                                  merge=not self.layout.channels)
         self._merged_cache = (merged, len(self.events))
         return merged
 
