@@ -115,6 +115,24 @@ def undetermined_problem(pset, sigma, sigma0, fixed) -> list:
                         f"{UNDETERMINED_RATIO:g} of the prior): add rests in other attitudes, or turns about other axes"}]
 
 
+PRIOR_SIGMAS = 5.0  # an estimate this many prior sigmas from its prior: the prior was too narrow for the data
+
+
+def prior_problem(pset, values, theta0_display, sigma0, fixed) -> list:
+    """Parameters estimated more than PRIOR_SIGMAS of their prior from it: the prior (the [prior] grade)
+    is too narrow for this unit, and it pulled the estimates (what the data say is not all that they show)."""
+    far = [(n, abs(v - t0) / s0) for n, v, t0, s0, f in zip(pset.names, values, theta0_display, sigma0, fixed)
+           if not f and s0 > 0 and abs(v - t0) > PRIOR_SIGMAS * s0]
+    if not far:
+        return []
+    names = [n for n, _ in far]
+    worst = max(far, key=lambda x: x[1])
+    return [{"check": "prior_too_narrow", "parameters": names, "worst_prior_sigmas": float(worst[1]),
+             "message": f"estimated beyond {PRIOR_SIGMAS:g} prior sigmas of their prior: {', '.join(names)} ({worst[0]} "
+                        f"at {worst[1]:.1f}): the prior is too narrow for this unit; give [prior] grade = "
+                        "\"tactical\" or \"mems\", or the group's key (e.g. accel_bias_ug)"}]
+
+
 def converged_problem(passes) -> list:
     if any(p.get("kind") == "not_converged" for p in passes):
         return [{"check": "not_converged", "message": "relinearisation did not converge"}]

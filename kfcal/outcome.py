@@ -8,7 +8,7 @@ from kfcal.models.fixtures import FIXTURES
 
 from . import __version__
 from .filter import PLACEMENT_FLOOR_ARCSEC
-from .health import assess_batch, assess_filter, converged_problem, undetermined_problem
+from .health import assess_batch, assess_filter, converged_problem, prior_problem, undetermined_problem
 from .result import CalibrationResult
 from .runner import NOISE_FLOOR, WEAK_RATIO, prior
 
@@ -31,7 +31,8 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     residuals = None
     if batch is not None:
         residuals, problems = assess_batch(batch, prep.noise)  # a batch result is judged by its own residuals
-    problems += converged_problem(passes) + undetermined_problem(pset, sig, sigma0, fixed)
+    problems += (converged_problem(passes) + undetermined_problem(pset, sig, sigma0, fixed)
+                 + prior_problem(pset, values, pset.from_si(theta0), sigma0, fixed))
     rejected["spike_samples"] = prep.plan.spikes
     rejected["samples_outside_positions"] = prep.plan.unused_samples
     for k, v in prep.log.faults.items():

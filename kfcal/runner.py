@@ -229,6 +229,10 @@ class OnlineFilter:
         self.gates = tuple(g for g in self.final_gates if g == "rest" or "placement_arcsec" in seq.noise)
         self.events: list = []
         self.lin = self.theta0.copy()
+        first = seq.fixture_options.get("first_rest") if seq.fixture_name == "none" else None
+        if first is not None:  # no fixture: linearise first about the first rest's gyro output as the biases
+            b = self.layout.params.triad("gyro")[3:6]  # (a MEMS unit's several deg/s; the prior is unchanged)
+            self.lin[b] = np.where(self.fixed[b], self.lin[b], first[1])
         self.passes: list = []
         self.restarts = 0
         self.interrupted = False
@@ -370,11 +374,19 @@ class OnlineFilter:
         return self.eng, self.stats, self.passes
 
     def _converge(self, kind: str) -> None:
-        """Passes about the latest estimate until no estimate moves by more than converged_sigma."""
+        """Passes about the latest estimate until no estimate moves by more than converged_sigma.  Passes
+        that move it further each time (Gauss-Newton diverging: errors of MEMS size far from the
+        linearisation point, no fixture to hold the attitudes) take the damped batch solution instead."""
+        last = np.inf
         for _ in range(self.opts.max_passes):
             d = self.drift()
             if d <= self.opts.converged_sigma:
                 return
+            if d > last and d > DIVERGED_SIGMA and not self._recovering and self.opts.model != "traditional":
+                self._linearise_at_batch({"why": "relinearisation diverged", "moved_sigma": d})
+                last = np.inf
+                continue
+            last = d
             self.lin = self.eng.theta.copy()
             self.passes.append({"after_event": len(self.events) - 1, "kind": kind, "moved_sigma": d})
             self._replay()
@@ -440,6 +452,7 @@ class OnlineFilter:
             self._converge("placement")  # relinearise about the new noise's estimate
 
 
+DIVERGED_SIGMA = 10.0  # passes moving the estimate by more than this, and more each time, are diverging
 PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement
 PLACEMENT_RATIO = 1.5  # contact innovations' mean normalised square above this: about 4 sigma for 50 positions
 PLACEMENT_RATIO_DONE = 1.1  # once estimated, rounds go on until the ratio is within 10 % of one

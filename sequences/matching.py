@@ -219,7 +219,9 @@ def match_commanded(log: ImuLog, seq: Sequence, intervals: list[Interval], max_a
 def check_step(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, max_angle_deg: float = 10.0,
                table=None) -> None:
     """A turntable's rest i against its program: the rotation the raw gyros show since rest i-1 against
-    the commanded step (KfcalError naming the step and the time)."""
+    the commanded step (KfcalError naming the step and the time), within ``max_angle_deg`` plus what the
+    gyros' errors may turn it by (3 sigma of their [prior]: a bias over the move, scale factor and
+    misalignment over the step's angle)."""
     if i >= len(seq.positions):
         raise KfcalError(f"rest {i + 1} found but the turntable's program has only {len(seq.positions)} attitudes",
                          path=log.path, time=intervals[i].t0)
@@ -230,11 +232,14 @@ def check_step(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int, ma
     T = log.t[iv.i0 - 1] - log.t[prev.i1 - 1]
     C_gyro = exp_so3(-omega_ie_n(seq.site.latitude_rad) * T) @ table.C[i - 1] @ _integrate_gyro(log, prev.i1, iv.i0)
     err = np.degrees(np.linalg.norm(log_so3(table.C[i].T @ C_gyro)))
-    if err > max_angle_deg:
-        axis, ang = seq.fixture_options["steps"][i - 1]
+    axis, ang = seq.fixture_options["steps"][i - 1]
+    pr = prior_sigmas(seq.prior)
+    slack = 3.0 * (pr["gyro_bias"] / 3600.0 * T + (pr["gyro_scale"] * 1e-6 + pr["gyro_misalignment"] / 206264.8) * abs(ang))
+    if err > max_angle_deg + slack:
         turned = np.degrees(np.linalg.norm(log_so3(table.C[i - 1].T @ C_gyro)))
         raise KfcalError(f"step {i} ({ang:+g} deg about {axis}): the gyros show a rotation of {turned:.1f} deg "
-                         f"between rests {i} and {i + 1}, {err:.1f} deg from the commanded attitude",
+                         f"between rests {i} and {i + 1}, {err:.1f} deg from the commanded attitude (more than "
+                         f"{max_angle_deg + slack:.1f} deg, what the gyros' [prior] allows)",
                          path=log.path, time=iv.t0)
 
 

@@ -9,6 +9,7 @@ import pytest
 from conftest import one_line_error, run_cli
 from kfcal.api import DEMO_TRUTH
 from kfcal.models import params
+from kfcal.models.errors import KfcalError
 from kfcal.sequences.seqfile import parse_sequence
 from kfcal.sequences.simulate import SimConfig, simulate_log
 from kfcal.sequences.writer import write_log
@@ -157,3 +158,55 @@ def test_a_followed_log_without_a_cube_gives_the_whole_files_result(table_log, f
     for n, p in w["parameters"].items():
         assert abs(f["parameters"][n]["value"] - p["value"]) <= 0.05 * max(p["sigma"], 1e-12), n
         assert f["parameters"][n]["sigma"] == pytest.approx(p["sigma"], rel=0.02, abs=1e-12), n
+
+
+MEMS_ERRORS = {"accel_scale": 30000.0, "accel_bias": 100000.0, "accel_misalignment": 10800.0,
+               "gyro_scale": 30000.0, "gyro_bias": 3.0 * 3600.0, "gyro_misalignment": 10800.0}  # up to, display units
+
+
+@pytest.fixture(scope="module")
+def mems_log():
+    """MEMS-sized errors (3 % scale, 3 deg misalignments, up to 3 deg/s gyro bias, 100 mg accelerometer
+    bias), drawn uniformly, on the 19 attitudes with a MEMS unit's noise."""
+    rng = np.random.default_rng(3)
+    d = {n: MEMS_ERRORS[params.GROUP_OF[n]] * rng.uniform(-1, 1) for n in params.NAMES[:SENSORS]}
+    d.update(alpha_z1=0.0, alpha_y1=0.0, beta_x1=0.0)
+    theta = params.from_dict(d)
+    log, _ = simulate_log(theta, parse_sequence(PSINS_19), SimConfig(seed=2, rate_hz=50, static_s=10, placement_arcsec=2.0,
+                                                                     gyro_arw_deg_rth=0.2, accel_vrw_ug_rthz=100.0))
+    return log, params.from_si(theta)[:SENSORS]
+
+
+@pytest.mark.parametrize("text", [PSINS_19, NONE])
+def test_mems_sized_errors_converge_from_datasheet_values(mems_log, text):
+    """From zero (the datasheet's nominal) with the mems grade's prior: relinearisation converges, every
+    estimate within 4 sigma of the truth, trusted; with the navigation grade's prior the result says the
+    prior is too narrow instead of absorbing it."""
+    from kfcal.api import calibrate
+
+    log, truth = mems_log
+    res = calibrate(log, parse_sequence(text + '\n[prior]\ngrade = "mems"\n'))
+    z = (res.values[:SENSORS] - truth) / np.where(res.sigma[:SENSORS] > 0, res.sigma[:SENSORS], np.inf)
+    assert res.linearization[-1]["kind"] == "converged" and res.trusted, res.health
+    assert np.max(np.abs(z)) < 4.0, z
+    if text is PSINS_19:  # the gyros turned further than a navigation-grade prior allows: said at the step
+        with pytest.raises(KfcalError, match=r"step 1 .*\[prior\]"):
+            calibrate(log, parse_sequence(text))
+        return
+    narrow = calibrate(log, parse_sequence(text))
+    assert any(p["check"] == "prior_too_narrow" for p in narrow.health["problems"]), narrow.health
+
+
+def test_a_noise_free_log_calibrates_at_the_noise_floor():
+    """Another tool's simulation has no noise: the rests give a singular covariance without a floor.  It
+    calibrates, its estimates at the truth, the floor stated and the sigmas its upper bounds."""
+    from kfcal.api import calibrate, simulate
+
+    cfg = SimConfig(seed=1, rate_hz=50, static_s=10, gyro_arw_deg_rth=0.0, accel_vrw_ug_rthz=0.0, placement_arcsec=0.0,
+                    gyro_quantum_rad=0.0, accel_quantum_mps=0.0)
+    log, seq, _ = simulate(None, scheme="24-position", config=cfg)
+    res = calibrate(log, seq)
+    err = np.abs(res.values - params.from_si(params.from_dict(DEMO_TRUTH)))
+    assert res.noise["source"]["gyro"] == res.noise["source"]["accel"] == "floor"
+    assert res.trusted and any("noise-free" in w for w in res.warnings)
+    assert np.all(err <= 0.01 * res.sigma), np.max(err / res.sigma)
