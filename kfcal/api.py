@@ -98,11 +98,12 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
         viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
     if method == "batch":
-        from .batch import solve_batch
+        from .batch import batch_solution
 
         theta0, sigma0, fixed = prior(model, opts.prior, prep.layout, prep.seq)
-        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
-                                       prior_cov=prior_covariance(model, opts.prior, prep.layout, prep.seq))
-        return make_result(prep, theta, cov, stats, [info], model, method, batch=info, fixture=opts.prior)
+        sol = batch_solution(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
+                             prior_cov=prior_covariance(model, opts.prior, prep.layout, prep.seq))
+        return make_result(prep, sol.theta, sol.cov, stats, [sol.info], model, method, batch=sol.info,
+                           fixture=opts.prior, rests=sol.rests())
     return make_result(prep, eng.theta, eng.P[eng.layout.par, eng.layout.par].copy(), stats, passes, model, method,
                        fixture=opts.prior)

@@ -121,6 +121,21 @@ class BatchProblem:
                 "gyro": {"count": nb, "dof": 3, "mean_nis": float(np.sum(blocks[:, 1] ** 2) / max(nb, 1))},
                 "contact": {"count": n_c, "dof": 3, "mean_nis": float((moves @ moves + place @ place) / n_c)}}
 
+    def rest_residuals(self, r: np.ndarray, J: np.ndarray, cov_u: np.ndarray) -> "RestResiduals":
+        """The rests' whitened residuals in time order, per channel (accel x, y, z, gyro x, y, z), with the
+        covariance the model predicts for them: I - H over their rows (H = J cov_u J^T, the hat matrix),
+        the whitened noise being white.  A noise model with drift (correlated rests) gives its own."""
+        rows = [rr for kind, _, rr in self.groups() if kind == "rest"]
+        idx = np.array([np.arange(s.start, s.stop) for s in rows], int).reshape(-1, 6)  # (rests, 6)
+        t = np.array([self.prep.log.t[(b.i0 + b.i1 - 1) // 2] for b in self.blocks], float)
+        sigma = np.array([np.sqrt(np.concatenate(self.prep.noise.rest_var(b.n * self.prep.log.dt))) for b in self.blocks])
+        cov = np.empty((6, len(rows), len(rows)))
+        for c in range(6):
+            Jc = J[idx[:, c]]
+            cov[c] = np.eye(len(rows)) - Jc @ cov_u @ Jc.T
+        return RestResiduals(t, r[idx] if len(rows) else np.zeros((0, 6)), sigma.reshape(-1, 6), cov,
+                             [b.position for b in self.blocks])
+
     def residuals_and_jacobian(self, u):
         prep, nf, P = self.prep, self.nf, self.P
         th = self.theta_of(u)
@@ -199,6 +214,20 @@ def solve_batch(prep, theta0, sigma0, fixed, u0_theta=None, outliers=None, prior
 
 
 @dataclass
+class RestResiduals:
+    """The rests' whitened residuals (h - z) / sigma in time order, as :func:`kfcal.health.drift_check`
+    takes them.  ``cov[c]``: the covariance of channel c's residuals (rests x rests) under the noise
+    model: today I - H (white noise, constant biases); a model that carries a drift passes the
+    covariance it predicts, so that the drift it models is not flagged."""
+
+    t: np.ndarray  # (rests,) the middle of each rest, s of the log
+    r: np.ndarray  # (rests, 6) accel x, y, z, gyro x, y, z
+    sigma: np.ndarray  # (rests, 6) the whitening: the sigma of each rest's mean output, SI (m/s^2, rad/s)
+    cov: np.ndarray  # (6, rests, rests)
+    positions: list  # the position (0-based) of each rest
+
+
+@dataclass
 class BatchSolution:
     theta: np.ndarray  # SI
     cov: np.ndarray  # of the parameters, display units (36 x 36)
@@ -207,6 +236,10 @@ class BatchSolution:
     J: np.ndarray  # their Jacobian
     cov_u: np.ndarray  # of all unknowns (free parameters, then placements)
     problem: BatchProblem
+
+    def rests(self) -> RestResiduals:
+        """The rests' residuals in time order with their predicted covariance (the drift check's input)."""
+        return self.problem.rest_residuals(self.r, self.J, self.cov_u)
 
 
 def gauss_newton_step(J: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Chi-square tail and quantile for integer degrees of freedom (closed forms; no scipy.stats at import)."""
+"""Chi-square and F tails, the chi-square quantile (closed forms and a continued fraction; no scipy.stats at
+import)."""
 from __future__ import annotations
 
 import math
@@ -37,3 +38,41 @@ def isf(p: float, k: int) -> float:
         if hi - lo < 1e-12 * hi:
             break
     return 0.5 * (lo + hi)
+
+
+def _betacf(a: float, b: float, x: float) -> float:
+    """The continued fraction of the regularised incomplete beta function (modified Lentz)."""
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 1000):
+        for num in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                    -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + num * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + num / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < 1e-15:
+            break
+    return h
+
+
+def betainc(a: float, b: float, x: float) -> float:
+    """The regularised incomplete beta function I_x(a, b), a, b > 0, 0 <= x <= 1."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    lnfront = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    if x < (a + 1.0) / (a + b + 2.0):
+        return math.exp(lnfront) * _betacf(a, b, x) / a
+    return 1.0 - math.exp(lnfront) * _betacf(b, a, 1.0 - x) / b
+
+
+def f_sf(x: float, d1: int, d2: int) -> float:
+    """P(X > x) for X ~ F(d1, d2) (Fisher's F with d1 and d2 degrees of freedom)."""
+    if x <= 0:
+        return 1.0
+    return betainc(0.5 * d2, 0.5 * d1, d2 / (d2 + d1 * x))

@@ -527,6 +527,13 @@ def _show(a) -> int:
     else:
         for p_ in res.health["problems"]:
             print(f"health: NOT TO BE TRUSTED: {p_['message']}")
+    drift = res.health.get("drift", {})
+    if "not_run" in drift:
+        print(f"health: drift check not run: {drift['not_run']}")
+    elif drift.get("channels"):
+        worst = min(drift["channels"].items(), key=lambda kv: kv[1].get("p", 1.0))
+        print(f"health: drift check over {drift['rests']} rests: smallest p-value {worst[1]['p']:.2g} ({worst[0]}; "
+              f"flagged below {drift['probability'] / len(drift['channels']):.2g})")
     for line in _log_report(res.log):
         print(line)
     return 0

@@ -174,9 +174,12 @@ class Outliers:
     blocks: set = field(default_factory=set)
     contacts: set = field(default_factory=set)
     found: list = field(default_factory=list)
+    # the rests' residuals of the batch solution the decisions were taken on (kfcal.batch.RestResiduals),
+    # for the drift check; None until decided at the final linearisation
+    rests: object = None
 
     def copy(self) -> "Outliers":
-        return Outliers(set(self.blocks), set(self.contacts), [dict(f) for f in self.found])
+        return Outliers(set(self.blocks), set(self.contacts), [dict(f) for f in self.found], self.rests)
 
     def same_decisions(self, other: "Outliers") -> bool:
         return self.blocks == other.blocks and self.contacts == other.contacts

@@ -8,15 +8,27 @@ from kfcal.models.fixtures import FIXTURES
 
 from . import __version__
 from .filter import PLACEMENT_FLOOR_ARCSEC
-from .health import assess_batch, assess_filter, converged_problem, undetermined_problem
+from .health import assess_batch, assess_filter, converged_problem, drift_check, undetermined_problem
 from .result import CalibrationResult
 from .runner import WEAK_RATIO, prior
 
+
+def _no_rests(model: str, passes) -> str:
+    """Why a run has no rests' residuals for the drift check (said in the result)."""
+    why = "no outlier decisions at the final linearisation, whose batch solution gives the rests' residuals"
+    if passes and passes[-1].get("kind") == "interrupted":
+        return f"the run was interrupted: {why}"
+    if model == "traditional":  # the ideal cube's misfit follows the faces down, slow in time: a trend
+        return "the traditional model's misfit (its ideal cube) would show as a trend: the NIS judges it"
+    return f"{why} (a run without them)"
+
+
 def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
-                complete: bool = True, batch: dict | None = None, fixture=None) -> CalibrationResult:
+                complete: bool = True, batch: dict | None = None, fixture=None, rests=None) -> CalibrationResult:
     """The result file of a run: estimates (SI ``theta``), covariance (display units), and what a reader
-    needs to trust them.  ``stats``: the filter's (innovations, outlier decisions); ``batch``: the batch
-    solver's info, whose residuals then judge the result; ``fixture``: the
+    needs to trust them.  ``stats``: the filter's (innovations, outlier decisions, and the rests' residuals
+    of the batch solution those were decided on); ``batch``: the batch solver's info, whose residuals then
+    judge the result, with ``rests`` (:class:`kfcal.batch.RestResiduals`) its rests'; ``fixture``: the
     :class:`kfcal.fixture.FixturePrior` the run started from (recorded as ``prior``: file, sha256,
     groups, sigmas)."""
     pset = prep.layout.params
@@ -31,6 +43,12 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     residuals = None
     if batch is not None:
         residuals, problems = assess_batch(batch, prep.noise)  # a batch result is judged by its own residuals
+    else:
+        rests = None if stats is None else stats.outliers.rests
+    if model == "traditional":
+        rests = None
+    drift, p_drift = drift_check(rests, "filter" if batch is None else "batch", missing=_no_rests(model, passes))
+    problems += p_drift
     problems += converged_problem(passes) + undetermined_problem(pset, sig, sigma0, fixed)
     rejected["spike_samples"] = prep.plan.spikes
     rejected["samples_outside_positions"] = prep.plan.unused_samples
@@ -82,7 +100,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                "placement_arcsec": max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC),
                **({"estimate": prep.noise.detail} if prep.noise.detail else {})},
         rejected=rejected, innovations=innov, weak=weak, linearization=list(passes), complete=complete,
-        health={"trusted": not problems, "problems": problems}, residuals=residuals,
+        health={"trusted": not problems, "problems": problems, "drift": drift}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],
         prior=None if fixture is None else fixture.record(),
         warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}), pset=pset, held=list(fx.held))

@@ -102,4 +102,5 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, p
                               "gate": float(gates[kind]), "whole_rest": True})
         else:
             out.add("contact", p, t, w, dof, gates[kind])
+    out.rests = sol.rests()  # the last solution's rest residuals: what the drift check reads (kfcal.health)
     return out

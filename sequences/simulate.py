@@ -69,6 +69,8 @@ class SimTruth:
     config: SimConfig
     static_intervals: list = field(default_factory=list)  # (t_start, t_end) per position
     placement_rad: np.ndarray | None = None
+    # the bias instability's path per sample, {"gyro": rad/s, "accel": m/s^2} ((N, 3), or 0.0 without one)
+    drift: dict | None = None
 
     def to_json(self, sequence: Sequence) -> dict:
         return {
@@ -172,9 +174,11 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     arw = cfg.gyro_arw_deg_rth * np.pi / 180.0 / 60.0  # rad/sqrt(s)
     vrw = cfg.accel_vrw_ug_rthz * params.UG  # (m/s^2)/sqrt(Hz)
     gyro_out = forward(theta, "gyro", d_theta, dt) + rng.normal(0.0, arw * np.sqrt(dt), (N, 3))
-    gyro_out += bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H) * dt
+    drift = {"gyro": bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H)}
+    gyro_out += drift["gyro"] * dt
     acc_out = forward(theta, "accel", f_b * dt, dt) + rng.normal(0.0, vrw * np.sqrt(dt), (N, 3))
-    acc_out += bias_walk(cfg.accel_bias_instability_ug * params.UG) * dt
+    drift["accel"] = bias_walk(cfg.accel_bias_instability_ug * params.UG)
+    acc_out += drift["accel"] * dt
     for t0, t1, ug in cfg.accel_disturbances:
         acc_out[(t > t0) & (t <= t1)] += np.asarray(ug, dtype=float) * params.UG * dt
     if cfg.gyro_angle_noise_arcsec > 0:
@@ -187,7 +191,7 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
         t_start, t_end, tau = cfg.temperature_c
         temp = t_end + (t_start - t_end) * np.exp(-t / tau) + rng.normal(0.0, cfg.temperature_noise_c, N)
     log = ImuLog(t, dt, gyro_out, acc_out, cfg.form, "<simulated>", temperature=temp)
-    return log, SimTruth(theta, cfg, intervals, eps)
+    return log, SimTruth(theta, cfg, intervals, eps, drift)
 
 
 # Two real units' formats (README, "Your own log"): a PSINS-style .imu pulse file and a vendor's CSV.

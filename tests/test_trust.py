@@ -174,7 +174,7 @@ def test_overstated_and_understated_noise_are_both_flagged(tmp_path, sim, method
         show = run_cli("show", out).stdout
         assert "NOT TO BE TRUSTED" in show.splitlines()[0] and "health: NOT TO BE TRUSTED" in show
     good = load_result(sim / "r.json")
-    assert good.trusted and good.health == {"trusted": True, "problems": []}
+    assert good.trusted and good.health["trusted"] is True and good.health["problems"] == []
 
 
 
