@@ -49,10 +49,10 @@ def drift(levels=DRIFT_LEVELS, seeds=DRIFT_SEEDS) -> str:
 
     truth = params.from_si(params.from_dict(DEMO_TRUTH))
     bias = np.isin(params.NAMES, BIASES)
-    lines = ["| gyro, accel bias instability | biases: rms, max error/sigma | others: rms, max | mean NIS accel, gyro | trusted |",
-             "|---|---:|---:|---:|---|"]
+    lines = ["| gyro, accel bias instability | biases: rms, max error/sigma | others: rms, max | mean NIS accel, gyro | "
+             "trusted | drift check flags |", "|---|---:|---:|---:|---|---|"]
     for g, a in levels:
-        z, nis, trusted = [], [], []
+        z, nis, trusted, drifting = [], [], [], []
         for seed in seeds:
             log, seq, _ = simulate(None, config=SimConfig(rate_hz=100, seed=seed, gyro_bias_instability_deg_h=g,
                                                           accel_bias_instability_ug=a,
@@ -61,12 +61,14 @@ def drift(levels=DRIFT_LEVELS, seeds=DRIFT_SEEDS) -> str:
             z.append((res.values - truth) / res.sigma)
             nis.append([res.innovations[k]["mean_nis"] for k in ("accel", "gyro")])
             trusted.append(res.trusted)
+            drifting.append(any(p["check"] == "drift" for p in res.health["problems"]))
         z, nis = np.array(z), np.array(nis)
 
         def rms_max(v):
             return f"{np.sqrt(np.mean(v ** 2)):.2f}, {np.abs(v).max():.2f}"
         lines.append(f"| {g:g} deg/h, {a:g} ug | {rms_max(z[:, bias])} | {rms_max(z[:, ~bias])} | "
-                     f"{nis[:, 0].mean():.2f}, {nis[:, 1].mean():.2f} | {sum(trusted)} of {len(seeds)} |")
+                     f"{nis[:, 0].mean():.2f}, {nis[:, 1].mean():.2f} | {sum(trusted)} of {len(seeds)} | "
+                     f"{sum(drifting)} of {len(seeds)} |")
     lines.append(f"\n(tau = {DRIFT_TAU_S:g} s; seeds {', '.join(map(str, seeds))}; 48-rotation, 100 Hz, 30 s rests)")
     return "\n".join(lines)
 
