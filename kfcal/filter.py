@@ -176,7 +176,7 @@ class Outliers:
     found: list = field(default_factory=list)
     # the rests' residuals of the batch solution the decisions were taken on (kfcal.batch.RestResiduals),
     # for the drift check; None until decided at the final linearisation
-    rests: object = None
+    rests: object = field(default=None, compare=False, repr=False)
 
     def copy(self) -> "Outliers":
         return Outliers(set(self.blocks), set(self.contacts), [dict(f) for f in self.found], self.rests)

@@ -137,7 +137,7 @@ DRIFT_PROBABILITY = 1e-3  # the check's false-alarm probability per run (Bonferr
 # Gauss-Markov or random-walk bias; the constant is the bias itself), K = rests // 5 up to 10.  Not only
 # the first few: the fit takes the slowest part of a drift into the scale factors and misalignments (the
 # 48-rotation scheme holds each face down for nine rests), a drift shows within those stretches.  On 54
-# rests of 30 s with a 3 ug, 300 s drift (seeds 1-3), 10 modes flag 3 of 3 logs, 3 modes 2 (a cubic: 1).
+# rests of 30 s with a 3 ug, 300 s drift (seeds 1-5 at 50 and 100 Hz), 10 modes flag 8 of 10 logs, 3 modes 7.
 DRIFT_MODES = 10
 DRIFT_RESTS_PER_MODE = 5
 DRIFT_MIN_RESTS = 8  # fewer rests: no trend test (too few residuals to tell a trend from the noise)
@@ -167,7 +167,8 @@ def trend_test(r: np.ndarray, cov: np.ndarray, B: np.ndarray) -> dict | None:
     T = float(np.sum((G @ coef) ** 2))
     Q = float(z @ z)
     F = (T / k) / max(Q - T, 1e-300) * (m - k)
-    return {"F": F, "p": chi2.f_sf(F, k, m - k), "dof": (k, m - k), "coef": coef, "coef_cov": np.linalg.pinv(G.T @ G)}
+    return {"F": F, "p": chi2.f_sf(F, k, m - k), "dof": (k, m - k), "coef": coef,
+            "coef_cov": np.linalg.pinv(G.T @ G)}
 
 
 def drift_check(rests, who: str = "filter", probability: float = DRIFT_PROBABILITY,

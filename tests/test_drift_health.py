@@ -77,10 +77,10 @@ def test_drift_free_logs_pass_at_the_stated_rate():
 
 def test_too_few_rests_is_said_not_silent(null_rests):
     R = null_rests
-    few = type(R)(R.t[:DRIFT_MIN_RESTS - 1], R.r[:DRIFT_MIN_RESTS - 1], R.sigma[:DRIFT_MIN_RESTS - 1],
-                  R.cov[:, :DRIFT_MIN_RESTS - 1, :DRIFT_MIN_RESTS - 1], R.positions[:DRIFT_MIN_RESTS - 1])
+    k = DRIFT_MIN_RESTS - 1
+    few = type(R)(R.t[:k], R.r[:k], R.sigma[:k], R.cov[:, :k, :k])
     out, problems = drift_check(few)
-    assert problems == [] and f"{DRIFT_MIN_RESTS - 1} rests" in out["not_run"]
+    assert problems == [] and f"{k} rests" in out["not_run"]
     out, problems = drift_check(None)
     assert problems == [] and "no batch solution" in out["not_run"]
 
@@ -113,6 +113,7 @@ def test_an_unmodelled_drift_is_flagged(drifting, method):
     assert not res["health"]["trusted"]
     (p,) = [p for p in res["health"]["problems"] if p["check"] == "drift"]
     assert p["message"].startswith(f"{method}:")
+    assert f"health: drift check over {p['rests']} rests" in run_cli("show", out).stdout
     for key in ("accel_bias_instability_ug", "bias_time_constant_s", "kfcal noise"):
         assert key in p["message"]
     # the truth: the drift of each rest about its mean over the log, against the noise of a rest's mean
