@@ -101,12 +101,14 @@ def drifting(tmp_path_factory):
     (d / "sequence.toml").write_text(seq.to_toml(), encoding="utf-8")
     path = np.hstack([truth.drift["accel"] / params.UG, truth.drift["gyro"] / params.DEG_PER_H])
     rest = np.array([path[(log.t > t0) & (log.t <= t1)].mean(axis=0) for t0, t1 in truth.static_intervals])
-    return d, rest
+    # the white noise of a rest's mean per channel (ug, deg/h)
+    noise = np.repeat([cfg.accel_vrw_ug_rthz, cfg.gyro_arw_deg_rth * 60.0], 3) / np.sqrt(cfg.static_s)
+    return d, rest, noise
 
 
 @pytest.mark.parametrize("method", ["filter", "batch"])
 def test_an_unmodelled_drift_is_flagged(drifting, method):
-    d, rest = drifting
+    d, rest, noise = drifting
     out = d / f"{method}.json"
     run_cli("calibrate", d / "log.csv", "--sequence", d / "sequence.toml", "-o", out, "--method", method)
     res = json.loads(out.read_text())
@@ -118,8 +120,7 @@ def test_an_unmodelled_drift_is_flagged(drifting, method):
         assert key in p["message"]
     # the truth: the drift of each rest about its mean over the log, against the noise of a rest's mean
     spread = rest - rest.mean(axis=0)
-    noise = np.array([res["noise"]["accel_vrw_ug_rthz"] + [a * 60 for a in res["noise"]["gyro_arw_deg_rth"]]])
-    snr = np.sqrt(np.mean(spread ** 2, axis=0)) / (noise[0] / np.sqrt(30.0))
+    snr = np.sqrt(np.mean(spread ** 2, axis=0)) / noise
     flagged = [CHANNELS.index(c) for c in p["channels"]]
     assert int(np.argmax(snr)) in flagged  # the channel that drifts most against its noise
     for c in flagged:
