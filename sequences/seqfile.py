@@ -15,7 +15,8 @@ from kfcal.models.fixtures import make_fixture
 from .formats import LogFormat, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
 
-TABLES = ("site", "sequence", "noise", "early_stop", "log", "prior")  # a sequence file's tables
+TABLES = ("site", "sequence", "noise", "early_stop", "log", "prior", "model")  # a sequence file's tables
+TERMS = ("accel_quadratic", "gyro_g_sensitivity")  # the conventions' [model] terms
 SITE_KEYS = ("latitude_deg", "gravity_mps2", "height_m", "slab_heading_deg")
 SEQUENCE_KEYS = ("scheme", "positions", "fixture", "initial_attitude_deg", "steps", "accuracy_arcsec")
 FIXTURE_KEYS = {"hexahedron": ("scheme", "positions"), "none": ("positions",),
@@ -224,7 +225,24 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         early[k] = v
     fmt = parse_log_table(doc["log"], path) if "log" in doc else None
     prior = parse_prior_table(doc.get("prior", {}), path)
+    _check_model_table(doc.get("model", {}), path)
     return Sequence(site, positions, scheme, noise, early, fmt, fixture, options, prior)
+
+
+def _check_model_table(tbl: dict, path: str) -> None:
+    """The [model] table: ``terms``, the conventions' extra error terms, which this kfcal does not estimate
+    yet: refused with that reason rather than calibrated without them."""
+    for k, v in tbl.items():
+        if k != "terms":
+            raise KfcalError(f"unknown [model] key {k!r} (known: terms)", path=path)
+        if not isinstance(v, list) or not all(isinstance(t, str) for t in v):
+            raise KfcalError("[model] terms must be a list of names", path=path)
+        for t in v:
+            if t not in TERMS:
+                raise KfcalError(f"[model] terms: unknown term {t!r} (known: {', '.join(TERMS)})", path=path)
+        if v:
+            raise KfcalError(f"[model] terms = {v}: the extra error terms are not estimated by this kfcal yet "
+                             "(the paper's 36 parameters, or the 24 sensor parameters without a cube)", path=path)
 
 
 def _turntable(seq_t: dict, path: str) -> tuple[list, dict]:
