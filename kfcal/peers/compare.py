@@ -1,6 +1,6 @@
 """Peers side by side on a real recording: each method calibrates one half and is scored on the other.
 
-    python -m kfcal.peers.compare [path/to/log_counts.csv]
+    python -m kfcal.peers.compare [--kfcal] [path/to/log_counts.csv]
 
 reads imu_tk's Xsens recording (default ../shared/data/xsens-imu_tk/log_counts.csv beside the
 repository), finds its rests once with imu_tk's detector (the same rests score every method), and
@@ -129,13 +129,27 @@ def table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    """``[--kfcal] [path]``: ``--kfcal`` adds kfcal's own method (:mod:`kfcal.peers.kfcal_method`)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    with_kfcal = "--kfcal" in argv
+    argv = [a for a in argv if a != "--kfcal"]
     try:
         log = read_xsens(argv[0] if argv else None)
         det = rests_of(log)
         print(f"{log.source}: imu_tk finds {len(det.rests)} rests of at least {imutk.N_SAMPLES} samples "
               f"({det.short} shorter left out), threshold {det.mult} x the first {XSENS_INIT_S:g} s's variance")
-        print(table(compare(log, det.rests)))
+        methods = dict(METHODS)
+        if with_kfcal:
+            from .kfcal_method import calibrator  # the filter and its kernels: only when asked
+
+            methods["kfcal"] = calibrator
+        rows = compare(log, det.rests, methods)
+        print(table(rows))
+        for r in rows:
+            info = r["comp"].info
+            if "trusted" in info:
+                print(f"{r['method']} on half {r['fit']}: {'trusted' if info['trusted'] else 'NOT TRUSTED'} "
+                      f"({', '.join(info['problems']) or 'no problem'}), {info['rests']} rests")
     except KfcalError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
