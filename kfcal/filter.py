@@ -184,11 +184,12 @@ class FastEngine:
     # -- as data (checkpoints) ------------------------------------------------
     def to_data(self) -> dict:
         return {"theta_nom": self.theta_nom.tolist(), "x": self.x.tolist(), "P": self.P.tolist(),
-                "C_nom": self.C_nom.tolist()}
+                "C_nom": self.C_nom.tolist(), "t": self.t, "t0": self.t0}
 
     def load_data(self, d: dict) -> None:
         self.theta_nom, self.x = np.array(d["theta_nom"], float), np.array(d["x"], float)
         self.P, self.C_nom = np.array(d["P"], float), np.array(d["C_nom"], float)
+        self.t, self.t0 = d.get("t"), d.get("t0")  # the drifting biases' time (a checkpoint of before: none)
         n = self.layout.N
         if self.x.shape != (n,) or self.P.shape != (n, n) or self.C_nom.shape != (3, 3):
             raise ValueError("engine state of another layout")
