@@ -10,6 +10,7 @@ early, poor linearisation would leave in a single EKF pass.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -260,6 +261,12 @@ class RunStats:
         return out
 
 
+@lru_cache(maxsize=None)  # a bisection: once per dimension, not at every update
+def _gate(dim: int) -> float:
+    """The chi-square gate of a measurement of ``dim`` rows (GATE_PROBABILITY)."""
+    return chi2.isf(GATE_PROBABILITY, dim)
+
+
 def _account(stats, parts, t):
     for name, v in parts.items():
         stats.nis.setdefault(name, []).append((t, v))
@@ -313,7 +320,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             m, t = ev.measurement(model, engine.C_nom, engine.theta_nom, placement), ev.t
         else:  # a rest block
             m, t = ev.measurement(model, engine.C_nom, engine.theta_nom, *noise.rest_var(ev.n * log.dt)), ev.t_end
-        gate = chi2.isf(GATE_PROBABILITY, m.dim) if m.kind in gates else None
+        gate = _gate(m.dim) if m.kind in gates else None
         nis, ok, parts = engine.update(m, gate)
         if isinstance(ev, Contact):
             y, S = engine.last_innovation

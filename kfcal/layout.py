@@ -45,12 +45,15 @@ class Layout:
         self.att = slice(0, 3)
         self.index = {n: i for i, n in enumerate(self.names)}
         self.scale = np.array(scale)  # SI per state unit
+        self._terms = {s: [(axis, int(c)) for s_, axis, ch, cols in self.channels if s_ == s for c in cols[:-1]]
+                       for s in ("accel", "gyro")}  # asked for at every rest block: computed once
+        self._hash = hash(self.names)
 
     def __eq__(self, other) -> bool:
         return isinstance(other, Layout) and self.names == other.names
 
     def __hash__(self) -> int:
-        return hash(self.names)
+        return self._hash
 
     def cols(self, key: str) -> slice:
         """The state columns of parameter group ``key``."""
@@ -77,7 +80,7 @@ class Layout:
 
     def drift_terms(self, sensor: str) -> list:
         """(axis, column) of each drift state that adds to the ``sensor`` triad's output on that axis."""
-        return [(axis, int(c)) for s, axis, ch, cols in self.channels if s == sensor for c in cols[:-1]]
+        return self._terms[sensor]
 
     @property
     def drift_cols(self) -> np.ndarray:

@@ -71,6 +71,7 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, p
     gates = {"rest": chi2.isf(GATE_PROBABILITY, 6), "contact": chi2.isf(GATE_PROBABILITY, 3)}
     bad_rests: set = set()
     u0 = theta_hat
+    contact_t = {e.position: e.t for e in events if isinstance(e, Contact)}  # each contact's time
     for _ in range(MAX_REJECTIONS):
         keep = [e for e in events if not (isinstance(e, RestBlock) and (e.i0 in out.blocks or e.position in bad_rests))]
         merged = merge_rests(keep, rejected_contacts=out.contacts)
@@ -86,7 +87,7 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, p
             w = _deleted_nis(sol, rows)
             if w is None:
                 continue
-            t = what.t_end if kind == "rest" else next(e.t for e in events if isinstance(e, Contact) and e.position == p)
+            t = what.t_end if kind == "rest" else contact_t[p]
             cand = (w / gates[kind], kind, p, w, t, 6 if kind == "rest" else 3)
             if worst is None or cand[0] > worst[0]:
                 worst = cand

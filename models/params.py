@@ -88,6 +88,7 @@ class ParameterSet:
         for g in self.groups:
             self.slices[g.key] = slice(i, i + len(g.names))
             i += len(g.names)
+        self._triads: dict = {}  # sensor -> its 12 indices (asked for at every rest block: kept)
 
     def __eq__(self, other) -> bool:
         return isinstance(other, ParameterSet) and self.names == other.names
@@ -103,8 +104,13 @@ class ParameterSet:
         return np.concatenate([np.arange(self.n)[self.slices[k]] for k in keys]).astype(np.int64)
 
     def triad(self, sensor: str) -> np.ndarray:
-        """The 12 theta indices of the ``"accel"`` or ``"gyro"`` triad: scale, bias, misalignments."""
-        return self.indices(*(f"{sensor}_{part}" for part in TRIAD_PARTS))
+        """The 12 theta indices of the ``"accel"`` or ``"gyro"`` triad: scale, bias, misalignments (a
+        read-only array, kept)."""
+        hit = self._triads.get(sensor)
+        if hit is None:
+            hit = self._triads[sensor] = self.indices(*(f"{sensor}_{part}" for part in TRIAD_PARTS))
+            hit.flags.writeable = False
+        return hit
 
     def to_si(self, values_display: np.ndarray) -> np.ndarray:
         """Display units (ppm, ug, arcsec, deg/h) -> SI vector."""
