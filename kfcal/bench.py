@@ -45,6 +45,9 @@ from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
 
 
 FORMAT_CASES = ("end_to_end_psins", "end_to_end_vendor")  # the readers of other formats (a [log] table)
+# a case's process, entered as a user's run is: through the CLI, the only dispatcher (which hands
+# main() its own entry for the compile case's calibrate in the process)
+BENCH = [sys.executable, "-m", "kfcal", "bench"]
 
 
 def _make_log(rate: float, n: float, out: Path, formats: bool = False):
@@ -284,15 +287,14 @@ def ensure_built(env: dict) -> None:
             print(f"  failed ({aot.failed()}): the runs below use numba's kernels")
 
 
-def _kernel_costs(d: Path) -> dict:
+def _kernel_costs(d: Path, cli) -> dict:
     """CPU seconds each kernel costs to compile in a cold ``kfcal calibrate`` of d's log (run here, with
     no helper process, an empty kernel cache): numba's compile events, each kernel charged with the
     numba library code compiled for it (np.zeros, ...), not with the kernels it calls (their own rows).
-    Run in a process of its own (``--case compile DIR``)."""
+    Run in a process of its own (``--case compile DIR``); ``cli``: the CLI's entry (``kfcal.cli.main``)."""
     from numba.core import event
 
     from . import kernels
-    from .cli import main as cli
 
     own: dict = {}
     stack: list = []  # [name, thread CPU time at its start, time of the compiles inside it]
@@ -336,7 +338,7 @@ def _print_startup(rows: list) -> None:
                   f"{'':>11s} {'':>8s}  runs: {', '.join(f'{x:.2f}' for x in r['runs_s'])}")
 
 
-def _case(what: str, d: Path, repeat: int) -> dict:
+def _case(what: str, d: Path, repeat: int, cli=None) -> dict:
     from .api import calibrate
     from .runner import Options, prepare, run_filter
 
@@ -383,7 +385,7 @@ def _case(what: str, d: Path, repeat: int) -> dict:
     elif what == "startup":
         return {"what": what, "rows": _startup(d, repeat)}
     elif what == "compile":
-        return _kernel_costs(d)
+        return _kernel_costs(d, cli)
     elif what == "batch":
         for _ in range(repeat):
             t = time.perf_counter()
@@ -400,7 +402,9 @@ def _case(what: str, d: Path, repeat: int) -> dict:
             "log_rss_mb": base_rss / 1024}
 
 
-def main(argv=None) -> int:
+def main(argv=None, cli=None) -> int:
+    """``kfcal bench ARGS``; ``cli``: the CLI's entry (``kfcal.cli.main``, which dispatches here), for
+    the compile case's ``kfcal calibrate`` in this process."""
     ap = argparse.ArgumentParser(prog="kfcal bench", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[200.0, 1000.0, 2000.0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e5, 1e6, 1e7])
@@ -423,7 +427,7 @@ def main(argv=None) -> int:
     ap.add_argument("--make-formats", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.case:
-        print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat)))
+        print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat, cli)))
         return 0
     if a.study_case:
         print(json.dumps(_study_rows(a.repeat)))
@@ -450,12 +454,12 @@ def main(argv=None) -> int:
     for rate, n, whats in cases:
         with tempfile.TemporaryDirectory() as td:
             fm = ["--make-formats"] if any(w in FORMAT_CASES for w in whats) else []
-            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", str(rate), str(n), td, *fm], check=True,
+            subprocess.run([*BENCH, "--make", str(rate), str(n), td, *fm], check=True,
                            capture_output=True, env=env)
             for what in whats:
                 if what == "batch" and n > 1e6 + 1:
                     continue  # its rate is shown on the smaller logs
-                p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, td,
+                p = subprocess.run([*BENCH, "--case", what, td,
                                     "--repeat", str(a.repeat)], capture_output=True, text=True, env=env)
                 if p.returncode:
                     print(f"{what:18s} {rate:8.0f} failed: {p.stderr.strip().splitlines()[-1:]}")
@@ -468,9 +472,9 @@ def main(argv=None) -> int:
                       f"{r['samples_per_s']:11.3g} {r['peak_rss_mb']:8.0f}", flush=True)
     if a.latency:
         with tempfile.TemporaryDirectory() as td:
-            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", "1000", "3e5", td], check=True,
+            subprocess.run([*BENCH, "--make", "1000", "3e5", td], check=True,
                            capture_output=True, env=env)
-            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", "follow_latency", td],
+            p = subprocess.run([*BENCH, "--case", "follow_latency", td],
                                capture_output=True, text=True, env=env)
             if p.returncode == 0:
                 r = json.loads(p.stdout.strip().splitlines()[-1])
@@ -481,7 +485,7 @@ def main(argv=None) -> int:
             else:
                 print("follow latency failed:", p.stderr.strip().splitlines()[-1:])
     if a.study:
-        p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--study-case", "--repeat", str(a.repeat)],
+        p = subprocess.run([*BENCH, "--study-case", "--repeat", str(a.repeat)],
                            capture_output=True, text=True, env=env)
         if p.returncode == 0:
             for r in json.loads(p.stdout.strip().splitlines()[-1]):
@@ -513,7 +517,7 @@ def _startup_rows(repeat: int, env: dict, log_dir: str | None = None) -> list:
         out = []
         for what in ("startup", "compile"):
             run_env = env if what == "startup" else {**env, "NUMBA_CACHE_DIR": str(Path(td) / "cache"), "KFCAL_AOT": "0"}
-            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, d, "--repeat", str(repeat)],
+            p = subprocess.run([*BENCH, "--case", what, d, "--repeat", str(repeat)],
                                capture_output=True, text=True, env=run_env)
             if p.returncode:
                 print(f"{what} failed: {p.stderr.strip().splitlines()[-1:]}")
@@ -525,7 +529,3 @@ def _startup_rows(repeat: int, env: dict, log_dir: str | None = None) -> list:
         for r in out:
             r["rate_hz"] = round(rate, 3)
         return out
-
-
-if __name__ == "__main__":
-    sys.exit(main())

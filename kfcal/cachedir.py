@@ -76,6 +76,13 @@ def kernel_cache_dir() -> str | None:
     return tmp if _private_dir(tmp) else tempfile.mkdtemp(prefix="kfcal-numba-")
 
 
+def kernels_folder() -> str:
+    """Where the kernels are: numba's cache folder, or (numba's default, beside the code) kfcal's
+    ``__pycache__``.  The kernels built ahead of time (:mod:`kfcal.aot`) and the stamp of a first run's
+    compile (:mod:`kfcal.kernels`) sit there."""
+    return kernel_cache_dir() or os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__")
+
+
 def set_kernel_cache() -> None:
     """numba reads NUMBA_CACHE_DIR when it is first imported: set it before (every kernel module is
     under kfcal, so this runs first); the environment also carries it to helper processes."""

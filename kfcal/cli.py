@@ -678,10 +678,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["bench"]:
+    if argv[:1] == ["bench"]:  # the benchmark's own options; its imports (numpy, kernels) only there
         from .bench import main as bench
 
-        return bench(argv[1:])
+        return bench(argv[1:], cli=main)
     parser = build_parser()
     a = parser.parse_args(argv)
     try:

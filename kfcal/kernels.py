@@ -20,6 +20,10 @@ and later runs load the kernels in a fraction of a second.  This module
 
 Every kernel compiles lazily on its first call as well: this module only makes that happen sooner
 or beside; without it a run gives the same results.
+
+A run imports this module before the heavy imports (:func:`start_early`: a first run's helper starts
+before numpy and numba, 0.35 s): numpy, numba and kfcal's kernel modules are imported in the
+functions that need them.
 """
 from __future__ import annotations
 
@@ -28,8 +32,14 @@ import importlib
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
+from importlib.util import find_spec
+
+from kfcal.models import jit
+
+from .cachedir import kernels_folder, package_dirs, tree_writable
 
 COMPILE_START_S = 0.4  # numba's own start on its first compile in a process (typing registries), s
 HELPER_START_S = 0.5  # a helper process's start beyond this one's (it starts before the heavy imports), s
@@ -80,7 +90,7 @@ def _dispatcher(k: Kernel):
 
 
 def _jit_enabled() -> bool:
-    import numba
+    import numba  # asked only where a kernel is numba's (a warm run never imports numba)
 
     return not numba.config.DISABLE_JIT
 
@@ -127,8 +137,6 @@ class _Helper:
     """The helper process: it compiles its stages in order and prints each one's name when done."""
 
     def __init__(self, stages: tuple, early: bool = False):
-        import threading
-
         self.stages, self.early = stages, early  # early: started before it was known to be needed
         self.done = {s: threading.Event() for s in stages}
         self.proc = subprocess.Popen([sys.executable, "-m", "kfcal.kernels", *stages], stdin=subprocess.DEVNULL,
@@ -167,8 +175,6 @@ STAMP_NAME = "kfcal-kernels.stamp"
 def _stamp() -> str:
     """What the compiled kernels depend on, read without importing numba: Python, and the kernels'
     modules' and numba's files (an edit or an upgrade changes them)."""
-    from importlib.util import find_spec
-
     parts = [sys.version]
     for mod in sorted({k.module for ks in STAGES.values() for k in ks}) + ["numba"]:
         spec = find_spec(mod)
@@ -178,14 +184,12 @@ def _stamp() -> str:
 
 
 def _stamp_path() -> str:
-    from .aot import folder
-
-    return os.path.join(folder(), STAMP_NAME)  # beside the kernels
+    return os.path.join(kernels_folder(), STAMP_NAME)  # beside the kernels
 
 
 def write_stamp() -> None:
     """After the helper compiled its stages: later runs are not first runs."""
-    from kfcal.sequences.writer import atomic_open
+    from kfcal.sequences.writer import atomic_open  # numpy with it (the module's note)
 
     path = _stamp_path()
     try:
@@ -201,8 +205,6 @@ def start_early(stages=RUN_STAGES, ahead=AHEAD) -> None:
     these kernels' compile), start the helper on the ``ahead`` stages now rather than after them.
     :func:`start` then tells what is missing for sure (and stops the helper if nothing is)."""
     global _helper
-    from kfcal.models import jit
-
     if (not USE_HELPER or _helper is not None or _cpus() < 2 or jit.AOT_PATH
             or os.environ.get("NUMBA_DISABLE_JIT", "0") != "0"):
         return
@@ -252,11 +254,13 @@ def ready(stage: str) -> None:
 
 
 # -- warm-up calls: the argument types of a run (a log's arrays are views of one (N, 7) sample array) --
+# each imports what it calls: numpy and the kernels' modules (the module's note)
 
 def _log(n: int = 10):
     import numpy as np
 
-    from kfcal.sequences.imulog import ImuLog, SampleBuffer
+    from kfcal.sequences.imulog import ImuLog
+    from kfcal.sequences.samples import SampleBuffer
 
     buf = SampleBuffer(16)
     buf.add(np.arange(float(n)), np.zeros((n, 3)), np.zeros((n, 3)))
@@ -333,9 +337,7 @@ def write_bytecode() -> None:
     compiled kfcal's sources again (0.1 s of a 1.2 s run).  Like numba's kernels beside them, this is
     the compiled form of kfcal's own code and is written on a first run only (by the helper, after
     its kernels); pip writes the same files for a regular install."""
-    import compileall
-
-    from .cachedir import package_dirs, tree_writable
+    import compileall  # the helper's only
 
     dirs = package_dirs(("kfcal.models", "kfcal.sequences", "kfcal.viz"))
     if tree_writable(dirs):

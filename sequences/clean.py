@@ -16,7 +16,7 @@ import numpy as np
 from kfcal.models.errors import KfcalError
 from kfcal.models.jit import kernel
 
-from .imulog import SampleBuffer
+from .samples import SampleBuffer
 
 GAP_FACTOR = 1.5  # a time step above 1.5 intervals (plus the clock's rounding) is a gap of missing samples
 BRIDGE_MAX = 2  # gaps of up to this many missing samples are bridged by interpolation
@@ -328,7 +328,7 @@ class RowCleaner:
             self.n_out += len(out)
         return out
 
-    def clean_into(self, rows: np.ndarray, first_line: int, buf: "SampleBuffer", final: bool = False) -> int:
+    def clean_into(self, rows: np.ndarray, first_line: int, buf: SampleBuffer, final: bool = False) -> int:
         """Clean rows parsed in place at the end of ``buf`` and make them increments there.
 
         Returns how many rows to commit (faults may drop rows or bridge lost ones)."""

@@ -19,6 +19,8 @@ from kfcal.models.errors import KfcalError
 from kfcal.models.earth import G0_STANDARD as G0  # m/s^2 per g (conventions)
 from kfcal.models.params import ARCSEC  # rad
 
+from .samples import HEADERS
+
 DEG = math.pi / 180.0
 
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -195,8 +197,6 @@ class LogFormat:
 
 def builtin_format(form: str) -> LogFormat:
     """kfcal's own CSV (conventions, "Files"): the header of ``form`` names the columns, SI units."""
-    from .imulog import HEADERS
-
     h = HEADERS[form]
     rates = form == "rates"
     return LogFormat(gyro=Triad(h[1:4], "rad/s" if rates else "rad", 1.0, 1.0, rates),

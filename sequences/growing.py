@@ -15,8 +15,9 @@ from kfcal.models.errors import KfcalError
 from .clean import RowCleaner
 from .csvfast import OK, parse_rows
 from .formats import LogFormat
-from .imulog import ImuLog, SampleBuffer
-from .reader import read_preamble, row_error, synthesize_time
+from .imulog import ImuLog
+from .reader import read_preamble, row_error
+from .samples import SampleBuffer, synthesize_time
 from .spikes import SPIKE_STAT_SAMPLES, output_quanta
 
 READ_PIECE = 1 << 18  # bytes read at a time
@@ -171,4 +172,5 @@ class GrowingLog:
 
     @property
     def log(self) -> ImuLog:
-        return self.samples.log(self.cleaner, self.form, self.path, self.sha.hexdigest(), self.fmt.source)
+        return ImuLog.from_buffer(self.samples, self.cleaner, self.form, self.path, self.sha.hexdigest(),
+                                  self.fmt.source)

@@ -5,15 +5,17 @@ increments, the integral over it.  In memory a log is always increments.
 """
 from __future__ import annotations
 
-import mmap
 from dataclasses import dataclass, field
 
 import numpy as np
 
-HEADERS = {
-    "rates": ("time", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"),
-    "increments": ("time", "dtheta_x", "dtheta_y", "dtheta_z", "dvel_x", "dvel_y", "dvel_z"),
-}
+from kfcal.models.errors import KfcalError
+
+from .clean import RowCleaner, TemperatureTrack
+from .formats import TIME_UNITS, parse_log_table
+from .samples import HEADERS, SampleBuffer, synthesize_time
+
+__all__ = ["HEADERS", "ImuLog", "finish_log"]  # HEADERS: the columns' names, from .samples
 
 
 @dataclass
@@ -45,8 +47,6 @@ class ImuLog:
 
     def __post_init__(self):
         if self.temperature is not None and self.temps is None:  # a log made in memory
-            from .clean import TemperatureTrack
-
             self.temps = TemperatureTrack()
             self.temps.add(0, np.asarray(self.temperature, dtype=float))
 
@@ -60,8 +60,6 @@ class ImuLog:
             try:
                 self.digest = self.digest_future.result()
             except OSError as e:
-                from kfcal.models.errors import KfcalError
-
                 raise KfcalError(f"cannot read: {e.strerror}", path=self.path) from None
             self.digest_future = None
         return self.digest
@@ -100,11 +98,6 @@ class ImuLog:
         ``rate_hz``); ``rate_hz``: the rate (required without t; with t it overrides the stamps' fit,
         which is still reported); ``temperature`` (N,) degC.  The rows go through the same fault policy
         and time base as a file's (NaN rows, duplicates, gaps; the fit of the stamps)."""
-        from kfcal.models.errors import KfcalError
-
-        from .clean import RowCleaner
-        from .formats import TIME_UNITS, parse_log_table
-
         g = np.asarray(gyro, dtype=float)
         a = np.asarray(accel, dtype=float)
         if g.ndim != 2 or g.shape[1] != 3 or a.shape != g.shape:
@@ -127,7 +120,7 @@ class ImuLog:
                 raise KfcalError(f"t must be ({n},), got {tt.shape}", path=name)
             rows[:, 0] = tt * TIME_UNITS[time_unit]
         else:
-            rows[:, 0] = np.arange(1, n + 1) / rate_hz
+            synthesize_time(rows, 0, 1.0 / rate_hz)
         rows[:, 1:4] = g * (fmt.gyro.factor * fmt.gyro.scale)
         rows[:, 4:7] = a * (fmt.accel.factor * fmt.accel.scale)
         if temperature is not None:
@@ -140,87 +133,22 @@ class ImuLog:
         buf = SampleBuffer(n + 16, width)
         buf.reserve(n)[:] = rows
         buf.commit(cleaner.clean_into(buf.rows[:n], 1, buf, final=True))
-        buf.rescale(cleaner.finish(), mask)
-        return buf.log(cleaner, fmt.form, name, "", "arrays")
-class SampleBuffer:
-    """The samples as one growing (cap, width) array [t, dtheta, dvel(, temperature)] (rows parsed in place;
-    doubled if short).
+        return finish_log(buf, cleaner, fmt.form, name, "", fmt.source)
 
-    ``reserve(k)`` gives the free rows for k more (growing if needed), ``commit(k)`` takes k of them;
-    ``arrays()`` gives (t, dtheta, dvel) as views of the rows (no copy).  The rows live in an
-    anonymous memory map, so that ``release(i0, i1)`` can hand rows no longer needed back to the
-    system (a followed log drops its finished rests) while every index stays valid.
-    """
-
-    def __init__(self, cap: int, width: int = 7):
-        self.n, self.released, self.width = 0, [], width
-        self._mm, self.rows = self._new(max(cap, 16))
-
-    def _new(self, cap: int):
-        # pages are only backed once written: a generous capacity costs no memory
-        mm = mmap.mmap(-1, cap * 8 * self.width)
-        return mm, np.frombuffer(mm, dtype=np.float64).reshape(cap, self.width)
-
-    def reserve(self, k: int) -> np.ndarray:
-        if self.n + k > len(self.rows):
-            mm, new = self._new(2 * (self.n + k))
-            for a, b in self._kept(0, self.n):  # released rows are not copied (nor touched)
-                new[a:b] = self.rows[a:b]
-            self._mm, self.rows = mm, new
-        return self.rows[self.n:self.n + k]
-
-    def _kept(self, i0: int, i1: int):
-        a = i0
-        for r0, r1 in self.released:
-            if r0 > a:
-                yield a, min(r0, i1)
-            a = max(a, r1)
-        if a < i1:
-            yield a, i1
-
-    def release(self, i0: int, i1: int) -> None:
-        """Give the rows [i0, i1) back (whole pages inside the range); they must not be read again."""
-        page, row = mmap.PAGESIZE, 8 * self.width
-        b0, b1 = -(-i0 * row // page) * page, (i1 * row // page) * page
-        if b1 <= b0 or not hasattr(mmap, "MADV_DONTNEED"):
-            return
-        self._mm.madvise(mmap.MADV_DONTNEED, b0, b1 - b0)
-        self.released.append((i0, i1))
-        self.released.sort()
-
-    def rescale(self, rho: float, rate_mask) -> None:
-        """The final time base: rate columns (made increments with the preliminary interval) times rho,
-        in the rows still held (released rows are not touched)."""
-        if rho == 1.0:
-            return
-        cols = np.flatnonzero(np.asarray(rate_mask, bool)) + 1
-        for a, b in self._kept(0, self.n):
-            for c in cols:
-                self.rows[a:b, c] *= rho
-
-    def commit(self, k: int) -> None:
-        self.n += k
-
-    def kept(self) -> int:
-        """Rows held in memory (not released)."""
-        return self.n - sum(b - a for a, b in self.released)
-
-    def add(self, t, g, a, temp=None):
-        dest = self.reserve(len(t))
-        dest[:, 0], dest[:, 1:4], dest[:, 4:7] = t, g, a
-        if self.width > 7:
-            dest[:, 7] = np.nan if temp is None else temp
-        self.n += len(t)
-
-    def arrays(self):
-        r = self.rows[:self.n]
-        return r[:, 0], r[:, 1:4], r[:, 4:7]
-
-    def log(self, cleaner, form: str, path: str, digest, source: str = "") -> ImuLog:
-        """An ImuLog of the rows (views), with what the cleaner knows of them; ``digest``: the file's
+    @classmethod
+    def from_buffer(cls, buf: SampleBuffer, cleaner: RowCleaner, form: str, path: str, digest,
+                    source: str = "") -> "ImuLog":
+        """A log of the buffer's rows (views), with what the cleaner knows of them; ``digest``: the file's
         SHA-256 (hex) or a Future of it."""
-        t, g, a = self.arrays()
+        t, g, a = buf.arrays()
         done = isinstance(digest, str)
-        return ImuLog(t, cleaner.dt, g, a, form, path, digest if done else "", cleaner.faults, cleaner.gaps,
-                      self.rows[:self.n, 7] if self.width > 7 else None, cleaner.time_base, cleaner.temps,
-                      getattr(cleaner, "quanta", None), source, digest_future=None if done else digest)
+        return cls(t, cleaner.dt, g, a, form, path, digest if done else "", cleaner.faults, cleaner.gaps,
+                   buf.rows[:buf.n, 7] if buf.width > 7 else None, cleaner.time_base, cleaner.temps,
+                   getattr(cleaner, "quanta", None), source, digest_future=None if done else digest)
+
+
+def finish_log(buf: SampleBuffer, cleaner: RowCleaner, form: str, path: str, digest, source: str = "") -> ImuLog:
+    """The cleaned samples of a whole log as a log: the final time base applied (the rate columns
+    rescaled to it)."""
+    buf.rescale(cleaner.finish(), cleaner.rate_mask)
+    return ImuLog.from_buffer(buf, cleaner, form, path, digest, source)

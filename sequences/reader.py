@@ -14,7 +14,9 @@ from .clean import RowCleaner
 from .csvfast import BAD_COUNT, OK, max_rows, parse_rows
 from .filehash import file_digest
 from .formats import LogFormat, builtin_format, unquote
-from .imulog import HEADERS, ImuLog, SampleBuffer
+from .imulog import ImuLog, finish_log
+from .samples import HEADERS, SampleBuffer, synthesize_time
+from .spikes import output_quanta
 
 
 def _fail(msg, path, line=None):
@@ -97,12 +99,6 @@ def row_error(status, body: bytes, line: int, cell: int, layout, fmt, path, firs
                           line=where)
     shown = cells[cell - 1].strip() if 0 < cell <= len(cells) else ""
     return KfcalError(f"non-numeric cell {cell} {shown!r}", path=path, line=where)
-
-
-def synthesize_time(rows: np.ndarray, row0: int, dt: float) -> None:
-    """A log without a time column: the samples' times are their count over the rate (rows counted
-    before the NaN ones are dropped, so that a dropped row leaves a lost sample)."""
-    rows[:, 0] = (row0 + np.arange(1, len(rows) + 1)) * dt
 
 
 def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0.01, digest=None,
@@ -206,19 +202,9 @@ def read_log(path: str | Path, strict: bool = False, max_bad_fraction: float = 0
               lines + 1)
     if out.n < 2:
         _fail("fewer than two valid samples", spath)
-    return finish_log(out, cleaner, fmt, spath, digest)  # the hash may still run: ImuLog.sha256
-
-
-def finish_log(out: SampleBuffer, cleaner: RowCleaner, fmt: LogFormat, path: str, sha) -> ImuLog:
-    """The read samples as a log: the final time base applied (rates rescaled to it), the outputs'
-    quanta found."""
-    from .spikes import output_quanta
-
-    out.rescale(cleaner.finish(), cleaner.rate_mask)
-    t, g, a = out.arrays()
-    if cleaner.quanta is None:
-        cleaner.quanta = output_quanta(g, a)
-    return out.log(cleaner, fmt.form, path, sha, fmt.source)
+    log = finish_log(out, cleaner, fmt.form, spath, digest, fmt.source)  # the hash may still run: ImuLog.sha256
+    log.quanta = cleaner.quanta = output_quanta(log.dtheta, log.dvel)  # of the samples in the final time base
+    return log
 
 
 def _is_number(s: str) -> bool:

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .imulog import HEADERS, ImuLog
+from .imulog import ImuLog
+from .samples import HEADERS
 
 
 @contextmanager
