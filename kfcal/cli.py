@@ -205,6 +205,7 @@ def _plan(a) -> int:
 
     from . import design
     from .follow import DEFAULT_TARGETS
+    from .plantext import noise_line, prediction_lines, preset_lines
 
     if not a.optimize:
         for flag, v in (("-o", a.output), ("--beam", a.beam), ("--max-positions", a.max_positions)):
@@ -223,7 +224,7 @@ def _plan(a) -> int:
         if v is not None and v < low:
             raise KfcalError(f"{flag} must be at least {low}, got {v}")
     d = design.Design(seq.site, noise, timing, a.model, fixture)
-    print("noise: " + ", ".join(f"{k} {v['value']:g} ({v['source']})" for k, v in levels.items()))
+    print(noise_line(levels))  # before a search that may take a while
     if a.optimize:
         opt = design.optimize(d, seq.positions[0], targets, beam=a.beam or design.DEFAULT_BEAM,
                               max_positions=a.max_positions or design.MAX_POSITIONS)
@@ -231,35 +232,14 @@ def _plan(a) -> int:
     else:
         pred = d.predict(seq.positions)
     out = pred.to_json(targets)
-    print(f"{'parameter':10s} {'1-sigma':>11s} {'unit':7s}")
-    for n, v in out["parameters"].items():
-        print(f"{n:10s} {v['sigma']:11.4g} {v['unit']:7s}" + ("  (weakly observable)" if n in pred.weak else ""))
-    print(f"{'group':20s} {'largest 1-sigma':>15s} {'target':>8s}")
-    for k, g in out["groups"].items():
-        sm = "fixed" if g["sigma_max"] is None else f"{g['sigma_max']:.4g}"
-        tg = "-" if g["target"] is None else f"{g['target']:g}"
-        print(f"{k:20s} {sm:>15s} {tg:>8s} {g['unit']:7s} {'met' if g['met'] else 'NOT MET'}")
-    reach = out["reaches_targets"]
-    if a.optimize:
-        print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s (designed "
-              f"{design.TARGET_MARGIN:.0%} below the targets)")
-    else:
-        print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s; "
-              + (f"the targets are reached after {reach['positions']} positions ({reach['t_s']:.0f} s)" if reach
-                 else "the targets are not reached"))
+    print("\n".join(prediction_lines(out, pred, a.optimize)))
     out.update({"noise": levels, "timing": vars(timing), "model": a.model, "targets": targets,
                 "prior": None if fixture is None else fixture.record()})
     if a.optimize:
         out["optimized"] = {"start": list(seq.positions[0]), "beam": a.beam or design.DEFAULT_BEAM,
                             "sequences_searched": opt.searched, "presets": opt.presets}
-        for name, pr in opt.presets.items():
-            k = pr["reaches_targets_after"]
-            if k is None:
-                print(f"{name}: does not reach the targets in its {pr['positions']} positions "
-                      f"({pr['duration_s']:.0f} s); this one needs {len(pred.positions)}")
-            else:
-                print(f"{name}: reaches them after {k} of its {pr['positions']} positions ({pr['t_s']:.0f} s): "
-                      f"this saves {k - len(pred.positions)} positions and {pr['t_s'] - pred.duration_s:.0f} s")
+        for line in preset_lines(opt.presets, pred):
+            print(line)
         if a.output:
             text = design.optimized_sequence(seq, opt).to_toml()
             with atomic_open(a.output) as f:

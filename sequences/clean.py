@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from kfcal.models.errors import KfcalError
-from kfcal.models.jit import kernel
+from kfcal.models.jit import helper, kernel
 
 from .samples import SampleBuffer
 
@@ -78,10 +78,7 @@ class ClockFit:
     def result(self):
         """(interval s, rms residual s, samples, runs); the interval is None with too few samples."""
         s = self.closed.copy()
-        c = self.open[0]
-        if c > 0:
-            o = self.open
-            s += [o[3] - o[1] ** 2 / c, o[4] - o[1] * o[2] / c, o[5] - o[2] ** 2 / c, c, 1]
+        _close_run.py_func(self.open, s)  # the open run closed into a copy (py_func: nothing to compile)
         s_nn, s_nr, s_rr, n, runs = s
         if s_nn <= 0 or n < runs + 2:
             return None, None, int(n), int(runs)
@@ -444,6 +441,19 @@ class RowCleaner:
         return 1.0 if abs(rho - 1.0) <= RESCALE_TOL else rho
 
 
+@helper(cache=True, nogil=True, inline="always")
+def _close_run(open_, closed):
+    """A run's end: its centred sums and its samples added to ``closed`` [S_nn, S_nr, S_rr, samples,
+    runs] from ``open_`` [count, n, r, n^2, n r, r^2] (:func:`_scan`); nothing for a run of none."""
+    c = open_[0]
+    if c > 0:
+        closed[0] += open_[3] - open_[1] * open_[1] / c
+        closed[1] += open_[4] - open_[1] * open_[2] / c
+        closed[2] += open_[5] - open_[2] * open_[2] / c
+        closed[3] += c
+        closed[4] += 1
+
+
 @kernel("f8[:, ::1] f8 i8[::1] f8 f8[::1] f8[::1] f8", cache=True, nogil=True)
 def _scan(rows, prev_t, breaks, dt_ref, open_, closed, t0):
     """One pass over parsed rows [t, 6 outputs, ...]: are the seven cells all finite, the smallest and
@@ -472,13 +482,7 @@ def _scan(rows, prev_t, breaks, dt_ref, open_, closed, t0):
             nb += 1
             new = True
         if new:
-            c = open_[0]
-            if c > 0:
-                closed[0] += open_[3] - open_[1] * open_[1] / c
-                closed[1] += open_[4] - open_[1] * open_[2] / c
-                closed[2] += open_[5] - open_[2] * open_[2] / c
-                closed[3] += c
-                closed[4] += 1
+            _close_run(open_, closed)
             for k in range(6):
                 open_[k] = 0.0
             t0 = t

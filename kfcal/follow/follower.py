@@ -309,7 +309,8 @@ class Follower:
             if not self._end_rest(iv):
                 return "interrupted"
             stop = self.fs.early_stop is not None and self._early_stop_and_advice(iv)
-            self._show(self.guide.position_done(self.of, len(self.intervals) - 1, self.intervals, self.advice))
+            self._show(self.guide.position_done(self.of, len(self.intervals) - 1, self.intervals, self.advice,
+                                                self.early if self.fs.early_stop is not None else None))
             if stop:
                 return "early_stop"
             if self.fs.checkpoint:

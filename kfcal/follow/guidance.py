@@ -275,11 +275,13 @@ class Guide:
         self.last = g
         return g
 
-    def position_done(self, of, p: int, intervals, advice=None) -> Guidance:
+    def position_done(self, of, p: int, intervals, advice=None, status: dict | None = None) -> Guidance:
         """Position p has ended (its rest is in the filter): the rule's status, the next move and the
-        rest it needs, the predicted early stop.  ``advice``: the advisor's (index, position)."""
+        rest it needs, the predicted early stop.  ``advice``: the advisor's (index, position); ``status``:
+        the rule's :meth:`~kfcal.follow.earlystop.EarlyStop.status` now, when the caller has it (the
+        follower's early stop), else found here."""
         iv = intervals[p]
-        self.status = st = self._status(of)
+        self.status = st = status if status is not None else self._status(of)
         self.advice = advice
         last = p + 1 >= len(self.seq.positions)
         if not (st["stop"] or last):
