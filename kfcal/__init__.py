@@ -5,6 +5,8 @@ The library API (imported lazily, so that ``import kfcal`` stays light):
 ``KfcalError`` (the one user-facing error type); a log being written: :mod:`kfcal.follow`
 (``Follower``, ``follow``).
 """
+import importlib
+
 from . import aot, blascheck
 from .cachedir import CACHE_ENV, kernel_cache_dir, set_kernel_cache
 
@@ -22,7 +24,5 @@ __all__ = ["__version__", "CACHE_ENV", "kernel_cache_dir", *_LAZY]
 
 def __getattr__(name):
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'kfcal' has no attribute {name!r}")

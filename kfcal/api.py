@@ -15,6 +15,7 @@ from kfcal.sequences.simulate import SimConfig, simulate_log
 from kfcal.models.errors import KfcalError
 
 from . import state
+from .batch import solve_batch
 from .outcome import make_result
 from .progress import show_position, viewer_hooks
 from .result import CalibrationResult
@@ -88,7 +89,7 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
     on_position = None
     if viewer is not None and getattr(viewer, "guided", hasattr(viewer, "guidance")):
         # the guidance as a followed run would have shown it, at each position's end
-        from .follow.guidance import Guide
+        from .follow.guidance import Guide  # kfcal.follow is not imported by a plain run (17 ms)
 
         guide = Guide(prep.seq)
 
@@ -99,8 +100,6 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
         viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
     if method == "batch":
-        from .batch import solve_batch
-
         theta0, sigma0, fixed = prior(model, opts.prior)
         theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
                                        prior_cov=prior_covariance(model, opts.prior))

@@ -24,13 +24,13 @@ an install, which compiles the numba kernels), the background build of the kerne
 that it starts (aot_build, from the run's end), and warm (start_warm: the built kernels, a user's
 later runs; start_warm_numba: numba's cached kernels, KFCAL_AOT=0), and what each kernel costs to
 compile, by stage (``--kernels`` alone prints only the start rows and that).
-Every case runs with the kernels built ahead of time (built first if they are not).
+Every case runs with the kernels built ahead of time (built first if they are not).  Each case imports
+what it runs in its function: its process measures its own time and peak memory.
 """
 from __future__ import annotations
 
 import argparse
-
-import numpy as np
+import io
 import json
 import os
 import resource
@@ -41,7 +41,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
+
+from . import aot, kernels
 
 
 FORMAT_CASES = ("end_to_end_psins", "end_to_end_vendor")  # the readers of other formats (a [log] table)
@@ -55,7 +59,7 @@ def _make_log(rate: float, n: float, out: Path, formats: bool = False):
     unit.imu (PSINS-style integer pulses of 0.1" and 125 ug*s, blank-separated, no time column) and
     unit.csv (a vendor's ";" CSV with a millisecond clock, deg/s and g, relabelled axes, temperature and
     a text status column), with their --log-format files."""
-    from dataclasses import replace
+    from dataclasses import replace  # this case's (the module's note)
 
     from kfcal.models import params
     from kfcal.sequences.schemes import preset_positions
@@ -89,8 +93,7 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
 
     Returns (samples processed, seconds).
     """
-    import numpy as np
-    from filterpy.kalman import ExtendedKalmanFilter
+    from filterpy.kalman import ExtendedKalmanFilter  # this case's (the module's note)
 
     from kfcal.models.contact import position_attitude
     from kfcal.models.earth import omega_ie_n
@@ -140,7 +143,7 @@ def _follow_latency(d: Path, speedup: float = 20.0) -> dict:
     data it needed had been written (its block's last sample plus the
     detector's look-ahead inside a rest: the trim and half the window).
     """
-    from kfcal.sequences.seqfile import load_sequence
+    from kfcal.sequences.seqfile import load_sequence  # this case's (the module's note)
 
     from .follow import FollowSettings, follow
     from .runner import Options
@@ -173,7 +176,7 @@ log.close()
     wp = subprocess.Popen([sys.executable, "-c", writer_code])
     applied: list = []
 
-    from .progress import NullViewer
+    from .progress import NullViewer  # this case's (the module's note)
 
     class Recorder(NullViewer):
         def update(self, t, p, *a):
@@ -184,8 +187,6 @@ log.close()
     wp.wait()
     written = [tuple(map(float, ln.split())) for ln in stamps.read_text().splitlines()]
     margin = opts.static.trim_s + opts.static.window_s / 2
-    from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
-
     t_warm = SPIKE_STAT_SAMPLES * (times[1] - times[0]) + 1.0  # the spike test's statistics come first
     lat, lat_start = [], []
     for wall, t in applied:
@@ -208,9 +209,7 @@ def _study_rows(repeat: int) -> list:
     """Runs per second of a small tolerance study (each run: a simulated log, the hexahedron model by the
     filter, the traditional by the batch solver) on a local Dask cluster of one and of two workers (the
     runs' wall time, after the cluster's start and warm-up), and plan --optimize's time at two settings."""
-    import io
-
-    from kfcal.sequences.seqfile import Site
+    from kfcal.sequences.seqfile import Site  # this case's (the module's note)
 
     from . import design, study
 
@@ -246,8 +245,6 @@ def _startup(d: Path, repeat: int) -> list[dict]:
     cold run with an empty kernel cache of its own (numba compiles; the run then starts the build of
     the kernels ahead of time, which is waited for and timed), then warm runs on that cache: with the
     built kernels (what a user's later runs do) and with numba's cached ones (KFCAL_AOT=0)."""
-    from . import aot
-
     cmd = [sys.executable, "-m", "kfcal", "calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"),
            "-o", str(d / "r.json"), "--quiet"]
     times: dict = {"start_cold": [], "aot_build": [], "start_warm": [], "start_warm_numba": []}
@@ -278,8 +275,6 @@ def _startup(d: Path, repeat: int) -> list[dict]:
 def ensure_built(env: dict) -> None:
     """Before measuring runs: the kernels built ahead of time, as a user's runs have them after their
     first (else the first measured run would start the build beside the others)."""
-    from . import aot
-
     if aot.enabled() and aot.current() is None and aot.failed() is None:
         print("building the kernels ahead of time (once) ...", flush=True)
         subprocess.run(aot.builder_command(), env={**env, aot.ENV: "0"})
@@ -292,9 +287,7 @@ def _kernel_costs(d: Path, cli) -> dict:
     no helper process, an empty kernel cache): numba's compile events, each kernel charged with the
     numba library code compiled for it (np.zeros, ...), not with the kernels it calls (their own rows).
     Run in a process of its own (``--case compile DIR``); ``cli``: the CLI's entry (``kfcal.cli.main``)."""
-    from numba.core import event
-
-    from . import kernels
+    from numba.core import event  # this case's (the module's note)
 
     own: dict = {}
     stack: list = []  # [name, thread CPU time at its start, time of the compiles inside it]
@@ -339,7 +332,7 @@ def _print_startup(rows: list) -> None:
 
 
 def _case(what: str, d: Path, repeat: int, cli=None) -> dict:
-    from .api import calibrate
+    from .api import calibrate  # this case's (the module's note)
     from .runner import Options, prepare, run_filter
 
     log_p, seq_p = d / "log.csv", d / "sequence.toml"

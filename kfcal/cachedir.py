@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import sys
+from importlib.util import find_spec
 
 CACHE_ENV = "NUMBA_CACHE_DIR"  # numba's variable for where compiled kernels are kept; a user's own is respected
 
@@ -44,8 +45,6 @@ def _private_dir(path: str) -> bool:
 def package_dirs(subs=("kfcal.models", "kfcal.sequences")) -> list[str]:
     """The folders of kfcal's modules (by default those with kernels): kfcal.models and kfcal.sequences
     are subfolders once installed, beside kfcal/ in a source tree (package-dir)."""
-    from importlib.util import find_spec
-
     dirs = [os.path.dirname(os.path.abspath(__file__))]  # kfcal/
     for sub in subs:
         spec = find_spec(sub)
@@ -69,7 +68,7 @@ def kernel_cache_dir() -> str | None:
     base = _user_cache_home()
     if base and _private_dir(os.path.join(base, "kfcal", "numba")):
         return os.path.join(base, "kfcal", "numba")
-    import tempfile
+    import tempfile  # only without a usable per-user folder (import kfcal does without it)
 
     uid = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
     tmp = os.path.join(tempfile.gettempdir(), f"kfcal-numba-{uid}")

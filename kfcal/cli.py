@@ -3,16 +3,23 @@
 Arguments in, printing out; the work is the library's.  Exit codes: EXIT_OK, EXIT_ERROR (a one-line
 error on bad input or usage), EXIT_INCOMPLETE (a result was written but does not cover the sequence),
 EXIT_INTERRUPTED (Ctrl-C or SIGTERM; the result so far was written).
+
+Each command imports what it runs, in its function: a run's start is measured (README, "The first
+run and the next"; ``kfcal calibrate`` hashes the log and starts a first run's compile before its heavy
+imports), and a command does not load another's parts (numpy, the filter, the viewer, Dask).
 """
 from __future__ import annotations
 
 import argparse
 import gc
+import shutil
 import signal
 import sys
 from pathlib import Path
 
 from kfcal.models.errors import KfcalError
+
+from . import aot
 
 EXIT_OK, EXIT_ERROR, EXIT_INCOMPLETE, EXIT_INTERRUPTED = 0, 2, 3, 130
 IDLE_TIMEOUT_S = 10.0  # --follow's default --idle-timeout
@@ -40,7 +47,7 @@ def _check_modes(a) -> None:
 
 
 def _simulate(a) -> int:
-    from kfcal.sequences.simulate import SimConfig
+    from kfcal.sequences.simulate import SimConfig  # this command's (the module's note)
 
     from .api import simulate
 
@@ -66,7 +73,7 @@ def _calibrate(a) -> int:
     # the imports and numba's start (its registries, at the first kernel) make about a million objects:
     # collecting as they come costs 0.1 s of a 1.2 s run; on again once the log is read (_started)
     gc.disable()
-    from kfcal.sequences.filehash import file_digest
+    from kfcal.sequences.filehash import file_digest  # this command's, in this order (the module's note)
 
     digest = None if (a.follow or a.early_stop) else file_digest(a.log)  # hashed beside the imports
     from . import kernels
@@ -86,7 +93,7 @@ def _calibrate(a) -> int:
         signal.signal(s_, stop)
     want_viewer = a.rerun or a.rerun_connect or a.rerun_save or a.rerun_serve
     if want_viewer:  # import the viewer (0.3 s) while the log is read: the parser releases the GIL
-        import threading
+        import threading  # with a viewer only
 
         threading.Thread(target=_import_viewer, daemon=True).start()
     quiet = a.quiet or a.json_events
@@ -108,7 +115,7 @@ def _calibrate(a) -> int:
 
             rule = EarlyStop.for_sequence(seq)
         try:
-            from kfcal.viz.rerun_stream import RerunStream
+            from kfcal.viz.rerun_stream import RerunStream  # the optional viewer (rerun-sdk, 0.3 s)
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve,
@@ -122,7 +129,7 @@ def _calibrate(a) -> int:
         if a.follow or a.early_stop:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
             # result as --follow --early-stop on that file
-            from .follow import FollowSettings, Follower
+            from .follow import FollowSettings, Follower  # not imported by a plain run (17 ms)
             from .follow.earlystop import EarlyStop
 
             if opts.prior is not None:
@@ -184,7 +191,7 @@ def _fixture(a):
         if a.prior_groups is not None:
             raise KfcalError("--prior-groups needs --prior RESULT.json")
         return None
-    from .fixture import FIXTURE_GROUPS, load_fixture_prior
+    from .fixture import FIXTURE_GROUPS, load_fixture_prior  # with --prior only (numpy with it)
 
     return load_fixture_prior(a.prior, a.prior_groups or ",".join(FIXTURE_GROUPS), a.model)
 
@@ -198,7 +205,7 @@ def _add_prior_options(p) -> None:
 
 def _plan(a) -> int:
     """Predicted 1-sigma of a sequence with no log; with --optimize the shortest sequence to the targets."""
-    import json
+    import json  # this command's (the module's note)
 
     from kfcal.sequences.seqfile import load_sequence
     from kfcal.sequences.writer import atomic_open
@@ -261,7 +268,7 @@ def _numbers(text: str, flag: str) -> list:
 
 def _study(a) -> int:
     """A Monte Carlo study on Dask: tolerance (face errors) or scheme (schemes against time spent)."""
-    from . import study
+    from . import study  # this command's (the module's note)
 
     st = study.StudySettings(runs=a.runs, rate_hz=a.rate, static_s=a.static_s, seed=a.seed,
                              gyro_arw_deg_rth=a.gyro_arw, accel_vrw_ug_rthz=a.accel_vrw, scheduler=a.scheduler,
@@ -318,7 +325,7 @@ def _log_report(info: dict) -> list[str]:
 
 def _import_viewer():
     try:
-        import kfcal.viz.rerun_stream  # noqa: F401
+        import kfcal.viz.rerun_stream  # noqa: F401  (the optional viewer, 0.3 s: in a thread beside the read)
     except ImportError:
         pass
 
@@ -331,7 +338,7 @@ def _targets(items) -> dict:
             out[k] = float(v)
         except ValueError:
             raise KfcalError(f"--target wants GROUP=VALUE, got {it!r}") from None
-        from kfcal.models.params import GROUPS
+        from kfcal.models.params import GROUPS  # numpy with it: not at the CLI's import (the module's note)
 
         if not sep or k not in {g.key for g in GROUPS}:
             raise KfcalError(f"--target: unknown group {k!r} (known: {', '.join(g.key for g in GROUPS)})")
@@ -362,12 +369,11 @@ def _event_printer(status):
 
 
 def _view(a) -> int:
-    import shutil
-    import subprocess
+    import subprocess  # this command's (the module's note)
 
     path = Path(a.path)
     if path.suffix == ".json":
-        from .result import load_result
+        from .result import load_result  # numpy with it: only for a result's recording
 
         rec = load_result(path).extra.get("recording")
         if not rec:
@@ -391,7 +397,7 @@ def _view(a) -> int:
         cmd = [exe, str(path)]
     if a.tab is None:
         return subprocess.call(cmd)
-    import tempfile
+    import tempfile  # with --tab only, as the optional viewer's layout (rerun-sdk)
 
     from kfcal.viz.blueprint import blueprint
 
@@ -402,7 +408,7 @@ def _view(a) -> int:
 
 
 def _show(a) -> int:
-    import numpy as np
+    import numpy as np  # this command's (the module's note)
 
     from kfcal.models import params
 
@@ -446,7 +452,7 @@ def _show(a) -> int:
 
 
 def _apply(a) -> int:
-    import numpy as np
+    import numpy as np  # this command's (the module's note)
 
     from kfcal.sequences.formats import load_log_format
 
@@ -478,7 +484,7 @@ def _apply(a) -> int:
 
 
 def _export(a) -> int:
-    from .export import FORMATS, write_export
+    from .export import FORMATS, write_export  # this command's (the module's note)
     from .compensate import refusal
     from .result import load_result
 
@@ -522,8 +528,6 @@ class _Formatter(argparse.HelpFormatter):
 
     def __init__(self, prog, **kw):
         if _Formatter.width is None:
-            import shutil
-
             _Formatter.width = shutil.get_terminal_size().columns - 2
         super().__init__(prog, width=kw.pop("width", None) or _Formatter.width, **kw)
 
@@ -684,8 +688,6 @@ def _build_ahead(a) -> None:
     (:mod:`kfcal.aot`), so that later runs start without numba."""
     if "numba" not in sys.modules:
         return
-    from . import aot
-
     if aot.wanted() and aot.spawn_build() is not None and not (getattr(a, "quiet", False)
                                                                 or getattr(a, "json_events", False)):
         print(f"kfcal: building the kernels ahead of time in the background (once, about {aot.BUILD_S:.0f} s): "

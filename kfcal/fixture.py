@@ -19,6 +19,8 @@ import numpy as np
 from kfcal.models import params
 from kfcal.models.errors import KfcalError
 
+from .result import load_result
+
 FIXTURE_GROUPS = ("faces", "slab")  # the groups that belong to the fixture (cube and slab)
 SITE_KEYS = ("latitude_deg", "slab_heading_deg")  # a slab prior belongs to one slab at one site
 
@@ -69,8 +71,6 @@ def parse_groups(text: str) -> tuple:
 
 def load_fixture_prior(path: str | Path, groups: str | tuple = FIXTURE_GROUPS, model: str = "hexahedron") -> FixturePrior:
     """Read the prior of ``groups`` from a result file; KfcalError (naming the file) if it cannot serve."""
-    from .result import load_result
-
     path = str(path)
     if isinstance(groups, str):
         groups = parse_groups(groups)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 
@@ -61,8 +62,6 @@ def _is_tty(stream) -> bool:
 
 
 def _width(stream) -> int:
-    import shutil
-
     return max(20, shutil.get_terminal_size((100, 24)).columns - 1)
 
 

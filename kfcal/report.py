@@ -12,6 +12,9 @@ import sys
 import numpy as np
 
 from kfcal.models import params
+from kfcal.sequences.simulate import SimConfig
+
+from .api import DEMO_TRUTH, calibrate, simulate
 
 # first-order Gauss-Markov bias instability (gyro deg/h, accel ug) at its correlation time, s
 DRIFT_LEVELS = ((0.0, 0.0), (0.001, 1.0), (0.003, 3.0))
@@ -21,9 +24,6 @@ BIASES = ("Bax", "Bay", "Baz", "Bgx", "Bgy", "Bgz")
 
 
 def compare_models(seed: int = 1) -> str:
-    from .api import DEMO_TRUTH, calibrate, simulate
-    from kfcal.sequences.simulate import SimConfig
-
     log, seq, _ = simulate(None, config=SimConfig(seed=seed))
     truth = params.from_si(params.from_dict(DEMO_TRUTH))
     rh, rt = calibrate(log, seq), calibrate(log, seq, model="traditional")
@@ -44,9 +44,6 @@ def drift(levels=DRIFT_LEVELS, seeds=DRIFT_SEEDS) -> str:
     """The normalised errors (error / sigma) of the demo's scheme at 100 Hz with a Gauss-Markov bias
     instability added by the simulator, by level: rms and largest for the biases and for the other
     parameters, and the mean NIS of the rest updates (the filter treats biases as constants)."""
-    from .api import DEMO_TRUTH, calibrate, simulate
-    from kfcal.sequences.simulate import SimConfig
-
     truth = params.from_si(params.from_dict(DEMO_TRUTH))
     bias = np.isin(params.NAMES, BIASES)
     lines = ["| gyro, accel bias instability | biases: rms, max error/sigma | others: rms, max | mean NIS accel, gyro | trusted |",

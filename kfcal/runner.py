@@ -16,8 +16,10 @@ from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
 from . import chi2, kernels
+from .batch import solve_batch
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
+from .outliers import decide
 from .plan import (Noise, Plan, build_plan, estimate_noise, events_from_data, events_to_data, merge_rests,
                    noise_from_data, noise_to_data)
 
@@ -128,7 +130,7 @@ def make_engine(kind: str, theta_prior, sigma, fixed, theta_lin, prior_cov=None)
     if kind == "fast":
         return FastEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
     if kind == "reference":
-        from .reference import ReferenceEngine
+        from .reference import ReferenceEngine  # filterpy (scipy with it): only for the reference engine
 
         return ReferenceEngine(theta_prior, sigma, fixed, theta_lin, prior_cov)
     raise KfcalError(f"unknown engine {kind!r}")
@@ -246,8 +248,6 @@ class OnlineFilter:
 
     def _linearise_at_batch(self, note: dict) -> None:
         """theta_lin at the batch solver's (damped) solution of the data so far, and the data run again."""
-        from .batch import solve_batch
-
         prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
         self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
                                      prior_cov=self.cov0)
@@ -328,8 +328,6 @@ class OnlineFilter:
         data are run again with them and relinearised.  Returns True then."""
         if not self.final_gates:
             return False
-        from .outliers import decide
-
         anchors = {e[1] for e in self.events if e[0] == "anchor"}
         prep = Prepared(self.log, self.seq, None, None, self.noise)
         new = decide(self.events, prep, self.theta0, self.sigma0, self.fixed, self.eng.theta, anchors, self.cov0)

@@ -29,7 +29,11 @@ from kfcal.models import params
 from kfcal.models.errors import KfcalError
 from kfcal.sequences.schemes import PRESETS, preset_positions
 from kfcal.sequences.seqfile import Sequence, Site, load_sequence
+from kfcal.sequences.simulate import SimConfig, simulate_log
+from kfcal.sequences.writer import atomic_open
 
+from . import design
+from .api import calibrate
 from .follow.earlystop import EarlyStop
 
 KINDS = ("tolerance", "scheme")
@@ -79,10 +83,6 @@ def draw_truth(seed: int, face_arcsec: float | None) -> np.ndarray:
 
 def run_one(spec: RunSpec) -> dict:
     """Simulate and calibrate one run (a Dask task). Returns its errors and sigmas per model."""
-    from kfcal.sequences.simulate import SimConfig, simulate_log
-
-    from .api import calibrate
-
     truth = draw_truth(spec.seed, spec.face_arcsec)
     seq = Sequence(Site(*spec.site), [tuple(p) for p in spec.positions], "custom", dict(spec.noise))
     log, _ = simulate_log(params.to_si(truth), seq, SimConfig(**dict(spec.sim), seed=spec.seed))
@@ -134,7 +134,7 @@ def execute(specs: list, scheduler: str | None = None, workers: int | None = Non
     """Run ``specs`` on Dask: on the scheduler at ``scheduler``, else on a local cluster of ``workers``
     processes (default: the cores).  Returns (results sorted by index, failures, cluster info)."""
     try:
-        from dask.distributed import Client, LocalCluster, as_completed
+        from dask.distributed import Client, LocalCluster, as_completed  # optional (the module's note)
     except ImportError:
         raise KfcalError("studies run on Dask: pip install 'kfcal[distributed]'") from None
     cluster = None
@@ -215,9 +215,7 @@ class StudySettings:
             raise KfcalError("--workers sizes the local cluster; an existing one (--scheduler) has its own workers")
         if self.workers is not None and self.workers < 1:
             raise KfcalError(f"--workers must be at least 1, got {self.workers}")
-        from .design import Timing
-
-        Timing(rate_hz=self.rate_hz, static_s=self.static_s).check()  # rests the detector finds
+        design.Timing(rate_hz=self.rate_hz, static_s=self.static_s).check()  # rests the detector finds
 
     def sim(self) -> tuple:
         d = {"rate_hz": self.rate_hz, "static_s": self.static_s}
@@ -267,8 +265,6 @@ def tolerance(face_arcsec: list, scheme: str, st: StudySettings, stream=sys.stde
 
 def scheme_study(schemes: list, face_arcsec: float, st: StudySettings, stream=sys.stderr) -> dict:
     """Schemes against each other: predicted sigma and Monte Carlo error against time spent."""
-    from . import design
-
     st.check()
     if st.targets and "optimized" not in schemes:
         raise KfcalError("--target sets the targets of the 'optimized' scheme: add it to --schemes")
@@ -325,8 +321,6 @@ def _units() -> dict:
 # -- output ------------------------------------------------------------------------------------------
 def write(study: dict, out_dir: str | Path) -> list:
     """DIR/study.json, DIR/study.csv, DIR/study.png. Returns the paths."""
-    from kfcal.sequences.writer import atomic_open
-
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     paths = [d / "study.json", d / "study.csv", d / "study.png"]
@@ -350,7 +344,7 @@ def write(study: dict, out_dir: str | Path) -> list:
 
 def plot(study: dict, path: Path) -> None:
     """One panel per group: RMS error against face error (both models), or against time spent (schemes)."""
-    import matplotlib
+    import matplotlib  # optional (the module's note)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

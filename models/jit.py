@@ -86,7 +86,7 @@ class KernelDef:
     def jit(self):
         """numba's dispatcher of this kernel (imports numba; helpers it calls compiled first)."""
         if self._jit is None:
-            import numba
+            import numba  # numba's kernels only: a run with the built ones never imports it (0.4 s)
 
             _jit_helpers(self.py_func.__globals__)
             self._jit = numba.njit(**self.opts)(self.py_func)
@@ -104,7 +104,7 @@ class Helper:
 
 
 def _jit_helpers(g: dict) -> None:
-    import numba
+    import numba  # numba's kernels only (as above)
 
     for k, v in list(g.items()):
         if isinstance(v, Helper):
@@ -121,7 +121,7 @@ _ARRAY = ("(isinstance({a}, _nd) and {a}.dtype is _dt_{t} and {a}.ndim == {n} an
 def aot_caller(d: KernelDef, built):
     """The kernel from the built module: a function that passes arguments of the built types to it
     and others to numba (generated, so that a call costs one test per argument)."""
-    import numpy as np
+    import numpy as np  # ``import kfcal`` imports this module, without numpy
 
     args = [f"a{i}" for i in range(len(d.types))]
     conds = []
@@ -161,6 +161,6 @@ def helper(f=None, **opts):
 
 
 def _njit(f, opts):
-    import numba
+    import numba  # numba's kernels only (as above)
 
     return numba.njit(**opts)(f)

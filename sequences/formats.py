@@ -158,7 +158,7 @@ class LogFormat:
         a delimiter inside quotes is part of its cell."""
         if self.delimiter == "whitespace":
             return [unquote(c) for c in line.split()]
-        import csv
+        import csv  # only for a [log] table's delimited lines: kfcal's own CSV is read without it
 
         try:
             cells = next(csv.reader([line], delimiter=self.delimiter), [])

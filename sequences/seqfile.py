@@ -3,14 +3,15 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 
 from kfcal.models.errors import KfcalError
 from kfcal.models.earth import normal_gravity
+from kfcal.models.params import GROUPS
 
-from .formats import LogFormat, parse_log_table
+from .formats import LogFormat, load_log_format, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
 
 TABLES = ("site", "sequence", "noise", "early_stop", "log")  # a sequence file's tables
@@ -151,8 +152,6 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         if v < 0:
             raise KfcalError(f"[noise] {k} must be >= 0", path=path)
         noise[k] = v
-    from kfcal.models.params import GROUPS
-
     groups = {g.key for g in GROUPS}
     es = doc.get("early_stop", {})
     if not isinstance(es, dict):
@@ -185,10 +184,6 @@ def with_log_format(seq: Sequence, log_format: str | None, seq_path: str) -> Seq
     one place says how a log reads)."""
     if log_format is None:
         return seq
-    from dataclasses import replace
-
-    from .formats import load_log_format
-
     if seq.log_format is not None:
         raise KfcalError(f"the log's format is given twice: by the [log] table of {seq_path} and by --log-format "
                          f"{log_format}; keep one", path=seq_path)

@@ -12,7 +12,8 @@ rotation vectors of the true motion), as navigation-grade SINS output them.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -22,8 +23,10 @@ from kfcal.models.earth import omega_ie_n
 from kfcal.models.rotations import exp_so3, exp_so3_batch, log_so3, log_so3_batch
 from kfcal.models.sensors import forward
 
+from .formats import parse_log_table
 from .imulog import ImuLog
 from .seqfile import Sequence
+from .writer import write_formatted
 
 
 @dataclass
@@ -166,7 +169,7 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
         a = np.exp(-dt / cfg.bias_instability_tau_s)
         w = rng.normal(0.0, sigma_si * np.sqrt(1 - a * a), (N, 3))
         w[0] = rng.normal(0.0, sigma_si, 3)
-        from scipy.signal import lfilter
+        from scipy.signal import lfilter  # scipy (0.1 s and more) only for a bias instability
 
         return lfilter([1.0], [1.0, -a], w, axis=0)
 
@@ -219,11 +222,6 @@ VENDOR_CLOCK_START_MS = 1234567.0  # the vendor's clock counts from its power-on
 
 def example_format(kind: str, **changes):
     """The LogFormat of EXAMPLE_FORMATS[kind] (``changes``: fields replaced, e.g. rate_hz)."""
-    import tomllib
-    from dataclasses import replace
-
-    from .formats import parse_log_table
-
     fmt = parse_log_table(tomllib.loads(EXAMPLE_FORMATS[kind])["log"], f"<{kind} example>", source=f"{kind} example")
     return replace(fmt, **changes) if changes else fmt
 
@@ -232,8 +230,6 @@ def write_unit_log(path, log: ImuLog, kind: str, fmt=None) -> None:
     """Write a simulated log as the example unit ``kind`` would: "psins" (integer pulses: simulate with
     gyro_quantum_rad and accel_quantum_mps at the format's pulse weights), "vendor" (a millisecond clock
     that counts from power-on, deg/s and g with a vendor's digits, temperature, a text status column)."""
-    from .writer import write_formatted
-
     fmt = fmt or example_format(kind)
     if kind == "psins":
         write_formatted(path, log, fmt, comments=[" PSINS-format IMU pulse file (kfcal simulator)",
