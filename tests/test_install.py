@@ -105,17 +105,22 @@ def test_layers_import_only_downward_and_by_the_kfcal_name():
     assert not bare, bare
 
 
-def test_no_import_cycle_at_module_level():
-    """The module-level imports between kfcal's modules form no cycle (a package importing its own
-    modules, and a module its own package, aside)."""
+def _import_graph(module_level_only: bool) -> dict:
+    """{module: {module it imports}} between kfcal's modules, from every import statement (or only the
+    module-level ones); a package importing its own modules, and a module its own package, aside."""
     mods = _modules()
     edges: dict = {m: set() for m in mods}
     for mod, f in mods.items():
         for name, _, top_level in _imports(f, mod):
             while name not in mods and "." in name:  # a name imported from a module: that module
                 name = name.rsplit(".", 1)[0]
-            if top_level and name in mods and not (name.startswith(mod + ".") or mod.startswith(name + ".")):
+            if ((top_level or not module_level_only) and name in mods
+                    and not (name.startswith(mod + ".") or mod.startswith(name + "."))):
                 edges[mod].add(name)
+    return edges
+
+
+def _cycles(edges: dict) -> list:
     state: dict = {}
     cycles: list = []
 
@@ -128,7 +133,22 @@ def test_no_import_cycle_at_module_level():
                 visit(n, path + [n])
         state[m] = "done"
 
-    for m in sorted(mods):
+    for m in sorted(edges):
         if m not in state:
             visit(m, [m])
+    return cycles
+
+
+def test_no_import_cycle_at_module_level():
+    """The module-level imports between kfcal's modules form no cycle (a package importing its own
+    modules, and a module its own package, aside)."""
+    cycles = _cycles(_import_graph(module_level_only=True))
+    assert not cycles, cycles
+
+
+def test_no_import_cycle_counting_imports_inside_functions():
+    """Nor do all of them, those inside functions included: an import put off to a function (for a
+    measured start-up cost, an optional heavy part) must not hide a circle between two modules, each
+    needing the other (the module they both need is missing)."""
+    cycles = _cycles(_import_graph(module_level_only=False))
     assert not cycles, cycles
