@@ -78,7 +78,7 @@ class ClockFit:
     def result(self):
         """(interval s, rms residual s, samples, runs); the interval is None with too few samples."""
         s = self.closed.copy()
-        _close_run.py_func(self.open, s)  # the open run closed into a copy (py_func: nothing to compile)
+        _close_run(self.open, s)  # the open run closed into a copy
         s_nn, s_nr, s_rr, n, runs = s
         if s_nn <= 0 or n < runs + 2:
             return None, None, int(n), int(runs)
@@ -441,7 +441,6 @@ class RowCleaner:
         return 1.0 if abs(rho - 1.0) <= RESCALE_TOL else rho
 
 
-@helper(cache=True, nogil=True, inline="always")
 def _close_run(open_, closed):
     """A run's end: its centred sums and its samples added to ``closed`` [S_nn, S_nr, S_rr, samples,
     runs] from ``open_`` [count, n, r, n^2, n r, r^2] (:func:`_scan`); nothing for a run of none."""
@@ -452,6 +451,9 @@ def _close_run(open_, closed):
         closed[2] += open_[5] - open_[2] * open_[2] / c
         closed[3] += c
         closed[4] += 1
+
+
+_close_run_k = helper(_close_run, cache=True, nogil=True, inline="always")  # _scan's (compiled into it)
 
 
 @kernel("f8[:, ::1] f8 i8[::1] f8 f8[::1] f8[::1] f8", cache=True, nogil=True)
@@ -482,7 +484,7 @@ def _scan(rows, prev_t, breaks, dt_ref, open_, closed, t0):
             nb += 1
             new = True
         if new:
-            _close_run(open_, closed)
+            _close_run_k(open_, closed)
             for k in range(6):
                 open_[k] = 0.0
             t0 = t
