@@ -149,11 +149,16 @@ def build(d: str | None = None) -> str:
     os.makedirs(d, exist_ok=True)
     with open(os.path.join(d, LOCK), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        from . import kernels  # the kernels' modules: a build's
+        from kfcal.sequences.writer import atomic_open  # a build's, as kernels below (numpy with it)
+
+        from . import kernels
 
         if jit.aot_loaded():
             raise RuntimeError("this process loaded the built module: build with KFCAL_AOT=0")
         kernels.import_all()
+        # the sources as compiled: stated now, so that an edit or an upgrade during the build leaves the
+        # module stale (stated at its end, a module of the old sources passed for current)
+        files = _sources()
         path = current(d)
         if path is not None:
             return path
@@ -179,11 +184,9 @@ def build(d: str | None = None) -> str:
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         old = _read_manifest(d)
-        from kfcal.sequences.writer import atomic_open  # numpy with it
-
         with atomic_open(os.path.join(d, manifest_name())) as f:
             json.dump({"format": FORMAT, "module": name, "python": sys.version, "platform": sys.platform,
-                       "files": _sources()}, f, indent=1)
+                       "files": files}, f, indent=1)
         if old and old.get("module") != name:  # the module it replaces (a process may have it loaded:
             try:  # on POSIX its file stays readable to that process)
                 os.remove(os.path.join(d, str(old["module"])))
