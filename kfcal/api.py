@@ -96,12 +96,12 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
             viewer.guidance(guide.position_done(of, p, prep.intervals))
     eng, stats, passes = run_filter(prep, opts, on_update, on_note, on_position)
     if viewer is not None:
-        viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta), eng.sigma,
+        viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, eng.layout.params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
     if method == "batch":
-        theta0, sigma0, fixed = prior(model, opts.prior, prep.layout)
+        theta0, sigma0, fixed = prior(model, opts.prior, prep.layout, prep.seq)
         theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
-                                       prior_cov=prior_covariance(model, opts.prior, prep.layout))
+                                       prior_cov=prior_covariance(model, opts.prior, prep.layout, prep.seq))
         return make_result(prep, theta, cov, stats, [info], model, method, batch=info, fixture=opts.prior)
     return make_result(prep, eng.theta, eng.P[eng.layout.par, eng.layout.par].copy(), stats, passes, model, method,
                        fixture=opts.prior)
