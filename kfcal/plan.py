@@ -12,11 +12,10 @@ import numpy as np
 
 from kfcal.models import params
 from kfcal.sequences.imulog import ImuLog
+from kfcal.sequences.spikes import rest_spike_limits, spike_bounds
 from kfcal.sequences.static import Interval, block_sums, gap_between
 
 from .events import Anchor, Contact, Move, RestBlock, merged
-
-SPIKE_SIGMAS = 8.0  # a sample this far from its rest's median (robust sigma) is a spike
 
 
 @dataclass
@@ -25,27 +24,6 @@ class Plan:
     spikes: int = 0
     reanchored: list = field(default_factory=list)  # positions where the attitude chain was restarted
     unused_samples: int = 0
-
-
-def _robust(x: np.ndarray, quanta=None) -> tuple[np.ndarray, np.ndarray]:
-    """(median, robust sigma) per column of x (m, 6) [accel, gyro]: 1.4826 median absolute deviations,
-    at least the outputs' quantum (``quanta`` [gyro, accel]: a pulse channel that is mostly one value has
-    a median deviation of zero); inf where it is still zero."""
-    med = np.median(x, axis=0)
-    mad = np.median(np.abs(x - med), axis=0) * 1.4826
-    if quanta is not None:
-        mad = np.maximum(mad, np.concatenate([quanta[3:], quanta[:3]]))
-    return med, np.where(mad > 0, mad, np.inf)
-
-
-def _spike_limits(dvel: np.ndarray, dtheta: np.ndarray, quanta=None) -> tuple[np.ndarray, np.ndarray]:
-    """(median, SPIKE_SIGMAS robust sigmas) of a rest's samples, per channel [dvel, dtheta]
-    (statistics on <= 1000 samples: the 8-sigma limit to within about 5 %).  ``quanta``: the outputs'
-    quanta [gyro, accel] (:func:`kfcal.sequences.spikes.output_quanta`): a channel's robust sigma is at
-    least its quantum (a pulse channel that is mostly one value has a median deviation of zero)."""
-    k = max(1, len(dvel) // 1000)
-    med, sigma = _robust(np.hstack([dvel[::k], dtheta[::k]]), quanta)
-    return med, SPIKE_SIGMAS * sigma
 
 
 def position_events(log: ImuLog, intervals: list[Interval], p: int, block_n: int, blocks_from: int | None = None,
@@ -63,19 +41,19 @@ def position_events(log: ImuLog, intervals: list[Interval], p: int, block_n: int
     events = []
     reanchored = False
     if p == 0:
-        events.append(Anchor(0))
+        events.append(Anchor(0, iv.t0))
     else:
         prev = intervals[p - 1]
         if gap_between(log, prev.i1, iv.i0):  # a gap while moving breaks the chain
             reanchored = True
-            events.append(Anchor(p))
+            events.append(Anchor(p, iv.t0))
         else:
             events.append(Move(prev.i1, iv.i0, p))
     if not isinstance(events[-1], Anchor) and (fixture is None or fixture.ties(p)):  # an anchor is its contact
         events.append(Contact(p, iv.t0))
     dvel, dtheta = log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1]
     # the spike statistics come from the whole rest, so a rest followed while it goes on gets the same
-    med, lim = _spike_limits(dvel, dtheta, log.quanta)
+    med, lim = rest_spike_limits(dvel, dtheta, log.quanta)
     # block edges: blocks of block_n samples, a short tail folded into the last block
     b0 = 0 if blocks_from is None else blocks_from - iv.i0
     edges = list(range(b0, iv.n, block_n))
@@ -112,13 +90,14 @@ def unused_samples(log: ImuLog, intervals: list[Interval]) -> int:
     return intervals[0].i0 + (len(log) - intervals[-1].i1)
 
 
-def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=frozenset()) -> list:
+def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=frozenset(), merge: bool = True) -> list:
     """The same events without the rejected rest blocks (by first sample) and contacts (by position),
-    and with each position's accepted rest blocks merged into one block.
+    and with each position's accepted rest blocks merged into one block (``merge``).
 
     For a filter linearised about a fixed point the rest blocks of a position
     share one H, so one update with their mean (weighted by length) carries
-    exactly the information of all of them.
+    exactly the information of all of them.  Not where the biases drift: a
+    block measures the drift at its time, a merged rest its mean over the rest.
     """
     out = []
     for ev in events:
@@ -129,7 +108,7 @@ def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=fro
             continue
         if ev.i0 in rejected_blocks:
             continue
-        last = out[-1] if out and isinstance(out[-1], RestBlock) else None
+        last = out[-1] if merge and out and isinstance(out[-1], RestBlock) else None
         if last is not None and last.position == ev.position:
             out[-1] = merged(last, ev)
         else:
@@ -208,8 +187,8 @@ def noise_terms(log: ImuLog, iv: Interval) -> np.ndarray:
         return out
     x = block_sums(log.dvel[iv.i0:iv.i1], log.dtheta[iv.i0:iv.i1], np.arange(0, nb * m + 1, m),
                    np.zeros(6), np.full(6, np.inf))[0]
-    med, sigma = _robust(x, log.quanta)
-    x = np.where(np.abs(x - med) > NOISE_CLIP * sigma, med, x)
+    med, lim = spike_bounds(x, log.quanta, NOISE_CLIP)
+    x = np.where(np.abs(x - med) > lim, med, x)
     # a Hann taper: the bounded part's spectrum rises as u^2, and a plain window's sidelobes would leak it
     # into the low frequencies that tell the white part; the two lowest bins (the mean's) are left out
     w = np.sin(np.pi * (np.arange(nb) + 0.5) / nb) ** 2

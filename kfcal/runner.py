@@ -57,7 +57,7 @@ class Prepared:
     @property
     def layout(self):
         """The state layout of the sequence's model (:func:`kfcal.state.layout`)."""
-        return state.layout(self.seq.fixture_name)
+        return state.layout(self.seq.fixture_name, state.drift_of(self.seq.noise))
 
 
 def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
@@ -102,7 +102,9 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         n = repair_spikes(log)
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
-    rests = detect_static(log, seq.site.gravity_mps2, opts.static)
+    rests = detect_static(log, seq.site.gravity_mps2, opts.static, short=log.short_rests)
+    if log.short_rests:
+        log.faults["short_rests_left_out"] = len(log.short_rests)
     kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     if seq.fixture_name == "hexahedron":  # the cube's positions: pauses told apart, positions identified, checked
         chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
@@ -131,6 +133,25 @@ def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
     return rests_as_positions(log, seq, intervals)
 
 
+# The smallest noise densities the filter uses: below the best units (0.0001 deg/rt(h) HRGs, 1 ug/rt(Hz)
+# accelerometers) by a hundred, above what double precision leaves of a noise-free log (another tool's
+# simulation), whose rests would otherwise give a singular covariance.
+NOISE_FLOOR = {"gyro": (1e-6 * np.pi / 180 / 60) ** 2, "accel": (0.01 * params.UG) ** 2}  # rad^2/s, (m/s^2)^2/s
+
+
+def _floor(noise: Noise) -> None:
+    """Estimated densities below NOISE_FLOOR raised to it, their source "floor" (said in the result)."""
+    for sensor in ("gyro", "accel"):
+        psd = getattr(noise, f"{sensor}_psd")
+        low = psd < NOISE_FLOOR[sensor]
+        if low.any():
+            setattr(noise, f"{sensor}_psd", np.where(low, NOISE_FLOOR[sensor], psd))
+            setattr(noise, f"{sensor}_source", "floor")
+            white = getattr(noise, f"{sensor}_white_psd")
+            if white is not None:
+                setattr(noise, f"{sensor}_white_psd", np.maximum(white, NOISE_FLOOR[sensor]))
+
+
 def block_length(log, opts: Options) -> float:
     """Rest blocks of at least opts.block_s and opts.block_samples: the live view's cadence at high
     rates, and a bounded number of updates a second of log at low rates."""
@@ -149,6 +170,7 @@ def noise_for(log, intervals, seq, terms=None) -> Noise:
         out.gyro_angle_var = (np.asarray(detail["gyro_angle_noise_arcsec"]) * params.ARCSEC) ** 2
         out.accel_white_psd = (np.asarray(detail["accel_white_vrw_ug_rthz"]) * params.UG) ** 2
         out.accel_velocity_var = (np.asarray(detail["accel_velocity_noise_ug_s"]) * params.UG) ** 2
+    _floor(out)
     if "gyro_arw_deg_rth" in nz:  # given: white, for the rests and the moves alike
         out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"
         out.gyro_white_psd = out.gyro_angle_var = None
@@ -196,7 +218,7 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.layout = state.layout(seq.fixture_name)
+        self.layout = state.layout(seq.fixture_name, state.drift_of(seq.noise))
         self.fixture = seq.fixture(self.layout.params)
         self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout, seq)
         self.cov0 = prior_covariance(opts.model, opts.prior, self.layout, seq)  # None: diagonal
@@ -250,7 +272,8 @@ class OnlineFilter:
             new = self.events[upto:]
             if merged and isinstance(merged[-1], RestBlock):  # a rest may go on across the two parts
                 new = [merged.pop()] + new
-            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts)
+            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts,
+                                  merge=not self.layout.channels)
         self._merged_cache = (merged, len(self.events))
         return merged
 
