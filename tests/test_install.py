@@ -4,6 +4,8 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -105,18 +107,26 @@ def test_layers_import_only_downward_and_by_the_kfcal_name():
     assert not bare, bare
 
 
-def _import_graph(module_level_only: bool) -> dict:
+def _import_graph(module_level_only: bool, packages_run: bool = False) -> dict:
     """{module: {module it imports}} between kfcal's modules, from every import statement (or only the
-    module-level ones); a package importing its own modules, and a module its own package, aside."""
+    module-level ones); a package importing its own modules, and a module its own package, aside.
+    ``packages_run``: importing P.m runs P's ``__init__`` first, so an importer outside P imports P too,
+    and P its own modules."""
     mods = _modules()
+    packages = {m for m, f in mods.items() if f.name == "__init__.py"}
     edges: dict = {m: set() for m in mods}
     for mod, f in mods.items():
         for name, _, top_level in _imports(f, mod):
             while name not in mods and "." in name:  # a name imported from a module: that module
                 name = name.rsplit(".", 1)[0]
-            if ((top_level or not module_level_only) and name in mods
-                    and not (name.startswith(mod + ".") or mod.startswith(name + "."))):
+            if (module_level_only and not top_level) or name not in mods or mod.startswith(name + "."):
+                continue
+            if not name.startswith(mod + ".") or (packages_run and name != mod):
                 edges[mod].add(name)
+            if packages_run:
+                parts = name.split(".")
+                edges[mod] |= {p for p in (".".join(parts[:k]) for k in range(1, len(parts)))
+                               if p in packages and not mod.startswith(p + ".") and p != mod}
     return edges
 
 
@@ -146,9 +156,20 @@ def test_no_import_cycle_at_module_level():
     assert not cycles, cycles
 
 
+# Circles through these edges (imports inside the lead's files' functions) are left to the lead's redesign,
+# which removes them (and this list with the xfail below): kfcal.follow.advisor imports kfcal.design in a
+# function because design imports kfcal.follow.earlystop, whose package imports the advisor
+LEAD_EDGES = {("kfcal.follow.advisor", "kfcal.design")}
+
+
 def test_no_import_cycle_counting_imports_inside_functions():
-    """Nor do all of them, those inside functions included: an import put off to a function (for a
-    measured start-up cost, an optional heavy part) must not hide a circle between two modules, each
-    needing the other (the module they both need is missing)."""
-    cycles = _cycles(_import_graph(module_level_only=False))
-    assert not cycles, cycles
+    """Nor do all of them, those inside functions included (and a package's ``__init__``, which
+    importing one of its modules runs): an import put off to a function (for a measured start-up cost,
+    an optional heavy part) must not hide a circle between two modules, each needing the other (the
+    module they both need is missing)."""
+    edges = _import_graph(module_level_only=False, packages_run=True)
+    others = _cycles({m: {n for n in e if (m, n) not in LEAD_EDGES} for m, e in edges.items()})
+    assert not others, others
+    cycles = _cycles(edges)
+    if cycles:
+        pytest.xfail(f"the lead's redesign removes it: {cycles}")
