@@ -14,7 +14,7 @@ from kfcal.sequences.simulate import SimConfig, simulate_log
 
 from kfcal.models.errors import KfcalError
 
-from .batch import solve_batch
+from .batch import batch_solution
 from .outcome import make_result
 from .progress import show_position, viewer_hooks
 from .result import CalibrationResult
@@ -100,8 +100,9 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")
     if method == "batch":
         theta0, sigma0, fixed = prior(model, opts.prior, prep.layout, prep.seq)
-        theta, cov, info = solve_batch(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
-                                       prior_cov=prior_covariance(model, opts.prior, prep.layout, prep.seq))
-        return make_result(prep, theta, cov, stats, [info], model, method, batch=info, fixture=opts.prior)
+        sol = batch_solution(prep, theta0, sigma0, fixed, u0_theta=eng.theta, outliers=stats.outliers,
+                             prior_cov=prior_covariance(model, opts.prior, prep.layout, prep.seq))
+        return make_result(prep, sol.theta, sol.cov, stats, [sol.info], model, method, batch=sol.info,
+                           fixture=opts.prior, rests=sol.rests())
     return make_result(prep, *eng.estimate(), stats, passes, model, method,
                        fixture=opts.prior)
