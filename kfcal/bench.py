@@ -24,13 +24,13 @@ an install, which compiles the numba kernels), the background build of the kerne
 that it starts (aot_build, from the run's end), and warm (start_warm: the built kernels, a user's
 later runs; start_warm_numba: numba's cached kernels, KFCAL_AOT=0), and what each kernel costs to
 compile, by stage (``--kernels`` alone prints only the start rows and that).
-Every case runs with the kernels built ahead of time (built first if they are not).
+Every case runs with the kernels built ahead of time (built first if they are not).  Each case imports
+what it runs in its function: its process measures its own time and peak memory.
 """
 from __future__ import annotations
 
 import argparse
-
-import numpy as np
+import io
 import json
 import os
 import resource
@@ -41,13 +41,19 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from kfcal.models.errors import KfcalError
 from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
 
+from . import aot, kernels
 from .outputs import check_outputs
 
 
 FORMAT_CASES = ("end_to_end_psins", "end_to_end_vendor")  # the readers of other formats (a [log] table)
+# a case's process, entered as a user's run is: through the CLI, the only dispatcher (which hands
+# main() its own entry for the compile case's calibrate in the process)
+BENCH = [sys.executable, "-m", "kfcal", "bench"]
 
 
 def _make_log(rate: float, n: float, out: Path, formats: bool = False):
@@ -55,7 +61,7 @@ def _make_log(rate: float, n: float, out: Path, formats: bool = False):
     unit.imu (PSINS-style integer pulses of 0.1" and 125 ug*s, blank-separated, no time column) and
     unit.csv (a vendor's ";" CSV with a millisecond clock, deg/s and g, relabelled axes, temperature and
     a text status column), with their --log-format files."""
-    from dataclasses import replace
+    from dataclasses import replace  # this case's (the module's note)
 
     from kfcal.models import params
     from kfcal.sequences.schemes import preset_positions
@@ -89,8 +95,7 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
 
     Returns (samples processed, seconds).
     """
-    import numpy as np
-    from filterpy.kalman import ExtendedKalmanFilter
+    from filterpy.kalman import ExtendedKalmanFilter  # this case's (the module's note)
 
     from kfcal.models.earth import omega_ie_n
 
@@ -140,7 +145,7 @@ def _follow_latency(d: Path, speedup: float = 20.0) -> dict:
     data it needed had been written (its block's last sample plus the
     detector's look-ahead inside a rest: the trim and half the window).
     """
-    from kfcal.sequences.seqfile import load_sequence
+    from kfcal.sequences.seqfile import load_sequence  # this case's (the module's note)
 
     from .follow import FollowSettings, follow
     from .runner import Options
@@ -173,7 +178,7 @@ log.close()
     wp = subprocess.Popen([sys.executable, "-c", writer_code])
     applied: list = []
 
-    from .progress import NullViewer
+    from .progress import NullViewer  # this case's (the module's note)
 
     class Recorder(NullViewer):
         def update(self, t, p, *a):
@@ -184,8 +189,6 @@ log.close()
     wp.wait()
     written = [tuple(map(float, ln.split())) for ln in stamps.read_text().splitlines()]
     margin = opts.static.trim_s + opts.static.window_s / 2
-    from kfcal.sequences.spikes import SPIKE_STAT_SAMPLES
-
     t_warm = SPIKE_STAT_SAMPLES * (times[1] - times[0]) + 1.0  # the spike test's statistics come first
     lat, lat_start = [], []
     for wall, t in applied:
@@ -208,9 +211,7 @@ def _study_rows(repeat: int) -> list:
     """Runs per second of a small tolerance study (each run: a simulated log, the hexahedron model by the
     filter, the traditional by the batch solver) on a local Dask cluster of one and of two workers (the
     runs' wall time, after the cluster's start and warm-up), and plan --optimize's time at two settings."""
-    import io
-
-    from kfcal.sequences.seqfile import Site
+    from kfcal.sequences.seqfile import Site  # this case's (the module's note)
 
     from . import design, study
 
@@ -246,8 +247,6 @@ def _startup(d: Path, repeat: int) -> list[dict]:
     cold run with an empty kernel cache of its own (numba compiles; the run then starts the build of
     the kernels ahead of time, which is waited for and timed), then warm runs on that cache: with the
     built kernels (what a user's later runs do) and with numba's cached ones (KFCAL_AOT=0)."""
-    from . import aot
-
     cmd = [sys.executable, "-m", "kfcal", "calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"),
            "-o", str(d / "r.json"), "--quiet"]
     times: dict = {"start_cold": [], "aot_build": [], "start_warm": [], "start_warm_numba": []}
@@ -278,8 +277,6 @@ def _startup(d: Path, repeat: int) -> list[dict]:
 def ensure_built(env: dict) -> None:
     """Before measuring runs: the kernels built ahead of time, as a user's runs have them after their
     first (else the first measured run would start the build beside the others)."""
-    from . import aot
-
     if aot.enabled() and aot.current() is None and aot.failed() is None:
         print("building the kernels ahead of time (once) ...", flush=True)
         subprocess.run(aot.builder_command(), env={**env, aot.ENV: "0"})
@@ -287,15 +284,12 @@ def ensure_built(env: dict) -> None:
             print(f"  failed ({aot.failed()}): the runs below use numba's kernels")
 
 
-def _kernel_costs(d: Path) -> dict:
+def _kernel_costs(d: Path, cli) -> dict:
     """CPU seconds each kernel costs to compile in a cold ``kfcal calibrate`` of d's log (run here, with
     no helper process, an empty kernel cache): numba's compile events, each kernel charged with the
     numba library code compiled for it (np.zeros, ...), not with the kernels it calls (their own rows).
-    Run in a process of its own (``--case compile DIR``)."""
-    from numba.core import event
-
-    from . import kernels
-    from .cli import main as cli
+    Run in a process of its own (``--case compile DIR``); ``cli``: the CLI's entry (``kfcal.cli.main``)."""
+    from numba.core import event  # this case's (the module's note)
 
     own: dict = {}
     stack: list = []  # [name, thread CPU time at its start, time of the compiles inside it]
@@ -339,8 +333,8 @@ def _print_startup(rows: list) -> None:
                   f"{'':>11s} {'':>8s}  runs: {', '.join(f'{x:.2f}' for x in r['runs_s'])}")
 
 
-def _case(what: str, d: Path, repeat: int) -> dict:
-    from .api import calibrate
+def _case(what: str, d: Path, repeat: int, cli=None) -> dict:
+    from .api import calibrate  # this case's (the module's note)
     from .runner import Options, prepare, run_filter
 
     log_p, seq_p = d / "log.csv", d / "sequence.toml"
@@ -386,7 +380,7 @@ def _case(what: str, d: Path, repeat: int) -> dict:
     elif what == "startup":
         return {"what": what, "rows": _startup(d, repeat)}
     elif what == "compile":
-        return _kernel_costs(d)
+        return _kernel_costs(d, cli)
     elif what == "batch":
         for _ in range(repeat):
             t = time.perf_counter()
@@ -403,7 +397,9 @@ def _case(what: str, d: Path, repeat: int) -> dict:
             "log_rss_mb": base_rss / 1024}
 
 
-def main(argv=None) -> int:
+def main(argv=None, cli=None) -> int:
+    """``kfcal bench ARGS``; ``cli``: the CLI's entry (``kfcal.cli.main``, which dispatches here), for
+    the compile case's ``kfcal calibrate`` in this process."""
     ap = argparse.ArgumentParser(prog="kfcal bench", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[200.0, 1000.0, 2000.0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e5, 1e6, 1e7])
@@ -432,7 +428,7 @@ def main(argv=None) -> int:
         print(f"kfcal bench: error: {e}", file=sys.stderr)
         return 2
     if a.case:
-        print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat)))
+        print(json.dumps(_case(a.case[0], Path(a.case[1]), a.repeat, cli)))
         return 0
     if a.study_case:
         print(json.dumps(_study_rows(a.repeat)))
@@ -459,12 +455,12 @@ def main(argv=None) -> int:
     for rate, n, whats in cases:
         with tempfile.TemporaryDirectory() as td:
             fm = ["--make-formats"] if any(w in FORMAT_CASES for w in whats) else []
-            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", str(rate), str(n), td, *fm], check=True,
+            subprocess.run([*BENCH, "--make", str(rate), str(n), td, *fm], check=True,
                            capture_output=True, env=env)
             for what in whats:
                 if what == "batch" and n > 1e6 + 1:
                     continue  # its rate is shown on the smaller logs
-                p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, td,
+                p = subprocess.run([*BENCH, "--case", what, td,
                                     "--repeat", str(a.repeat)], capture_output=True, text=True, env=env)
                 if p.returncode:
                     print(f"{what:18s} {rate:8.0f} failed: {p.stderr.strip().splitlines()[-1:]}")
@@ -477,9 +473,9 @@ def main(argv=None) -> int:
                       f"{r['samples_per_s']:11.3g} {r['peak_rss_mb']:8.0f}", flush=True)
     if a.latency:
         with tempfile.TemporaryDirectory() as td:
-            subprocess.run([sys.executable, "-m", "kfcal.bench", "--make", "1000", "3e5", td], check=True,
+            subprocess.run([*BENCH, "--make", "1000", "3e5", td], check=True,
                            capture_output=True, env=env)
-            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", "follow_latency", td],
+            p = subprocess.run([*BENCH, "--case", "follow_latency", td],
                                capture_output=True, text=True, env=env)
             if p.returncode == 0:
                 r = json.loads(p.stdout.strip().splitlines()[-1])
@@ -490,7 +486,7 @@ def main(argv=None) -> int:
             else:
                 print("follow latency failed:", p.stderr.strip().splitlines()[-1:])
     if a.study:
-        p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--study-case", "--repeat", str(a.repeat)],
+        p = subprocess.run([*BENCH, "--study-case", "--repeat", str(a.repeat)],
                            capture_output=True, text=True, env=env)
         if p.returncode == 0:
             for r in json.loads(p.stdout.strip().splitlines()[-1]):
@@ -522,7 +518,7 @@ def _startup_rows(repeat: int, env: dict, log_dir: str | None = None) -> list:
         out = []
         for what in ("startup", "compile"):
             run_env = env if what == "startup" else {**env, "NUMBA_CACHE_DIR": str(Path(td) / "cache"), "KFCAL_AOT": "0"}
-            p = subprocess.run([sys.executable, "-m", "kfcal.bench", "--case", what, d, "--repeat", str(repeat)],
+            p = subprocess.run([*BENCH, "--case", what, d, "--repeat", str(repeat)],
                                capture_output=True, text=True, env=run_env)
             if p.returncode:
                 print(f"{what} failed: {p.stderr.strip().splitlines()[-1:]}")
@@ -534,7 +530,3 @@ def _startup_rows(repeat: int, env: dict, log_dir: str | None = None) -> list:
         for r in out:
             r["rate_hz"] = round(rate, 3)
         return out
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -18,9 +18,11 @@ from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
 from . import chi2, events, kernels, state
+from .batch import solve_batch
 from .events import Anchor, Move, RestBlock, time_of
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
+from .outliers import decide
 from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests, noise_from_data, noise_to_data
 
 MODELS = ("hexahedron", "traditional")
@@ -307,8 +309,6 @@ class OnlineFilter:
 
     def _linearise_at_batch(self, note: dict) -> None:
         """theta_lin at the batch solver's (damped) solution of the data so far, and the data run again."""
-        from .batch import solve_batch
-
         prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
         self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
                                      prior_cov=self.cov0)
@@ -397,8 +397,6 @@ class OnlineFilter:
         data are run again with them and relinearised.  Returns True then."""
         if not self.final_gates:
             return False
-        from .outliers import decide
-
         anchors = {e.position for e in self.events if isinstance(e, Anchor)}
         prep = Prepared(self.log, self.seq, None, None, self.noise)
         new = decide(self.events, prep, self.theta0, self.sigma0, self.fixed, self.eng.theta, anchors, self.cov0)

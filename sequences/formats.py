@@ -19,6 +19,8 @@ from kfcal.models.errors import KfcalError
 from kfcal.models.earth import G0_STANDARD as G0  # m/s^2 per g (conventions)
 from kfcal.models.params import ARCSEC  # rad
 
+from .samples import HEADERS
+
 DEG = math.pi / 180.0
 
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -162,7 +164,7 @@ class LogFormat:
         a delimiter inside quotes is part of its cell."""
         if self.delimiter == "whitespace":
             return [unquote(c) for c in line.split()]
-        import csv
+        import csv  # only for a [log] table's delimited lines: kfcal's own CSV is read without it
 
         try:
             cells = next(csv.reader([line], delimiter=self.delimiter), [])
@@ -202,8 +204,6 @@ class LogFormat:
 
 def builtin_format(form: str) -> LogFormat:
     """kfcal's own CSV (conventions, "Files"): the header of ``form`` names the columns, SI units."""
-    from .imulog import HEADERS
-
     h = HEADERS[form]
     rates = form == "rates"
     return LogFormat(gyro=Triad(h[1:4], "rad/s" if rates else "rad", 1.0, 1.0, rates),

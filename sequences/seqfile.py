@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 
@@ -12,7 +12,7 @@ from kfcal.models import params
 from kfcal.models.earth import normal_gravity
 from kfcal.models.fixtures import make_fixture
 
-from .formats import LogFormat, parse_log_table
+from .formats import LogFormat, load_log_format, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
 
 TABLES = ("site", "sequence", "noise", "early_stop", "log", "prior", "model")  # a sequence file's tables
@@ -209,9 +209,7 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         noise[k] = v
     if any(noise.get(k, 0) > 0 for k in INSTABILITY_KEYS) and not noise.get("bias_time_constant_s", 0) > 0:
         raise KfcalError("[noise] a bias instability needs its bias_time_constant_s (> 0, seconds)", path=path)
-    from kfcal.models.params import GROUPS
-
-    groups = {g.key for g in GROUPS}
+    groups = {g.key for g in params.GROUPS}
     es = doc.get("early_stop", {})
     if not isinstance(es, dict):
         raise KfcalError("[early_stop] must be a table", path=path)
@@ -345,10 +343,6 @@ def with_log_format(seq: Sequence, log_format: str | None, seq_path: str) -> Seq
     one place says how a log reads)."""
     if log_format is None:
         return seq
-    from dataclasses import replace
-
-    from .formats import load_log_format
-
     if seq.log_format is not None:
         raise KfcalError(f"the log's format is given twice: by the [log] table of {seq_path} and by --log-format "
                          f"{log_format}; keep one", path=seq_path)

@@ -12,7 +12,8 @@ import numpy as np
 
 from kfcal.models.errors import KfcalError
 
-from .imulog import HEADERS, ImuLog
+from .imulog import ImuLog
+from .samples import HEADERS
 
 
 class WriteError(KfcalError, OSError):
