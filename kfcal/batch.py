@@ -21,7 +21,7 @@ from kfcal.models.rotations import exp_so3, jac_left, jac_left_inv, jac_right_in
 
 from .events import Move, RestBlock
 from .filter import PLACEMENT_FLOOR_ARCSEC
-from .measurements import StaticMeasurement
+from .measurements import TriadRestMeasurement
 from .plan import merge_rests
 from kfcal.models.attitude import compose, move_sums, prefetch
 from kfcal.models.drift import interval_mean_covariance
@@ -215,7 +215,7 @@ class BatchProblem:
             var_a, var_g = prep.noise.rest_var(T)
             for sensor, ref, z, var in (("accel", self.g_n, blk.accel_mean, var_a),
                                         ("gyro", self.w_ie, blk.gyro_mean, var_g)):
-                m = StaticMeasurement(L, sensor, ref, C[blk.position], th, z, np.diag(var))
+                m = TriadRestMeasurement(L, sensor, ref, C[blk.position], th, z, np.diag(var))
                 w = 1.0 / np.sqrt(np.diag(m.R))
                 h, H = m.linearize()  # at the block's attitude and th (x = 0)
                 Jb = H[:, L.att] @ dC[blk.position]

@@ -100,7 +100,7 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
     from kfcal.models.earth import omega_ie_n
 
     from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine
-    from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
+    from .measurements import ContactMeasurement, RestMeasurement, TriadRestMeasurement
     from .reference import ReferenceEngine
     from .runner import prior
 
@@ -132,8 +132,8 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
         kf.x, kf.P = eng.x.reshape(-1, 1), eng.P
         kf.predict()
         eng.x, eng.P = kf.x.ravel(), kf.P
-        m = RestMeasurement(StaticMeasurement(L, "accel", g_n, eng.C_nom, eng.theta_nom, log.dvel[k] / log.dt, Ra),
-                            StaticMeasurement(L, "gyro", w_ie, eng.C_nom, eng.theta_nom, log.dtheta[k] / log.dt, Rg))
+        m = RestMeasurement(TriadRestMeasurement(L, "accel", g_n, eng.C_nom, eng.theta_nom, log.dvel[k] / log.dt, Ra),
+                            TriadRestMeasurement(L, "gyro", w_ie, eng.C_nom, eng.theta_nom, log.dtheta[k] / log.dt, Rg))
         eng.update(m, None)
     return n, time.perf_counter() - tic
 

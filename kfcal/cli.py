@@ -142,7 +142,7 @@ def _calibrate(a) -> int:
         if not want_viewer:
             return None
         if rule is None:
-            from .follow.earlystop import EarlyStop  # kfcal.follow is not imported by a plain run (17 ms)
+            from .earlystop import EarlyStop  # the rule's targets: only a run with a viewer needs them here
 
             rule = EarlyStop.for_sequence(seq, pset=pset)
         try:
@@ -165,7 +165,7 @@ def _calibrate(a) -> int:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
             # result as --follow --early-stop on that file
             from .follow import FollowSettings, Follower  # not imported by a plain run (17 ms)
-            from .follow.earlystop import EarlyStop
+            from .earlystop import EarlyStop
 
             if opts.prior is not None:
                 opts.prior.check_site(seq.site)

@@ -45,7 +45,7 @@ from kfcal.sequences.static import StaticConfig
 from . import state
 from .events import Model, RestBlock
 from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine
-from .follow.earlystop import DEFAULT_TARGETS, EarlyStop
+from .earlystop import DEFAULT_TARGETS, EarlyStop
 from .measurements import ContactMeasurement
 from .plan import Noise
 from .runner import WEAK_RATIO, prior, prior_covariance

@@ -16,7 +16,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
+from .measurements import ContactMeasurement, RestMeasurement, TriadRestMeasurement
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,8 @@ class RestBlock:
     def measurement(self, model: Model, C_nom, theta_nom, var_a, var_g) -> RestMeasurement:
         """The rest update; ``var_a``, ``var_g``: the variances of its mean outputs per axis (SI)."""
         return RestMeasurement(
-            StaticMeasurement(model.layout, "accel", model.g_n, C_nom, theta_nom, self.accel_mean, np.diag(var_a)),
-            StaticMeasurement(model.layout, "gyro", model.omega_ie_n, C_nom, theta_nom, self.gyro_mean,
+            TriadRestMeasurement(model.layout, "accel", model.g_n, C_nom, theta_nom, self.accel_mean, np.diag(var_a)),
+            TriadRestMeasurement(model.layout, "gyro", model.omega_ie_n, C_nom, theta_nom, self.gyro_mean,
                               np.diag(var_g)))
 
     def to_data(self) -> list:

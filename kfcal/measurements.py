@@ -86,7 +86,7 @@ class ContactMeasurement:
         return Hm
 
 
-class StaticMeasurement:
+class TriadRestMeasurement:
     """Mean output of a sensor triad at rest over a block of samples.
 
     h(x) = diag(1+dK) M C_true^T ref_n + B, with ref_n = [0, 0, g] (accel,
@@ -144,7 +144,7 @@ class RestMeasurement:
     kind = "rest"
     parts = (("accel", slice(0, 3)), ("gyro", slice(3, 6)))
 
-    def __init__(self, accel: StaticMeasurement, gyro: StaticMeasurement):
+    def __init__(self, accel: TriadRestMeasurement, gyro: TriadRestMeasurement):
         self.accel, self.gyro = accel, gyro
         self.z = np.concatenate([accel.z, gyro.z])
         self.R = np.zeros((6, 6))

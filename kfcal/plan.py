@@ -228,8 +228,9 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = 
     fitted to the rests' periodograms, robust to spikes.  Returns (gyro density rad^2/s, accel density
     (m/s^2)^2/s, detail): the densities the filter uses are N^2 + 2 s^2 / T for the mean rest length T
     (its rest updates have R = density / T, which then holds for a whole rest; the quantization's and
-    dither's share is reported in ``detail``).  ``terms``: :func:`noise_terms` of rests no longer in
-    memory."""
+    dither's share is reported in ``detail``; ``parts``: the white densities and bounded variances per
+    channel, SI, as the filter takes them).  ``terms``: :func:`noise_terms` of rests no longer in memory.
+    A rest with no noise at all gives zeros (the runner's floor raises them)."""
     t = sum((noise_terms(log, iv) for iv in intervals), np.zeros(_TERMS_SHAPE))
     t = t + sum(terms or [], np.zeros(_TERMS_SHAPE))
     rests, t_ref = t[-1, 1], t[-1, 0] / max(t[-1, 1], 1.0)
@@ -243,8 +244,6 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = 
         a, b = _fit_channel(t[:-1, c][ok] / cnt[ok], t[:-1, 6][ok] / cnt[ok], cnt[ok])
         white[c], s_e2[c] = a / block, b
     psd = white + 2.0 * s_e2 / t_ref
-    if np.any(psd <= 0):
-        raise ValueError("the rests show no noise")
     detail = {
         "model": "white noise N plus bounded angle/velocity noise s (quantization, dither), fitted to the rests' "
                  "periodograms; the filter's density is N^2 + 2 s^2 / T for rests of T seconds",
@@ -254,7 +253,9 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = 
         "accel_white_vrw_ug_rthz": (np.sqrt(white[:3]) / params.UG).tolist(),
         "accel_velocity_noise_ug_s": (np.sqrt(s_e2[:3]) / params.UG).tolist(),
     }
-    return psd[3:], psd[:3], detail
+    parts = {"gyro_white_psd": white[3:], "gyro_angle_var": s_e2[3:], "accel_white_psd": white[:3],
+             "accel_velocity_var": s_e2[:3]}
+    return psd[3:], psd[:3], detail, parts
 
 
 def rescale_for_time_base(events: list, terms: dict, rho: float, rate_mask) -> list:

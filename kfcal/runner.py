@@ -161,15 +161,10 @@ def block_length(log, opts: Options) -> float:
 def noise_for(log, intervals, seq, terms=None) -> Noise:
     """The noise levels: the sequence file's where it gives them, else estimated from the rests
     (``terms``: see :func:`kfcal.plan.estimate_noise`)."""
-    gyro_psd, accel_psd, detail = estimate_noise(log, intervals, terms=terms)
+    gyro_psd, accel_psd, detail, parts = estimate_noise(log, intervals, terms=terms)
     nz = seq.noise
     out = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0),
-                placement_source="given" if "placement_arcsec" in nz else "floor", detail=detail)
-    if detail.get("gyro_white_arw_deg_rth") is not None:  # the white and bounded parts (plan.Noise)
-        out.gyro_white_psd = (np.asarray(detail["gyro_white_arw_deg_rth"]) * np.pi / 180 / 60) ** 2
-        out.gyro_angle_var = (np.asarray(detail["gyro_angle_noise_arcsec"]) * params.ARCSEC) ** 2
-        out.accel_white_psd = (np.asarray(detail["accel_white_vrw_ug_rthz"]) * params.UG) ** 2
-        out.accel_velocity_var = (np.asarray(detail["accel_velocity_noise_ug_s"]) * params.UG) ** 2
+                placement_source="given" if "placement_arcsec" in nz else "floor", detail=detail, **parts)
     _floor(out)
     if "gyro_arw_deg_rth" in nz:  # given: white, for the rests and the moves alike
         out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"

@@ -34,7 +34,7 @@ from kfcal.sequences.writer import atomic_open
 
 from . import design
 from .api import calibrate
-from .follow.earlystop import EarlyStop
+from .earlystop import EarlyStop
 
 KINDS = ("tolerance", "scheme")
 # the groups of the rows, with the parameters the early-stop rule targets (dgamma0, which Earth rate

@@ -122,7 +122,7 @@ def test_advisor_ranks_by_a_dense_projection(demo_truth):
     """The live advisor (on the design's engine) against the dense Kalman projection written out here:
     a fresh attitude (1e12 arcsec^2) fixed by the contact, then the rest's accelerometer and gyro means."""
     from kfcal.follow.advisor import advise
-    from kfcal.measurements import ContactMeasurement, RestMeasurement, StaticMeasurement
+    from kfcal.measurements import ContactMeasurement, RestMeasurement, TriadRestMeasurement
     from kfcal.models.contact import position_attitude
     from kfcal.models.earth import omega_ie_n
     from kfcal.runner import OnlineFilter, Options, prepare, split_by_position
@@ -149,8 +149,8 @@ def test_advisor_ranks_by_a_dense_projection(demo_truth):
         P[:3, :3] = np.eye(3) * 1e12
         L, fx = eng.layout, seq.fixture()
         for m in (ContactMeasurement(L, fx, C, eng.theta, q, max(noise.placement_arcsec, 0.01)),
-                  RestMeasurement(StaticMeasurement(L, "accel", g_n, C, eng.theta, np.zeros(3), np.diag(noise.accel_psd) / 20),
-                                  StaticMeasurement(L, "gyro", w_ie, C, eng.theta, np.zeros(3), np.diag(noise.gyro_psd) / 20))):
+                  RestMeasurement(TriadRestMeasurement(L, "accel", g_n, C, eng.theta, np.zeros(3), np.diag(noise.accel_psd) / 20),
+                                  TriadRestMeasurement(L, "gyro", w_ie, C, eng.theta, np.zeros(3), np.diag(noise.gyro_psd) / 20))):
             H = m.H(np.zeros(39))
             K = np.linalg.solve(H @ P @ H.T + m.R, H @ P).T
             P = P - K @ H @ P

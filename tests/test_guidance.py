@@ -95,7 +95,7 @@ def test_guidance_after_each_position(small_run):
     """The guidance's fields against the filter's state: open states and their sigma / target, the next
     position, and a whole-file run's last document says the sequence is complete."""
     from kfcal.follow.advisor import REST_GRID_S
-    from kfcal.follow.earlystop import EarlyStop
+    from kfcal.earlystop import EarlyStop
 
     prep, guide, rows = small_run
     tgt = EarlyStop.for_sequence(prep.seq).state_targets()

@@ -4,8 +4,6 @@ import sys
 import zipfile
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -156,20 +154,11 @@ def test_no_import_cycle_at_module_level():
     assert not cycles, cycles
 
 
-# Circles through these edges (imports inside the lead's files' functions) are left to the lead's redesign,
-# which removes them (and this list with the xfail below): kfcal.follow.advisor imports kfcal.design in a
-# function because design imports kfcal.follow.earlystop, whose package imports the advisor
-LEAD_EDGES = {("kfcal.follow.advisor", "kfcal.design")}
-
-
 def test_no_import_cycle_counting_imports_inside_functions():
     """Nor do all of them, those inside functions included (and a package's ``__init__``, which
     importing one of its modules runs): an import put off to a function (for a measured start-up cost,
     an optional heavy part) must not hide a circle between two modules, each needing the other (the
     module they both need is missing)."""
     edges = _import_graph(module_level_only=False, packages_run=True)
-    others = _cycles({m: {n for n in e if (m, n) not in LEAD_EDGES} for m, e in edges.items()})
-    assert not others, others
     cycles = _cycles(edges)
-    if cycles:
-        pytest.xfail(f"the lead's redesign removes it: {cycles}")
+    assert not cycles, cycles

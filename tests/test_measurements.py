@@ -4,7 +4,7 @@ import pytest
 
 from kfcal import state
 from kfcal.layout import Layout
-from kfcal.measurements import ContactMeasurement, StaticMeasurement
+from kfcal.measurements import ContactMeasurement, TriadRestMeasurement
 from kfcal.models.fixtures import make_fixture
 from kfcal.models.attitude import propagate_block
 from kfcal.models import params
@@ -25,8 +25,8 @@ def _models(seed):
     return [
         ContactMeasurement(L, make_fixture("hexahedron", L.params, heading_rad=0.4), C, th, (3, 4), 1.0),
         ContactMeasurement(L, make_fixture("hexahedron", L.params, heading_rad=-1.0), C, th, (6, 2), 1.0),
-        StaticMeasurement(L, "accel", np.array([0, 0, 9.8]), C, th, np.zeros(3), np.eye(3)),
-        StaticMeasurement(L, "gyro", omega_ie_n(0.7), C, th, np.zeros(3), np.eye(3)),
+        TriadRestMeasurement(L, "accel", np.array([0, 0, 9.8]), C, th, np.zeros(3), np.eye(3)),
+        TriadRestMeasurement(L, "gyro", omega_ie_n(0.7), C, th, np.zeros(3), np.eye(3)),
     ]
 
 

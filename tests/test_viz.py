@@ -46,7 +46,7 @@ def test_followed_early_stop_recording_guidance_and_sigma_over_target(tmp_path):
     terminal printed the same guidance."""
     import re
 
-    from kfcal.follow.earlystop import DEFAULT_TARGETS
+    from kfcal.earlystop import DEFAULT_TARGETS
     from kfcal.follow.guidance import describe_move
     from kfcal.sequences.seqfile import load_sequence
     from kfcal.viz.blueprint import AT_TARGET

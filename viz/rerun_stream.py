@@ -89,7 +89,7 @@ class RerunStream:
                  web_port: int | None = None, grpc_port: int | None = None, pset=params.HEXAHEDRON):
         self.pset = pset  # the model's parameters (kfcal.models.params.ParameterSet)
         if targets is None:
-            from kfcal.follow.earlystop import EarlyStop
+            from kfcal.earlystop import EarlyStop
 
             targets = EarlyStop(pset=pset).state_targets()
         self.targets = np.asarray(targets, dtype=float)

@@ -90,7 +90,7 @@ def advise(of: OnlineFilter, seq: Sequence, done: int, open_states: list, rest_s
     """
     if seq.fixture_name != "hexahedron":
         return []
-    from ..design import rest_gain  # design imports the early-stop rule of this package
+    from ..design import rest_gain  # the plan's engine: loaded only when positions are ranked (an early stop)
 
     idx = [of.layout.index[n] for n in open_states]
     if not idx:

@@ -31,7 +31,7 @@ from ..result import CalibrationResult
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
 from .checkpoint import check_log, load_checkpoint, save_checkpoint
-from .earlystop import EarlyStop
+from ..earlystop import EarlyStop
 from .guidance import Guide
 
 GUIDANCE_PERIOD_S = 2.0  # the guidance is rewritten at most this often while a rest goes on (log time, s)

@@ -20,7 +20,7 @@ from kfcal.models.cube import OPPOSITE
 from kfcal.sequences.schemes import turn_quarters
 
 from .advisor import Ahead, best_rest
-from .earlystop import EarlyStop
+from ..earlystop import EarlyStop
 
 MOVE_S_ASSUMED = 5.0  # a move's duration before the log has shown one, s (a turn or tumble by hand)
 SHOWN_OPEN = 6  # open states named in the viewer (the furthest from their targets first)
