@@ -88,7 +88,7 @@ def test_noise_of_a_pulse_log_is_not_its_quantization():
 
     log, truth = _pulse_log()
     log.quanta = output_quanta(log.dtheta, log.dvel)
-    gyro_psd, accel_psd, detail = estimate_noise(log, detect_static(log, 9.80665))
+    gyro_psd, accel_psd, detail, _ = estimate_noise(log, detect_static(log, 9.80665))
     np.testing.assert_allclose(detail["gyro_white_arw_deg_rth"], 0.001, rtol=0.2)
     np.testing.assert_allclose(detail["gyro_angle_noise_arcsec"], 0.1 / np.sqrt(12), rtol=0.1)
     np.testing.assert_allclose(detail["accel_velocity_noise_ug_s"], 125 / np.sqrt(12), rtol=0.15)
@@ -102,7 +102,7 @@ def test_noise_of_white_noise_is_unchanged():
     from kfcal.plan import estimate_noise
 
     log, truth = _sim(gyro_arw_deg_rth=0.001, accel_vrw_ug_rthz=10, static_s=20)
-    gyro_psd, accel_psd, detail = estimate_noise(log, detect_static(log, 9.80665))
+    gyro_psd, accel_psd, detail, _ = estimate_noise(log, detect_static(log, 9.80665))
     np.testing.assert_allclose(np.sqrt(gyro_psd) * 180 / np.pi * 60, 0.001, rtol=0.1)
     np.testing.assert_allclose(np.sqrt(accel_psd) / params.UG, 10, rtol=0.1)
     assert max(detail["gyro_angle_noise_arcsec"]) < 0.01
