@@ -1,23 +1,30 @@
 """A run's estimate made into the result file, with what a reader needs to trust it."""
 from __future__ import annotations
 
+from datetime import datetime, timezone
+from pathlib import Path
+
 import numpy as np
 
 from kfcal.models import params
+from kfcal.sequences.reader import log_serial
 
 from . import __version__
+from .diagnostics import diagnostics
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .health import assess_batch, assess_filter, converged_problem
 from .result import CalibrationResult
 from .runner import WEAK_RATIO, prior
 
 def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
-                complete: bool = True, batch: dict | None = None, fixture=None) -> CalibrationResult:
+                complete: bool = True, batch: dict | None = None, fixture=None,
+                targets: dict | None = None) -> CalibrationResult:
     """The result file of a run: estimates (SI ``theta``), covariance (display units), and what a reader
     needs to trust them.  ``stats``: the filter's (innovations, outlier decisions); ``batch``: the batch
     solver's info, whose residuals then judge the result; ``fixture``: the
     :class:`kfcal.fixture.FixturePrior` the run started from (recorded as ``prior``: file, sha256,
-    groups, sigmas)."""
+    groups, sigmas); ``targets``: the early-stop targets in force (a run with --early-stop), else the
+    sequence file's ``[early_stop]``."""
     theta0, sigma0, fixed = prior(model)  # weakly observable: against the default prior, whatever the run's
     values = params.from_si(theta)
     sig = np.sqrt(np.maximum(np.diag(cov), 0))
@@ -59,6 +66,11 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     trange = log_.temperature_range()
     if trange is not None:
         log_info["temperature_degC"] = trange
+    if len(log_):
+        log_info["duration_s"] = float(log_.t[-1] - log_.t[0] + log_.dt)
+    serial = log_serial(log_.path, s.log_format) if log_.path and Path(log_.path).is_file() else None
+    if serial is not None:  # a guess about the log: where it came from goes with it
+        log_info["serial"] = serial
     return CalibrationResult(
         values=values, covariance=cov, model=model, method=method, scheme=s.scheme,
         site={"latitude_deg": s.site.latitude_deg, "gravity_mps2": s.site.gravity_mps2,
@@ -78,4 +90,8 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         health={"trusted": not problems, "problems": problems}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],
         prior=None if fixture is None else fixture.record(),
-        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}))
+        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}),
+        created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        targets=dict(prep.seq.early_stop if targets is None else targets),
+        diagnostics=diagnostics(prep, theta, stats, model))
+

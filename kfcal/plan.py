@@ -257,6 +257,19 @@ def _fit_channel(i_mean, x_mean, count):
     return a_new, b_new
 
 
+def fit_terms(t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(white density N^2 per channel, (unit)^2/s; bounded part s^2) fitted to summed :func:`noise_terms`
+    ``t`` of rests sampled at ``dt``; channels [accel (3), gyro (3)]."""
+    cnt = t[:-1, 7]
+    ok = cnt > 0
+    block = _block(dt) * dt
+    white, s_e2 = np.zeros(6), np.zeros(6)
+    for c in range(6):
+        a, b = _fit_channel(t[:-1, c][ok] / cnt[ok], t[:-1, 6][ok] / cnt[ok], cnt[ok])
+        white[c], s_e2[c] = a / block, b
+    return white, s_e2
+
+
 def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = None):
     """The rests' noise (see NOISE_BLOCK_S): per channel the white density N^2 and the bounded part s^2,
     fitted to the rests' periodograms, robust to spikes.  Returns (gyro density rad^2/s, accel density
@@ -271,11 +284,7 @@ def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = 
     ok = cnt > 0
     if not ok.any():
         raise ValueError("no rest long enough to estimate noise")
-    block = _block(log.dt) * log.dt
-    white, s_e2 = np.zeros(6), np.zeros(6)
-    for c in range(6):
-        a, b = _fit_channel(t[:-1, c][ok] / cnt[ok], t[:-1, 6][ok] / cnt[ok], cnt[ok])
-        white[c], s_e2[c] = a / block, b
+    white, s_e2 = fit_terms(t, log.dt)
     psd = white + 2.0 * s_e2 / t_ref
     if np.any(psd <= 0):
         raise ValueError("the rests show no noise")

@@ -17,8 +17,10 @@ from kfcal.sequences.writer import atomic_open
 from kfcal.models.errors import KfcalError
 
 FORMAT = "kfcal-result"
-VERSION = 2  # 2: health, outliers, residuals, prior; noise sources per quantity
-READABLE = (1, 2)  # versions this kfcal reads (a version-1 file has no health: it loads as not assessed)
+VERSION = 3  # 2: health, outliers, residuals, prior; noise sources per quantity; 3: created_utc, targets,
+# diagnostics (what a certificate's pictures need), log duration_s and serial
+READABLE = (1, 2, 3)  # versions this kfcal reads (a version-1 file has no health: it loads as not assessed;
+# a version-2 file has no diagnostics: a certificate of it says so in place of its pictures)
 
 
 @dataclass
@@ -44,6 +46,9 @@ class CalibrationResult:
     outliers: list = field(default_factory=list)  # updates left out: {"kind", "position", "t", "nis", "dof", "gate"}
     residuals: dict | None = None  # the batch solver's residuals per kind (a batch result)
     prior: dict | None = None  # the fixture certificate it started from (file, sha256, groups)
+    created_utc: str = ""  # when the result was made, ISO 8601 (version 3)
+    targets: dict = field(default_factory=dict)  # early-stop targets given (group -> 1 sigma); others: the defaults
+    diagnostics: dict | None = None  # rests' residuals, convergence, NIS series, gates (kfcal.diagnostics)
 
     @property
     def trusted(self) -> bool:
@@ -68,6 +73,7 @@ class CalibrationResult:
             "format": FORMAT,
             "version": VERSION,
             "kfcal_version": self.kfcal_version,
+            "created_utc": self.created_utc,
             "complete": self.complete,
             "model": self.model,
             "method": self.method,
@@ -94,6 +100,9 @@ class CalibrationResult:
             d["residuals"] = self.residuals
         if self.prior is not None:
             d["prior"] = self.prior
+        d["targets"] = self.targets
+        if self.diagnostics is not None:
+            d["diagnostics"] = self.diagnostics
         if self.extra:
             d["extra"] = self.extra
         return d
@@ -123,7 +132,8 @@ class CalibrationResult:
                        d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
                        d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
                        d.get("kfcal_version", ""), d.get("extra", {}), d.get("health", {}), d.get("outliers", []),
-                       d.get("residuals"), d.get("prior"))
+                       d.get("residuals"), d.get("prior"), d.get("created_utc", ""), d.get("targets", {}),
+                       d.get("diagnostics"))
         except (KeyError, TypeError, ValueError) as e:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
 

@@ -49,6 +49,8 @@ class Prepared:
     intervals: list
     plan: object
     noise: Noise
+    sigma_history: list = field(default_factory=list)  # the filter's 1-sigma after each position (its live pass)
+    noise_terms: dict = field(default_factory=dict)  # position -> noise_terms of a rest whose samples were given back
 
 
 def prior(model: str, fixture=None):
@@ -412,6 +414,7 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None, on_p
             on_position(of, p)
     out = of.finish()
     prep.noise = of.noise  # the placement repeatability may have been estimated
+    prep.sigma_history = of.sigma_history
     return out
 
 

@@ -247,3 +247,25 @@ def data_lines(path: str | Path, rows, fmt: LogFormat | None = None) -> dict:
                 if len(out) == len(want):
                     break
     return out
+
+
+# "S/N 0042", "serial=A1234", "Serial number: X-17": the word, then the serial (letters, digits, . _ / -)
+_SERIAL = re.compile(r"(?:\bserial(?:[ _-]?(?:no|number))?\b|\bs/n\b)\s*[:=#]?\s*([A-Za-z0-9][A-Za-z0-9._/-]*)",
+                     re.IGNORECASE)
+
+
+def log_serial(path: str | Path, fmt: LogFormat | None = None) -> dict | None:
+    """The unit's serial number as the lines before a log's data state it (a vendor's banner, a comment):
+    ``{"serial", "line", "text"}`` of the first match, None when no such line says one (or the file
+    cannot be read again: a stream).  A guess about the log, so the result reports where it came from."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(PREAMBLE_BYTES)
+        _, _, off, _ = read_preamble(head, fmt, str(path), final=True)
+    except (OSError, KfcalError):
+        return None
+    for k, line in enumerate(head[:off].decode("utf-8", "replace").splitlines(), start=1):
+        m = _SERIAL.search(line)
+        if m:
+            return {"serial": m.group(1), "line": k, "text": line.strip()}
+    return None

@@ -370,9 +370,9 @@ def test_the_batch_linearisation_fallback_lands_on_the_batch_solution():
 
 
 def test_report_compare_makes_the_readme_table():
-    """python -m kfcal.report compare: 36 rows, the traditional model's face estimates at zero (its
+    """python -m kfcal.compare compare: 36 rows, the traditional model's face estimates at zero (its
     error is minus the truth) and at least ten times the hexahedron model's on the aliased parameters."""
-    p = subprocess.run([__import__("sys").executable, "-m", "kfcal.report", "compare"], capture_output=True,
+    p = subprocess.run([__import__("sys").executable, "-m", "kfcal.compare", "compare"], capture_output=True,
                        text=True, timeout=600, check=True)
     rows = [r.split("|")[1:-1] for r in p.stdout.splitlines() if r.startswith("| ") and not r.startswith("| parameter")]
     assert [r[0].strip() for r in rows] == list(params.NAMES)

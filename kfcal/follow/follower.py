@@ -321,7 +321,7 @@ class Follower:
         prep, info = self._follow()
         of, opts, viewer = self.of, self.opts, self.viewer
         eng, stats, passes = of.finish()
-        prep.noise = of.noise
+        prep.noise, prep.sigma_history = of.noise, of.sigma_history
         if viewer is not None:
             viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, params.from_si(eng.theta),
                          eng.sigma, f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
@@ -346,7 +346,8 @@ class Follower:
                         f"({info['stop_reason']})")
         return make_result(prep, eng.theta, eng.P[state.PAR, state.PAR].copy(), stats, passes, opts.model,
                            "filter", warn, {"follow": info},
-                           complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior)
+                           complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior,
+                           targets=self.fs.early_stop.targets if self.fs.early_stop is not None else None)
 
     def _follow(self):
         """The loop: poll, detect, filter, until a stop. Returns (Prepared of the data used, info)."""
@@ -397,7 +398,7 @@ class Follower:
         plan = Plan(events=of.events, spikes=self.spikes, reanchored=self.reanchored,
                     unused_samples=unused_samples(log, intervals))
         prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise),
-                        intervals, plan, of.noise)
+                        intervals, plan, of.noise, noise_terms=dict(self.noise_done))
         info = {"stop_reason": self.stop_reason, "positions_done": len(intervals),
                 "positions_total": len(seq.positions), "t_end": float(log.t[-1]),
                 "filter_seconds_per_position_median": float(np.median(self.latencies)) if self.latencies else None,

@@ -1,8 +1,8 @@
 """Reports for the README: the hexahedron against the traditional model on one simulated log, and
 what a drifting bias does to a calibration that treats biases as constants.
 
-    python -m kfcal.report compare      # prints a markdown table
-    python -m kfcal.report drift        # bias instability against the sigmas (a few minutes)
+    python -m kfcal.compare compare      # prints a markdown table
+    python -m kfcal.compare drift        # bias instability against the sigmas (a few minutes)
 """
 from __future__ import annotations
 

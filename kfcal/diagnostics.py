@@ -1,0 +1,72 @@
+"""What a certificate's pictures need from a run, kept in its result (``diagnostics``): the rests'
+residuals, the convergence, the normalised innovations and their gates."""
+from __future__ import annotations
+
+import numpy as np
+
+from kfcal.models import params
+from kfcal.models.contact import position_attitude
+from kfcal.models.earth import omega_ie_n
+from kfcal.models.sensors import forward
+
+from . import chi2
+from .filter import GATE_PROBABILITY
+from .plan import fit_terms, noise_terms
+
+
+def diagnostics(prep, theta, stats, model: str) -> dict:
+    """What a certificate's pictures need, as data: every rest block's residual against the model at
+    the final estimate (``rests``), the live 1-sigma after each position (``convergence``), the final
+    pass's normalised innovations (``nis``) and the gates they were held to (``gates``), and each
+    rest's own noise (``rest_noise``)."""
+    site = prep.seq.site
+    g_n = np.array([0.0, 0.0, site.gravity_mps2])
+    w_ie = omega_ie_n(site.latitude_rad)
+    left_out = stats.outliers.blocks if stats is not None else set()
+    rests = []
+    for ev in prep.plan.events:
+        if ev[0] != "static":
+            continue
+        blk = ev[1]
+        # the attitude the contact geometry gives at the final estimate: a badly seated position shows
+        # as an offset of all its blocks, noise as their scatter about it
+        C_b_n = position_attitude(theta, site.heading_rad, *prep.seq.positions[blk.position])
+        T = blk.n * prep.log.dt
+        var_a, var_g = prep.noise.rest_var(T)
+        rests.append({"position": blk.position + 1, "t_end": float(blk.t_end), "duration_s": float(T),
+                      "accel_ug": ((blk.accel_mean - forward(theta, "accel", C_b_n.T @ g_n)) / params.UG).tolist(),
+                      "gyro_deg_h": ((blk.gyro_mean - forward(theta, "gyro", C_b_n.T @ w_ie))
+                                     / params.DEG_PER_H).tolist(),
+                      "accel_sigma_ug": (np.sqrt(var_a) / params.UG).tolist(),
+                      "gyro_sigma_deg_h": (np.sqrt(var_g) / params.DEG_PER_H).tolist(),
+                      **({"outlier": True} if blk.i0 in left_out else {})})
+    hist = getattr(prep, "sigma_history", [])
+    return {
+        "rests": rests,
+        "rest_noise": rest_noise(prep),
+        "convergence": {"t_end": [float(iv.t1) for iv in prep.intervals[:len(hist)]],
+                        "sigma": [np.asarray(s_, float).tolist() for s_ in hist]},
+        "nis": {} if stats is None else {k: [[None if t is None else float(t), float(v)] for t, v in lst]
+                                         for k, lst in stats.nis.items()},
+        "gates": {"probability": GATE_PROBABILITY, "applied": model != "traditional",
+                  "rest": {"dof": 6, "nis": chi2.isf(GATE_PROBABILITY, 6)},
+                  "contact": {"dof": 3, "nis": chi2.isf(GATE_PROBABILITY, 3)}},
+    }
+
+
+def rest_noise(prep) -> list:
+    """Each rest's white noise density per axis, fitted to that rest alone as the run's estimate is to all
+    of them (:func:`kfcal.plan.estimate_noise`): a rest noisier than the others (a truck passing, a
+    warming unit) stands out.  Rests too short for the fit are left out."""
+    out = []
+    kept = getattr(prep, "noise_terms", {})  # a followed log's rests whose samples were given back
+    for p, iv in enumerate(prep.intervals):
+        t = kept.get(p)
+        t = noise_terms(prep.log, iv) if t is None else t
+        if np.count_nonzero(t[:-1, 7]) < 2:
+            continue
+        white, _ = fit_terms(t, prep.log.dt)
+        out.append({"position": p + 1, "t_end": float(iv.t1),
+                    "gyro_white_arw_deg_rth": (np.sqrt(white[3:]) * 180 / np.pi * 60).tolist(),
+                    "accel_white_vrw_ug_rthz": (np.sqrt(white[:3]) / params.UG).tolist()})
+    return out
