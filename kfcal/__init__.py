@@ -2,8 +2,8 @@
 
 The library API (imported lazily, so that ``import kfcal`` stays light):
 ``calibrate`` and ``simulate`` (:mod:`kfcal.api`), ``load_result`` (:mod:`kfcal.result`),
-``KfcalError`` (the one user-facing error type); a log being written: :mod:`kfcal.follow`
-(``Follower``, ``follow``).
+``KfcalError`` (the one user-facing error type), ``report`` (a unit's certificate,
+:mod:`kfcal.certificate`); a log being written: :mod:`kfcal.follow` (``Follower``, ``follow``).
 """
 from . import aot, blascheck
 from .cachedir import CACHE_ENV, kernel_cache_dir, set_kernel_cache
@@ -15,7 +15,7 @@ blascheck.install()  # numba's start without importing scipy (0.1 s)
 aot.select()  # the kernels built ahead of time, when current: numba is then not imported at all
 
 _LAZY = {"calibrate": "kfcal.api", "simulate": "kfcal.api",
-         "load_result": "kfcal.result", "CalibrationResult": "kfcal.result", "KfcalError": "kfcal.models.errors"}
+         "load_result": "kfcal.result", "report": "kfcal.certificate", "CalibrationResult": "kfcal.result", "KfcalError": "kfcal.models.errors"}
 
 __all__ = ["__version__", "CACHE_ENV", "kernel_cache_dir", *_LAZY]
 

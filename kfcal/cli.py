@@ -1,4 +1,4 @@
-"""The command line: ``kfcal simulate | calibrate | show | apply | export | view | demo | bench``.
+"""The command line: ``kfcal simulate | calibrate | show | apply | export | report | view | demo | bench``.
 
 Arguments in, printing out; the work is the library's.  Exit codes: EXIT_OK, EXIT_ERROR (a one-line
 error on bad input or usage), EXIT_INCOMPLETE (a result was written but does not cover the sequence),
@@ -515,6 +515,18 @@ def _export(a) -> int:
     return 0
 
 
+def _report(a) -> int:
+    from .certificate import report
+
+    c = report(a.result, a.output, a.pdf, a.previous, a.serial, a.site, _targets(a.target))
+    flagged = sum(len(h["flagged"]) for h in c["history"])
+    print(f"wrote {' and '.join(x for x in (a.output, a.pdf) if x)}: the certificate of {a.result}"
+          f"{' (unit ' + c['serial'] + ')' if c['serial'] else ''}, {'trusted' if c['trusted'] else 'NOT TO BE TRUSTED'}"
+          + (f"; {flagged} changes beyond {c['flag_sigma']:g} sigma since {len(c['history'])} earlier calibration(s)"
+             if c["history"] else ""))
+    return 0
+
+
 def _demo(a) -> int:
     """The built-in example: simulate a tumbling log, calibrate it, show it against its truth."""
     d = Path(a.out_dir)
@@ -673,6 +685,17 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", choices=["json", "txt", "h"], help="default: from the output's suffix")
     ex.add_argument("--force", action="store_true", help="export an incomplete or untrusted result anyway")
     ex.set_defaults(func=_export)
+    rp = sub.add_parser("report", help="a unit's calibration certificate: one self-contained HTML file (and a PDF)")
+    rp.add_argument("result")
+    rp.add_argument("-o", "--output", metavar="UNIT.html", help="the certificate, HTML")
+    rp.add_argument("--pdf", metavar="UNIT.pdf", help="the certificate as a PDF (pip install 'kfcal[pdf]')")
+    rp.add_argument("--previous", nargs="+", default=[], metavar="OLD.json",
+                    help="earlier results of the same unit: each parameter's change since each, in sigmas")
+    rp.add_argument("--serial", help="the unit's serial number (default: what the log's preamble says)")
+    rp.add_argument("--site", help="free text: the lab, the room, the operator")
+    rp.add_argument("--target", action="append", metavar="GROUP=VALUE",
+                    help="a group's 1-sigma target (default: the early-stop targets and the run's)")
+    rp.set_defaults(func=_report)
     return p
 
 

@@ -43,9 +43,11 @@ def test_a_project_with_its_own_models_folder_imports_kfcal(tmp_path):
 
 
 LAYERS = ("models", "sequences", "kfcal", "viz")  # each may import only the ones before it
-# the one edge up: the CLI, the application's entry, attaches the optional viewer, lazily (inside the
-# functions of --rerun and `kfcal view`), so that `import kfcal` never loads it
-ALLOWED_UP = {("kfcal.cli", "viz")}
+# the edges up, each lazy (inside a function, checked), so that `import kfcal` never loads viz: the CLI,
+# the application's entry, attaches the optional viewer (--rerun, `kfcal view`); the certificate
+# (`kfcal.report`), whose content kfcal computes, is drawn by kfcal.viz.certificate (matplotlib) inside
+# the call: the library's one entry that renders
+ALLOWED_UP = {("kfcal.cli", "viz"), ("kfcal.certificate", "viz")}
 
 
 def _modules() -> dict:
@@ -90,16 +92,17 @@ def _layer(module: str) -> str | None:
 
 def test_layers_import_only_downward_and_by_the_kfcal_name():
     """models <- sequences <- kfcal <- viz, read from every module's import statements (lazy ones
-    too): no edge up but the CLI's viewer, and no import of the repository's folders by their bare
-    names (installed, they exist only under kfcal)."""
+    too): no edge up but the CLI's viewer and the certificate's renderer, those inside functions, and
+    no import of the repository's folders by their bare names (installed, they exist only under kfcal)."""
     up, bare = [], []
     for mod, f in _modules().items():
-        for name, line, _ in _imports(f, mod):
+        for name, line, top_level in _imports(f, mod):
             where = f"{f.relative_to(REPO)}:{line}"
             if name.split(".")[0] in ("models", "sequences", "viz"):
                 bare.append(f"{where} imports {name}")
             to = _layer(name)
-            if to is not None and LAYERS.index(to) > LAYERS.index(_layer(mod)) and (mod, to) not in ALLOWED_UP:
+            if to is not None and LAYERS.index(to) > LAYERS.index(_layer(mod)) and (
+                    (mod, to) not in ALLOWED_UP or top_level):
                 up.append(f"{where} ({_layer(mod)}) imports {name} ({to})")
     assert not up, up
     assert not bare, bare
