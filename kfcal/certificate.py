@@ -56,9 +56,10 @@ def _previous(path: str) -> tuple[CalibrationResult, dict]:
 
 def unit_serial(result: CalibrationResult, given: str | None = None) -> tuple[str | None, str]:
     """(serial, where it came from): ``given`` (``--serial``), else what the log's preamble says."""
-    if given:
-        return given, "given (--serial)"
     s = result.log.get("serial")
+    if given:
+        return given, "given (--serial)" + (f"; the log's line {s['line']} says {s['serial']!r}"
+                                            if s and s["serial"] != given else "")
     if s:
         return s["serial"], f"from the log, line {s['line']}: {s['text']!r}"
     return None, "not stated (no --serial, and the log's preamble names none)"

@@ -87,7 +87,7 @@ def _residuals(diag: dict):
     return fig
 
 
-def _innovations(diag: dict, outliers: list):
+def _innovations(diag: dict, outliers: list, method: str):
     gates = diag["gates"]
     fig = _figure(11, 3.6)
     ax = fig.subplots()
@@ -108,7 +108,9 @@ def _innovations(diag: dict, outliers: list):
     ax.set_ylabel("NIS / dof (1 expected)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, ncol=3)
-    fig.suptitle("Normalised innovations of the final pass" + ("" if gates["applied"] else
+    fig.suptitle("Normalised innovations of the filter's final pass" + (
+        " (the batch solver starts from it; its residuals are in the health checks)" if method == "batch" else "")
+                 + ("" if gates["applied"] else
                                                                " (this model runs ungated)")
                  + (", x: left out" if outliers else ""), fontsize=10)
     return fig
@@ -195,7 +197,7 @@ def pictures(c: dict) -> list[tuple[str, str, str]]:
         if diag:
             out.append(("residuals", "Residuals of every rest, against time and position", _png(_residuals(diag))))
             out.append(("innovations", "Normalised innovations with their gate",
-                        _png(_innovations(diag, c.get("outliers", [])))))
+                        _png(_innovations(diag, c["outliers"], c["method"]))))
             if diag["convergence"]["sigma"]:
                 out.append(("convergence", "Sigma / target per group", _png(_convergence(diag, c["parameters"]))))
             if diag["rest_noise"]:

@@ -15,6 +15,13 @@
 Needs Debian's chromium (``apt-get install chromium``) and npm's
 playwright-core (``npm install playwright-core`` in a folder on NODE_PATH),
 and the viewer's default ports (web 9090, gRPC 9876) free.
+
+    python -m kfcal.viz.screenshot certificate [OUT_DIR]
+
+3. The certificate (OUT_DIR/certificate.png): the demo setting written as the vendor's unit writes it
+   (its banner states the serial; a warming unit's temperature column), calibrated twice (two logs of
+   the same unit), ``kfcal report`` of the second with ``--previous`` the first, the whole page
+   photographed by plain headless Chromium (a static page: no playwright, no ports).
 """
 from __future__ import annotations
 
@@ -146,8 +153,48 @@ def replay_tabs(work: Path, out: Path) -> None:
             _stop(v)
 
 
+CERT_WIDTH, CERT_SCALE = 1150, 0.6  # the page's width, px, and the picture's scale (a moderate file)
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--hide-scrollbars")
+
+
+def certificate_page(work: Path, out: Path) -> None:
+    """Two calibrations of one unit and the second's certificate with its history, photographed."""
+    import matplotlib.image as mpimg  # numpy arrays of the screenshot, to trim the empty page below
+
+    from kfcal.api import simulate
+    from kfcal.sequences.simulate import EXAMPLE_FORMATS, SimConfig, write_unit_log
+
+    results = []
+    for k, seed in enumerate((2, 1)):  # the earlier calibration, then this one
+        d = work / f"cal{k}"
+        log, _, _ = simulate(d, config=SimConfig(seed=seed, temperature_c=(24.0, 31.0, 600.0)))
+        write_unit_log(d / "unit.csv", log, "vendor")
+        (d / "vendor.toml").write_text(EXAMPLE_FORMATS["vendor"])
+        results.append(d / "result.json")
+        subprocess.run(_cli("calibrate", d / "unit.csv", "--sequence", d / "sequence.toml", "--log-format",
+                            d / "vendor.toml", "-o", results[-1], "--quiet"), check=True)
+    page = work / "unit.html"
+    subprocess.run(_cli("report", results[1], "-o", page, "--previous", results[0], "--site",
+                        "Lab 2, slab B (surveyed 2026-11-02), operator J. Doe"), check=True)
+    shot, tall = work / "page.png", 9000
+    subprocess.run(["chromium", *CHROMIUM_FLAGS, f"--user-data-dir={work / 'profile'}",
+                    f"--force-device-scale-factor={CERT_SCALE}", f"--screenshot={shot}",
+                    f"--window-size={CERT_WIDTH},{tall}", page.as_uri()], check=True, capture_output=True, timeout=120)
+    img = mpimg.imread(shot)
+    rows = (img[..., :3] < 0.99).any(axis=(1, 2)).nonzero()[0]
+    mpimg.imsave(out, img[:rows[-1] + 20, :, :3], metadata={"Software": None})
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["certificate"]:
+        out = Path(argv[1] if len(argv) > 1 else "viz") / "certificate.png"
+        with tempfile.TemporaryDirectory(prefix="kfcal-cert-") as d:
+            certificate_page(Path(d), out)
+        print(f"wrote {out}")
+        return 0
     out = Path(argv[0] if argv else "viz")
     busy = [p for p in (WEB_PORT, GRPC_PORT) if not _free(p)]
     if busy:

@@ -397,7 +397,8 @@ class Follower:
         of.replay_first = True
         plan = Plan(events=of.events, spikes=self.spikes, reanchored=self.reanchored,
                     unused_samples=unused_samples(log, intervals))
-        prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise),
+        prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise,
+                                      early_stop=seq.early_stop, log_format=seq.log_format),
                         intervals, plan, of.noise, noise_terms=dict(self.noise_done))
         info = {"stop_reason": self.stop_reason, "positions_done": len(intervals),
                 "positions_total": len(seq.positions), "t_end": float(log.t[-1]),
