@@ -14,7 +14,6 @@ and every other command never load matplotlib.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,7 @@ from kfcal.models.errors import KfcalError
 from .compensate import refusal
 from .export import export_data
 from .health import DOF, HEALTH_NIS_RATIO, HEALTH_SIGMAS, HEALTH_WINDOW, HEALTH_WINDOW_RATIO
-from .result import CalibrationResult, load_result
+from .result import CalibrationResult, load_result, read_result_json
 
 K_COVERAGE = 2.0  # expanded uncertainty U = k sigma, as calibration certificates state it (about 95 %)
 HISTORY_FLAG_SIGMA = 3.0  # a change beyond this many sigmas of the change is flagged (aged, or knocked)
@@ -35,23 +34,15 @@ def _sha256(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _previous(path: str) -> tuple[CalibrationResult, dict]:
-    """A previous result and its raw JSON, with the one-line error of a file that is not one."""
-    p = Path(path)
-    try:
-        raw = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise KfcalError("no such file", path=str(p)) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise KfcalError(f"cannot read a result: {e}", path=str(p)) from None
+def _previous(path: str) -> CalibrationResult:
+    """A previous result, with the one-line error of a file that is not one or of another layout."""
+    raw = read_result_json(path)
     names = list(raw.get("parameters", {})) if isinstance(raw, dict) else []
-    if raw.get("format") == "kfcal-result" and sorted(names) != sorted(params.NAMES):
+    if isinstance(raw, dict) and raw.get("format") == "kfcal-result" and sorted(names) != sorted(params.NAMES):
         extra, missing = sorted(set(names) - set(params.NAMES)), sorted(set(params.NAMES) - set(names))
-        raise KfcalError("a result of another parameter layout, not comparable ("
-                         + "; ".join(x for x in (f"extra {', '.join(extra)}" if extra else "",
-                                                 f"missing {', '.join(missing)}" if missing else "") if x) + ")",
-                         path=str(p))
-    return CalibrationResult.from_json(raw, str(p)), raw
+        why = [f"extra {', '.join(extra)}"] * bool(extra) + [f"missing {', '.join(missing)}"] * bool(missing)
+        raise KfcalError(f"a result of another parameter layout, not comparable ({'; '.join(why)})", path=str(path))
+    return CalibrationResult.from_json(raw, str(path))
 
 
 def unit_serial(result: CalibrationResult, given: str | None = None) -> tuple[str | None, str]:
@@ -154,7 +145,7 @@ def history(result: CalibrationResult, serial: str | None, previous: list[str]) 
     or unit (serials, where both state one)."""
     out = []
     for path in previous:
-        old, _ = _previous(path)
+        old = _previous(path)
         if old.model != result.model:
             raise KfcalError(f"a result of the {old.model} model, not {result.model}: a unit's history compares "
                              "calibrations of one model", path=path)

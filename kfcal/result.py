@@ -138,15 +138,19 @@ class CalibrationResult:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
 
 
-def load_result(path: str | Path) -> CalibrationResult:
+def read_result_json(path: str | Path) -> dict:
+    """A result file's JSON as it is (before :meth:`CalibrationResult.from_json` checks it)."""
     p = Path(path)
     try:
-        d = json.loads(p.read_text(encoding="utf-8"))
+        return json.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise KfcalError("no such file", path=str(p)) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise KfcalError(f"cannot read a result: {e}", path=str(p)) from None
-    return CalibrationResult.from_json(d, str(p))
+
+
+def load_result(path: str | Path) -> CalibrationResult:
+    return CalibrationResult.from_json(read_result_json(path), str(path))
 
 
 def load_truth(path: str | Path) -> np.ndarray:
