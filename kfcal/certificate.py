@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from kfcal.models import params
 from kfcal.models.errors import KfcalError
 
 from .compensate import refusal
@@ -34,12 +33,13 @@ def _sha256(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _previous(path: str) -> CalibrationResult:
-    """A previous result, with the one-line error of a file that is not one or of another layout."""
+def _previous(path: str, names: tuple) -> CalibrationResult:
+    """A previous result, with the one-line error of a file that is not one, or not of the parameters
+    ``names`` (another model's layout: another fixture, other error terms)."""
     raw = read_result_json(path)
-    names = list(raw.get("parameters", {})) if isinstance(raw, dict) else []
-    if isinstance(raw, dict) and raw.get("format") == "kfcal-result" and sorted(names) != sorted(params.NAMES):
-        extra, missing = sorted(set(names) - set(params.NAMES)), sorted(set(params.NAMES) - set(names))
+    theirs = list(raw.get("parameters", {})) if isinstance(raw, dict) else []
+    if isinstance(raw, dict) and raw.get("format") == "kfcal-result" and set(theirs) != set(names):
+        extra, missing = sorted(set(theirs) - set(names)), sorted(set(names) - set(theirs))
         why = [f"extra {', '.join(extra)}"] * bool(extra) + [f"missing {', '.join(missing)}"] * bool(missing)
         raise KfcalError(f"a result of another parameter layout, not comparable ({'; '.join(why)})", path=str(path))
     return CalibrationResult.from_json(raw, str(path))
@@ -67,22 +67,23 @@ def targets_in_force(result: CalibrationResult, overrides: dict | None = None) -
 def parameter_rows(result: CalibrationResult, targets: dict) -> list[dict]:
     from .follow.earlystop import EarlyStop
 
-    tgt = EarlyStop(dict(targets)).state_targets()  # per state, the rule's exclusions (dgamma0) untargeted
+    ps = result.pset
+    tgt = EarlyStop(dict(targets), pset=ps).state_targets()  # per state, the rule's exclusions (dgamma0) untargeted
     sig = result.sigma
     rows = []
-    for i, (n, u) in enumerate(zip(params.NAMES, params.UNITS)):
+    for i, (n, u) in enumerate(zip(ps.names, ps.units)):
         held = sig[i] == 0.0
         t = None if np.isnan(tgt[i]) else float(tgt[i])
-        rows.append({"name": n, "group": params.GROUP_OF[n], "unit": u, "value": float(result.values[i]),
+        rows.append({"name": n, "group": ps.group_of[n], "unit": u, "value": float(result.values[i]),
                      "sigma": float(sig[i]), "expanded": float(K_COVERAGE * sig[i]), "target": t,
                      "met": None if (t is None or held) else bool(sig[i] <= t), "held": bool(held),
                      "weak": n in result.weak})
     return rows
 
 
-def group_rows(rows: list[dict]) -> list[dict]:
+def group_rows(rows: list[dict], pset) -> list[dict]:
     out = []
-    for g in params.GROUPS:
+    for g in pset.groups:
         rs = [r for r in rows if r["group"] == g.key]
         judged = [r for r in rs if r["met"] is not None]
         worst = max(judged or rs, key=lambda r: r["sigma"])  # among the targeted states (not dgamma0)
@@ -145,7 +146,7 @@ def history(result: CalibrationResult, serial: str | None, previous: list[str]) 
     or unit (serials, where both state one)."""
     out = []
     for path in previous:
-        old = _previous(path)
+        old = _previous(path, result.pset.names)
         if old.model != result.model:
             raise KfcalError(f"a result of the {old.model} model, not {result.model}: a unit's history compares "
                              "calibrations of one model", path=path)
@@ -157,12 +158,13 @@ def history(result: CalibrationResult, serial: str | None, previous: list[str]) 
         shared = set(result.prior.get("groups", [])) if result.prior and result.prior.get("sha256") == sha else set()
         s_new, s_old = result.sigma, old.sigma
         rows = []
-        for i, n in enumerate(params.NAMES):
-            d = float(result.values[i] - old.values[i])
-            s = float(np.hypot(s_new[i], s_old[i]))
-            dependent = params.GROUP_OF[n] in shared
+        ps, j = result.pset, [old.pset.index[n] for n in result.pset.names]  # the same names, in this one's order
+        for i, n in enumerate(ps.names):
+            d = float(result.values[i] - old.values[j[i]])
+            s = float(np.hypot(s_new[i], s_old[j[i]]))
+            dependent = ps.group_of[n] in shared
             z = None if (s == 0.0 or dependent) else d / s
-            rows.append({"name": n, "unit": params.UNITS[i], "change": d, "sigma_change": s, "z": z,
+            rows.append({"name": n, "unit": ps.units[i], "change": d, "sigma_change": s, "z": z,
                          "flagged": z is not None and abs(z) > HISTORY_FLAG_SIGMA, "from_prior": dependent})
         out.append({"path": str(path), "sha256": sha, "created_utc": old.created_utc, "serial": old_serial,
                     "method": old.method, "trusted": old.trusted, "rows": rows,
@@ -188,7 +190,7 @@ def certificate(result: CalibrationResult, result_path: str | None = None, previ
         "model": result.model, "method": result.method, "scheme": result.scheme,
         "positions": len(result.positions), "site": result.site, "kfcal_version": result.kfcal_version,
         "complete": result.complete, "trusted": result.trusted, "assessed": bool(result.health),
-        "noise": result.noise, "k": K_COVERAGE, "parameters": rows, "groups": group_rows(rows),
+        "noise": result.noise, "k": K_COVERAGE, "parameters": rows, "groups": group_rows(rows, result.pset),
         "health": health_rows(result), "problems": [p["message"] for p in result.health.get("problems", [])],
         "warnings": list(result.warnings), "matrices": export_data(result), "export_refusal": refusal(result),
         "history": history(result, ser, list(previous)), "flag_sigma": HISTORY_FLAG_SIGMA,

@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from kfcal.models import params
-from kfcal.models.contact import position_attitude
 from kfcal.models.earth import omega_ie_n
-from kfcal.models.sensors import forward
 
 from . import chi2
+from .events import Model, RestBlock
 from .filter import GATE_PROBABILITY
 from .plan import fit_terms, noise_terms
 
@@ -19,24 +18,23 @@ def diagnostics(prep, theta, stats, model: str) -> dict:
     the final estimate (``rests``), the live 1-sigma after each position (``convergence``), the final
     pass's normalised innovations (``nis``) and the gates they were held to (``gates``), and each
     rest's own noise (``rest_noise``)."""
-    site = prep.seq.site
-    g_n = np.array([0.0, 0.0, site.gravity_mps2])
-    w_ie = omega_ie_n(site.latitude_rad)
+    site, layout = prep.seq.site, prep.layout
+    fixture = prep.seq.fixture(layout.params)
+    model_ = Model(layout, fixture, np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
     left_out = stats.outliers.blocks if stats is not None else set()
     rests = []
-    for ev in prep.plan.events:
-        if ev[0] != "static":
+    for blk in prep.plan.events:
+        if not isinstance(blk, RestBlock):
             continue
-        blk = ev[1]
-        # the attitude the contact geometry gives at the final estimate: a badly seated position shows
-        # as an offset of all its blocks, noise as their scatter about it
-        C_b_n = position_attitude(theta, site.heading_rad, *prep.seq.positions[blk.position])
+        # the attitude the fixture gives at the final estimate: a badly seated position shows as an
+        # offset of all its blocks, noise as their scatter about it
+        C_b_n = fixture.attitude(theta, fixture.positions[blk.position])
         T = blk.n * prep.log.dt
         var_a, var_g = prep.noise.rest_var(T)
+        m = blk.measurement(model_, C_b_n, theta, var_a, var_g)  # the filter's own rest measurement
+        r = m.z - m.linearize()[0]  # ug and deg/h
         rests.append({"position": blk.position + 1, "t_end": float(blk.t_end), "duration_s": float(T),
-                      "accel_ug": ((blk.accel_mean - forward(theta, "accel", C_b_n.T @ g_n)) / params.UG).tolist(),
-                      "gyro_deg_h": ((blk.gyro_mean - forward(theta, "gyro", C_b_n.T @ w_ie))
-                                     / params.DEG_PER_H).tolist(),
+                      "accel_ug": r[:3].tolist(), "gyro_deg_h": r[3:].tolist(),
                       "accel_sigma_ug": (np.sqrt(var_a) / params.UG).tolist(),
                       "gyro_sigma_deg_h": (np.sqrt(var_g) / params.DEG_PER_H).tolist(),
                       **({"outlier": True} if blk.i0 in left_out else {})})

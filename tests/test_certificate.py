@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from kfcal.api import simulate
-from kfcal.models import params
 from kfcal.sequences.simulate import EXAMPLE_FORMATS, SimConfig, write_unit_log
 
 from conftest import one_line_error, run_cli
@@ -69,7 +68,7 @@ def test_certificate_holds_every_item_and_is_deterministic(unit):
     assert f"{t['min']:.2f} to {t['max']:.2f} degC" in html and 23.9 <= t["min"] < t["max"] <= 30.1  # the warm-up, read with 0.02 degC noise
     assert "filter (the sequential filter), hexahedron model" in html
     # every parameter: its 1 sigma, U = 2 sigma, its target met or not (from the result's own sigmas)
-    for n in params.NAMES:
+    for n in r["parameters"]:
         p = r["parameters"][n]
         unit_, value, sigma, expanded, target, met = _cells(html, n)[:6]
         assert unit_ == p["unit"]
@@ -114,8 +113,8 @@ def test_diagnostics_agree_with_the_simulator(unit):
     vrw = np.median([x["accel_white_vrw_ug_rthz"] for x in g["rest_noise"]], axis=0)
     assert np.allclose(arw, ARW, rtol=0.15) and np.allclose(vrw, VRW, rtol=0.15), (arw, vrw)
     conv = np.array(g["convergence"]["sigma"])
-    sig = np.array([r["parameters"][n]["sigma"] for n in params.NAMES])
-    seen = [n not in r["weakly_observable"] for n in params.NAMES]  # dgamma0: the Earth rate alone sees it
+    sig = np.array([r["parameters"][n]["sigma"] for n in r["parameters"]])
+    seen = [n not in r["weakly_observable"] for n in r["parameters"]]  # dgamma0: the Earth rate alone sees it
     assert conv.shape == (24, 36) and np.all(conv[0][seen] > 10 * conv[-1][seen])
     assert np.allclose(conv[-1], sig, rtol=0.05)  # the live pass's last sigma; the final passes relinearise
     assert {k for k in g["nis"]} == {"accel", "gyro", "contact"} and len(g["nis"]["accel"]) == 24
@@ -135,7 +134,7 @@ def test_history_in_sigmas_of_the_change(unit):
     total = 0
     for sec, old in zip(sections, (r2, knocked)):
         flagged = []
-        for n in params.NAMES:
+        for n in r1["parameters"]:
             a, b = r1["parameters"][n], old["parameters"][n]
             s = np.hypot(a["sigma"], b["sigma"])
             z = (a["value"] - b["value"]) / s

@@ -12,7 +12,6 @@ from html import escape
 
 import numpy as np
 
-from kfcal.models import params
 from kfcal.models.errors import KfcalError
 from kfcal.sequences.writer import atomic_open
 
@@ -116,21 +115,21 @@ def _innovations(diag: dict, outliers: list, method: str):
     return fig
 
 
-def _convergence(diag: dict, rows: list):
+def _convergence(diag: dict, rows: list, groups: list):
     conv = diag["convergence"]
     fig = _figure(11, 3.8)
     ax = fig.subplots()
     t, s = np.array(conv["t_end"]), np.array(conv["sigma"])
-    tgt = np.array([np.nan if r["target"] is None or r["held"] else r["target"] for r in rows])
     import matplotlib as mpl
 
     cmap = mpl.colormaps["tab10"]
-    for k, g in enumerate(params.GROUPS):
-        idx = [params.INDEX[n] for n in g.names if np.isfinite(tgt[params.INDEX[n]])]
+    for k, g in enumerate(groups):
+        idx = [i for i, r in enumerate(rows) if r["group"] == g["key"] and r["met"] is not None]
         if not idx or not len(t):
             continue
-        ratio = np.max(s[:, idx] / tgt[idx], axis=1)  # the group is met when its worst state is
-        ax.semilogy(t, ratio, "o-", ms=2.5, lw=1, color=cmap(k % 10), label=g.title)
+        tgt = np.array([rows[i]["target"] for i in idx])
+        ratio = np.max(s[:, idx] / tgt, axis=1)  # the group is met when its worst state is
+        ax.semilogy(t, ratio, "o-", ms=2.5, lw=1, color=cmap(k % 10), label=g["title"])
     ax.axhline(1.0, color="k", lw=1.2, label="at target")
     ax.set_xlabel("log time at each position's end, s")
     ax.set_ylabel("largest sigma / target of the group")
@@ -199,7 +198,7 @@ def pictures(c: dict) -> list[tuple[str, str, str]]:
             out.append(("innovations", "Normalised innovations with their gate",
                         _png(_innovations(diag, c["outliers"], c["method"]))))
             if diag["convergence"]["sigma"]:
-                out.append(("convergence", "Sigma / target per group", _png(_convergence(diag, c["parameters"]))))
+                out.append(("convergence", "Sigma / target per group", _png(_convergence(diag, c["parameters"], c["groups"]))))
             if diag["rest_noise"]:
                 out.append(("noise", "The rests' noise against the model's", _png(_noise(diag, c["noise"]))))
         tr = c["log"]["temperature_degC"]
