@@ -14,8 +14,8 @@ set_kernel_cache()  # before numba is first imported: every module with kernels 
 blascheck.install()  # numba's start without importing scipy (0.1 s)
 aot.select()  # the kernels built ahead of time, when current: numba is then not imported at all
 
-_LAZY = {"calibrate": "kfcal.api", "simulate": "kfcal.api",
-         "load_result": "kfcal.result", "report": "kfcal.certificate", "CalibrationResult": "kfcal.result", "KfcalError": "kfcal.models.errors"}
+_LAZY = {"calibrate": "kfcal.api", "simulate": "kfcal.api", "report": "kfcal.certificate",
+         "load_result": "kfcal.result", "CalibrationResult": "kfcal.result", "KfcalError": "kfcal.models.errors"}
 
 __all__ = ["__version__", "CACHE_ENV", "kernel_cache_dir", *_LAZY]
 

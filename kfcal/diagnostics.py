@@ -22,17 +22,18 @@ def diagnostics(prep, theta, stats, model: str) -> dict:
     fixture = prep.seq.fixture(layout.params)
     model_ = Model(layout, fixture, np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
     left_out = stats.outliers.blocks if stats is not None else set()
-    rests = []
+    rests, h = [], {}
     for blk in prep.plan.events:
         if not isinstance(blk, RestBlock):
             continue
         # the attitude the fixture gives at the final estimate: a badly seated position shows as an
         # offset of all its blocks, noise as their scatter about it
-        C_b_n = fixture.attitude(theta, fixture.positions[blk.position])
         T = blk.n * prep.log.dt
         var_a, var_g = prep.noise.rest_var(T)
-        m = blk.measurement(model_, C_b_n, theta, var_a, var_g)  # the filter's own rest measurement
-        r = m.z - m.linearize()[0]  # ug and deg/h
+        if blk.position not in h:  # the model's output at a position (the filter's own measurement): one for its blocks
+            C_b_n = fixture.attitude(theta, fixture.positions[blk.position])
+            h[blk.position] = blk.measurement(model_, C_b_n, theta, var_a, var_g).linearize()[0]
+        r = np.concatenate([blk.accel_mean / params.UG, blk.gyro_mean / params.DEG_PER_H]) - h[blk.position]
         rests.append({"position": blk.position + 1, "t_end": float(blk.t_end), "duration_s": float(T),
                       "accel_ug": r[:3].tolist(), "gyro_deg_h": r[3:].tolist(),
                       "accel_sigma_ug": (np.sqrt(var_a) / params.UG).tolist(),
@@ -57,7 +58,7 @@ def rest_noise(prep) -> list:
     of them (:func:`kfcal.plan.estimate_noise`): a rest noisier than the others (a truck passing, a
     warming unit) stands out.  Rests too short for the fit are left out."""
     out = []
-    kept = getattr(prep, "noise_terms", {})  # a followed log's rests whose samples were given back
+    kept = getattr(prep, "noise_terms", {})  # the noise estimate's (a followed log gave back their samples)
     for p, iv in enumerate(prep.intervals):
         t = kept.get(p)
         t = noise_terms(prep.log, iv) if t is None else t

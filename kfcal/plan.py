@@ -256,14 +256,17 @@ def fit_terms(t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return white, s_e2
 
 
-def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = None):
+def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = None, each: list | None = None):
     """The rests' noise (see NOISE_BLOCK_S): per channel the white density N^2 and the bounded part s^2,
     fitted to the rests' periodograms, robust to spikes.  Returns (gyro density rad^2/s, accel density
     (m/s^2)^2/s, detail): the densities the filter uses are N^2 + 2 s^2 / T for the mean rest length T
     (its rest updates have R = density / T, which then holds for a whole rest; the quantization's and
     dither's share is reported in ``detail``).  ``terms``: :func:`noise_terms` of rests no longer in
-    memory."""
-    t = sum((noise_terms(log, iv) for iv in intervals), np.zeros(_TERMS_SHAPE))
+    memory; ``each``: a list given to receive the :func:`noise_terms` of each of ``intervals``."""
+    mine = [noise_terms(log, iv) for iv in intervals]
+    if each is not None:
+        each.extend(mine)
+    t = sum(mine, np.zeros(_TERMS_SHAPE))
     t = t + sum(terms or [], np.zeros(_TERMS_SHAPE))
     rests, t_ref = t[-1, 1], t[-1, 0] / max(t[-1, 1], 1.0)
     cnt = t[:-1, 7]

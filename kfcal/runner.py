@@ -50,7 +50,7 @@ class Prepared:
     plan: object
     noise: Noise
     sigma_history: list = field(default_factory=list)  # the filter's 1-sigma after each position (its live pass)
-    noise_terms: dict = field(default_factory=dict)  # position -> noise_terms of a rest whose samples were given back
+    noise_terms: dict = field(default_factory=dict)  # position -> its rest's kfcal.plan.noise_terms (the estimate's)
 
     @property
     def layout(self):
@@ -102,7 +102,9 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         seq = replace(seq, positions=identify_positions(log, seq, intervals, chain=chain), scheme="auto")
     match_positions(log, seq, intervals, chain=chain)
     plan = build_plan(log, intervals, block_length(log, opts))
-    return Prepared(log, seq, intervals, plan, noise_for(log, intervals, seq))
+    each: list = []
+    noise = noise_for(log, intervals, seq, each=each)
+    return Prepared(log, seq, intervals, plan, noise, noise_terms=dict(enumerate(each)))
 
 
 def block_length(log, opts: Options) -> float:
@@ -111,10 +113,10 @@ def block_length(log, opts: Options) -> float:
     return max(opts.block_s, opts.block_samples * log.dt)
 
 
-def noise_for(log, intervals, seq, terms=None) -> Noise:
+def noise_for(log, intervals, seq, terms=None, each=None) -> Noise:
     """The noise levels: the sequence file's where it gives them, else estimated from the rests
-    (``terms``: see :func:`kfcal.plan.estimate_noise`)."""
-    gyro_psd, accel_psd, detail = estimate_noise(log, intervals, terms=terms)
+    (``terms``, ``each``: see :func:`kfcal.plan.estimate_noise`)."""
+    gyro_psd, accel_psd, detail = estimate_noise(log, intervals, terms=terms, each=each)
     nz = seq.noise
     out = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0),
                 placement_source="given" if "placement_arcsec" in nz else "floor", detail=detail)

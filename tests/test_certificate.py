@@ -65,7 +65,8 @@ def test_certificate_holds_every_item_and_is_deterministic(unit):
     assert r["created_utc"] in html and "Lab 2 &lt;north&gt;, room 14" in html
     assert f"duration {r['log']['duration_s']:.1f} s" in html
     t = r["log"]["temperature_degC"]
-    assert f"{t['min']:.2f} to {t['max']:.2f} degC" in html and 23.9 <= t["min"] < t["max"] <= 30.1  # the warm-up, read with 0.02 degC noise
+    assert f"{t['min']:.2f} to {t['max']:.2f} degC" in html
+    assert 23.9 <= t["min"] < t["max"] <= 30.1  # the simulator's warm-up from 24 to 30 degC, read with 0.02 degC noise
     assert "filter (the sequential filter), hexahedron model" in html
     # every parameter: its 1 sigma, U = 2 sigma, its target met or not (from the result's own sigmas)
     for n in r["parameters"]:
@@ -81,7 +82,8 @@ def test_certificate_holds_every_item_and_is_deterministic(unit):
             assert met == ("met" if p["sigma"] <= float(target) else "not met")
     # the health checks with what they measured
     for kind, v in r["innovations"].items():
-        assert _cells(html, f"filter: mean NIS of the {kind} updates")[0] == f"{v['mean_nis']:.3g} over {v['count']} updates"
+        shown = _cells(html, f"filter: mean NIS of the {kind} updates")[0]
+        assert shown == f"{v['mean_nis']:.3g} over {v['count']} updates"
     assert "TRUSTED: complete, and every health check passed" in html and r["health"]["trusted"]
     # the matrices: exactly kfcal export's
     run_cli("export", d / "r1.json", "-o", d / "cal.json")
@@ -202,5 +204,21 @@ def test_result_version_3_round_trip_and_a_version_2_file(unit, tmp_path):
     html = (tmp_path / "v2.html").read_text()
     assert c["date"] == "" and "not recorded" in html and "holds no diagnostics" in html
     assert re.findall(r'<img id="(\w+)"', html) == ["temperature"]
-    code = "import kfcal, sys; kfcal.report; print(sorted(m for m in sys.modules if m.startswith(('matplotlib', 'kfcal.viz'))))"
+    code = ("import kfcal, sys; kfcal.report; "
+            "print(sorted(m for m in sys.modules if m.startswith(('matplotlib', 'kfcal.viz'))))")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "[]"
+
+
+def test_an_untrusted_result_says_why(unit):
+    """The traditional model on a real (simulated) cube: its health checks fail with what they measured,
+    and the page carries export's refusal (the content alone: no drawing)."""
+    from kfcal.certificate import certificate
+    from kfcal.result import load_result
+
+    res = load_result(unit / "trad.json")
+    c = certificate(res, str(unit / "trad.json"))
+    assert not c["trusted"] and c["problems"] == [p["message"] for p in res.health["problems"]]
+    bad = {h["check"] for h in c["health"] if h["status"] == "problem"}
+    assert {f"filter: mean NIS of the {k} updates" for k in res.innovations
+            if res.innovations[k]["mean_nis"] > 4.5} <= bad and bad
+    assert "traditional" in c["export_refusal"]

@@ -198,7 +198,8 @@ def pictures(c: dict) -> list[tuple[str, str, str]]:
             out.append(("innovations", "Normalised innovations with their gate",
                         _png(_innovations(diag, c["outliers"], c["method"]))))
             if diag["convergence"]["sigma"]:
-                out.append(("convergence", "Sigma / target per group", _png(_convergence(diag, c["parameters"], c["groups"]))))
+                out.append(("convergence", "Sigma / target per group",
+                            _png(_convergence(diag, c["parameters"], c["groups"]))))
             if diag["rest_noise"]:
                 out.append(("noise", "The rests' noise against the model's", _png(_noise(diag, c["noise"]))))
         tr = c["log"]["temperature_degC"]
@@ -262,8 +263,8 @@ def render_html(c: dict) -> str:
     parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>Calibration certificate "
              f"{e(c['serial'] or '')}</title><style>{CSS}</style></head><body>",
              f"<h1>Calibration certificate{(' of unit ' + e(c['serial'])) if c['serial'] else ''}</h1>",
-             '<p class="note">kfcal: strapdown INS calibration by tumbling a hexahedron (36 parameters; frames, '
-             'names and units as in kfcal\'s conventions)</p>',
+             f'<p class="note">kfcal: strapdown INS calibration by tumbling a hexahedron ({len(c["parameters"])} '
+             'parameters; frames, names and units as in kfcal\'s conventions)</p>',
              f'<div class="verdict {"ok" if trusted else "bad"}">{e(verdict)}</div>',
              "<h2>Unit and log</h2>", _table(None, [(f"<b>{k}</b>", v) for k, v in ident])]
     # parameters
@@ -280,12 +281,12 @@ def render_html(c: dict) -> str:
                       "note"], rows, numeric=(2, 3, 4, 5))]
     grows = [(e(g["title"]), e(g["unit"]), _f(g["target"], "g"), f"{g['largest_sigma']:.4g} ({e(g['largest'])})",
               _mark(g["met"]) + (f" ({e(', '.join(g['not_met']))})" if g["not_met"] else "")) for g in c["groups"]]
-    parts += ["<h3>Targets per group</h3>", _table(["group", "unit", "target", "largest targeted 1 sigma", "status"], grows,
-                                                   numeric=(2,))]
+    parts += ["<h3>Targets per group</h3>",
+              _table(["group", "unit", "target", "largest targeted 1 sigma", "status"], grows, numeric=(2,))]
     # health
     cls = {"ok": "ok", "problem": "bad", "info": "info"}
-    hrows = [(e(h["check"]), e(h["measured"]), e(h["accepted"]), f'<span class="{cls[h["status"]]}">{h["status"]}</span>')
-             for h in c["health"]]
+    hrows = [(e(h["check"]), e(h["measured"]), e(h["accepted"]),
+              f'<span class="{cls[h["status"]]}">{h["status"]}</span>') for h in c["health"]]
     parts += ["<h2>Health checks</h2>", _table(["check", "measured", "accepted", "status"], hrows)]
     if c["warnings"]:
         parts += ["<h3>Notes of the run</h3><ul>" + "".join(f"<li>{e(w)}</li>" for w in c["warnings"]) + "</ul>"]

@@ -393,14 +393,14 @@ class Follower:
         log.pauses = list(self.pauses)
         # the final passes with the noise of all rests (the batch run's), as a whole file would give
         of.log = log
-        of.noise = noise_for(log, [iv for p, iv in enumerate(intervals) if p not in self.noise_done], seq,
-                             list(self.noise_done.values()))
+        held, each = [p for p in range(len(intervals)) if p not in self.noise_done], []
+        of.noise = noise_for(log, [intervals[p] for p in held], seq, list(self.noise_done.values()), each=each)
         of.replay_first = True
         plan = Plan(events=of.events, spikes=self.spikes, reanchored=self.reanchored,
                     unused_samples=unused_samples(log, intervals))
         prep = Prepared(log, Sequence(seq.site, list(seq.positions[:len(intervals)]), seq.scheme, seq.noise,
                                       early_stop=seq.early_stop, log_format=seq.log_format),
-                        intervals, plan, of.noise, noise_terms=dict(self.noise_done))
+                        intervals, plan, of.noise, noise_terms={**self.noise_done, **dict(zip(held, each))})
         info = {"stop_reason": self.stop_reason, "positions_done": len(intervals),
                 "positions_total": len(seq.positions), "t_end": float(log.t[-1]),
                 "filter_seconds_per_position_median": float(np.median(self.latencies)) if self.latencies else None,
