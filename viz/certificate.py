@@ -31,7 +31,6 @@ th { background: #eee; text-align: left; } td.n { text-align: right; font-family
 .verdict { font-size: 15px; padding: 6px 10px; border: 2px solid; display: inline-block; margin: 6px 0; }
 .verdict.ok { border-color: #176b17; } .verdict.bad { border-color: #b00; }
 img { max-width: 100%; display: block; margin: 4px 0 10px 0; } .note { color: #444; font-size: 12px; }
-pre { font-size: 11px; }
 @page { size: A4; margin: 14mm; }
 @media print { body { max-width: none; margin: 0; } h2 { page-break-after: avoid; } img { page-break-inside: avoid; } }
 """
@@ -90,7 +89,7 @@ def _innovations(diag: dict, outliers: list, method: str):
     gates = diag["gates"]
     fig = _figure(11, 3.6)
     ax = fig.subplots()
-    for k, (kind, c) in enumerate((("accel", COLORS[0]), ("gyro", COLORS[1]), ("contact", COLORS[2]))):
+    for kind, c in zip(("accel", "gyro", "contact"), COLORS):
         v = [(t, n) for t, n in diag["nis"].get(kind, []) if t is not None]
         if v:
             t, n = np.array(v).T
@@ -146,18 +145,16 @@ def _noise(diag: dict, noise: dict):
     axs = fig.subplots(1, 2)
     pos = np.array([r["position"] for r in rn], float)
     est = noise.get("estimate", {})
-    for ax, key, used_key, white_key, unit, what in (
-            (axs[0], "accel_white_vrw_ug_rthz", "accel_vrw_ug_rthz", "accel_white_vrw_ug_rthz", "ug/sqrt(Hz)",
-             "accelerometer white noise"),
-            (axs[1], "gyro_white_arw_deg_rth", "gyro_arw_deg_rth", "gyro_white_arw_deg_rth", "deg/sqrt(h)",
-             "gyro white noise")):
+    for ax, key, used_key, unit, what in (
+            (axs[0], "accel_white_vrw_ug_rthz", "accel_vrw_ug_rthz", "ug/sqrt(Hz)", "accelerometer white noise"),
+            (axs[1], "gyro_white_arw_deg_rth", "gyro_arw_deg_rth", "deg/sqrt(h)", "gyro white noise")):
         v = np.array([r[key] for r in rn])
         for i in range(3):
             if len(v):
                 ax.plot(pos + (i - 1) * 0.18, v[:, i], "o", ms=3, color=COLORS[i], label=f"rest, {AXES[i]}")
             ax.axhline(noise[used_key][i], color=COLORS[i], lw=1.2, label=f"model, {AXES[i]}")
-            if white_key in est:
-                ax.axhline(est[white_key][i], color=COLORS[i], lw=0.8, ls=":")
+            if key in est:  # the run's estimate names its white part as the rests' records do
+                ax.axhline(est[key][i], color=COLORS[i], lw=0.8, ls=":")
         ax.set_xlabel("position")
         ax.set_ylabel(f"{what}, {unit}")
         ax.grid(alpha=0.3)
