@@ -23,6 +23,7 @@ from kfcal.models.errors import KfcalError
 from .compensate import refusal
 from .export import export_data
 from .health import DOF, HEALTH_NIS_RATIO, HEALTH_SIGMAS, HEALTH_WINDOW, HEALTH_WINDOW_RATIO
+from .outputs import check_outputs
 from .result import CalibrationResult, load_result, read_result_json
 
 K_COVERAGE = 2.0  # expanded uncertainty U = k sigma, as calibration certificates state it (about 95 %)
@@ -72,11 +73,12 @@ def parameter_rows(result: CalibrationResult, targets: dict) -> list[dict]:
     sig = result.sigma
     rows = []
     for i, (n, u) in enumerate(zip(ps.names, ps.units)):
-        held = sig[i] == 0.0
+        held = sig[i] == 0.0 or n in result.held  # fixed by the model, or by the frame (no fixture)
         t = None if np.isnan(tgt[i]) else float(tgt[i])
         rows.append({"name": n, "group": ps.group_of[n], "unit": u, "value": float(result.values[i]),
                      "sigma": float(sig[i]), "expanded": float(K_COVERAGE * sig[i]), "target": t,
                      "met": None if (t is None or held) else bool(sig[i] <= t), "held": bool(held),
+                     "frame": n in result.held,
                      "weak": n in result.weak})
     return rows
 
@@ -142,14 +144,17 @@ def health_rows(result: CalibrationResult) -> list[dict]:
 
 def history(result: CalibrationResult, serial: str | None, previous: list[str]) -> list[dict]:
     """Each parameter's change since each earlier calibration, in sigmas of the change
-    (sqrt(s1^2 + s2^2): independent calibrations).  Refuses a result of another model, parameter layout
-    or unit (serials, where both state one)."""
+    (sqrt(s1^2 + s2^2): independent calibrations).  Refuses a result of another model, parameter layout,
+    frame (the parameters its fixture holds) or unit (serials, where both state one)."""
     out = []
     for path in previous:
         old = _previous(path, result.pset.names)
         if old.model != result.model:
             raise KfcalError(f"a result of the {old.model} model, not {result.model}: a unit's history compares "
                              "calibrations of one model", path=path)
+        if sorted(old.held) != sorted(result.held):  # another frame: the accelerometers' (no fixture) or the table's
+            raise KfcalError(f"a result in another frame (held at zero: {', '.join(old.held) or 'none'}; here: "
+                             f"{', '.join(result.held) or 'none'}): calibrations with another fixture", path=path)
         old_serial = unit_serial(old)[0]
         if serial and old_serial and old_serial != serial:
             raise KfcalError(f"a result of unit {old_serial}, not {serial}", path=path)
@@ -198,23 +203,6 @@ def certificate(result: CalibrationResult, result_path: str | None = None, previ
     }
 
 
-def _refuse_overwrite(inputs: list, outputs: list) -> None:
-    """An output that is an input (the result, a previous one) or another output: exit 2, nothing written.
-    (The same file by ``os.path.samefile``, so a link or another spelling of the path counts too.)"""
-    seen = []
-    for o in outputs:
-        if o is None or not Path(o).exists():
-            continue
-        for i in [*inputs, *seen]:
-            if Path(i).exists() and Path(i).samefile(o):
-                raise KfcalError("an output would overwrite " + ("an input" if i in inputs else "another output")
-                                 + f" ({i}): name another file", path=str(o))
-        seen.append(o)
-    named = [str(Path(o).resolve()) for o in outputs if o is not None]
-    if len(set(named)) < len(named):
-        raise KfcalError("the HTML and the PDF are the same file: name two", path=named[0])
-
-
 def report(result, output: str | Path | None = None, pdf: str | Path | None = None, previous=(),
            serial: str | None = None, site: str | None = None, targets: dict | None = None) -> dict:
     """Write the certificate of ``result`` (a :class:`CalibrationResult` or a result file's path) to
@@ -229,7 +217,7 @@ def report(result, output: str | Path | None = None, pdf: str | Path | None = No
         path = str(result)
         result = load_result(path)
     previous = [str(p) for p in previous]
-    _refuse_overwrite([p for p in (path, *previous) if p is not None], [output, pdf])
+    check_outputs([("result", path), *(("--previous", p) for p in previous)], [("-o", output), ("--pdf", pdf)])
     content = certificate(result, path, previous, serial, site, targets)
     # the renderer (matplotlib, lazily) lives in the viz layer: the one edge up besides the CLI's viewer
     from kfcal.viz.certificate import pdf_engine, render_html, write_html, write_pdf

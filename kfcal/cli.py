@@ -1,4 +1,4 @@
-"""The command line: ``kfcal simulate | calibrate | show | apply | export | report | view | demo | bench``.
+"""The command line: ``kfcal simulate | calibrate | show | apply | export | report | noise | view | demo | bench``.
 
 Arguments in, printing out; the work is the library's.  Exit codes: EXIT_OK, EXIT_ERROR (a one-line
 error on bad input or usage), EXIT_INCOMPLETE (a result was written but does not cover the sequence),
@@ -39,7 +39,22 @@ def _check_modes(a) -> None:
         refuse("--target sets an early-stop target: give --early-stop with it")
 
 
+def _check_fixture(a, seq) -> None:
+    """The options that are the cube's, refused with their reason for a sequence without one."""
+    if seq.fixture_name == "hexahedron":
+        return
+    f = f'fixture = "{seq.fixture_name}"'
+    for flag, given, why in (
+            ("--auto-positions", a.auto_positions, "identifies the cube's positions from the data"),
+            ("--prior", a.prior, "starts the cube's faces and slab from a fixture certificate"),
+            ("--model traditional", a.model == "traditional", "is the ideal cube (its faces held at zero)")):
+        if given:
+            raise KfcalError(f"{flag} {why}: there is no cube in a sequence with {f}", path=a.sequence)
+
+
 def _simulate(a) -> int:
+    _check_files([], _in_dir("OUT_DIR", a.out_dir, "log.csv", "sequence.toml", "truth.json"),
+                 [("OUT_DIR", a.out_dir)])
     from kfcal.sequences.simulate import SimConfig
 
     from .api import simulate
@@ -54,6 +69,19 @@ def _simulate(a) -> int:
     return 0
 
 
+def _check_files(inputs, outputs, folders=()) -> None:
+    """Before a command's work: no output is an input or another output, each can be written where it
+    goes (kfcal.outputs; a --checkpoint may replace the --resume it continues)."""
+    from .outputs import check_outputs
+
+    check_outputs(inputs, outputs, folders, supersedes={("--checkpoint", "--resume")})
+
+
+def _in_dir(role: str, d, *names) -> list:
+    """The files a command writes in the folder ``d`` it creates, as outputs of ``role``."""
+    return [(role, Path(d) / n) for n in names]
+
+
 def _started() -> None:
     """The end of a run's start-up: the collector back on (see :func:`_calibrate`), the objects made so
     far (modules, numba's registries) frozen, so that its full collections do not walk them again."""
@@ -63,6 +91,9 @@ def _started() -> None:
 
 def _calibrate(a) -> int:
     _check_modes(a)
+    _check_files([("log", a.log), ("--sequence", a.sequence), ("--log-format", a.log_format), ("--prior", a.prior),
+                  ("--resume", a.resume)],
+                 [("-o", a.output), ("--checkpoint", a.checkpoint), ("--rerun-save", a.rerun_save)])
     # the imports and numba's start (its registries, at the first kernel) make about a million objects:
     # collecting as they come costs 0.1 s of a 1.2 s run; on again once the log is read (_started)
     gc.disable()
@@ -106,18 +137,22 @@ def _calibrate(a) -> int:
         if rule is None:
             from .follow.earlystop import EarlyStop  # kfcal.follow is not imported by a plain run (17 ms)
 
-            rule = EarlyStop.for_sequence(seq)
+            rule = EarlyStop.for_sequence(seq, pset=pset)
         try:
             from kfcal.viz.rerun_stream import RerunStream
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve,
-                           targets=rule.state_targets())
+                           targets=rule.state_targets(), pset=pset)
 
     opts = Options(model=a.model, method=a.method, auto_positions=a.auto_positions, prior=_fixture(a))
     if a.log != "-" and not Path(a.log).exists():  # the log's error first, whatever else is wrong
         raise KfcalError("no such file", path=a.log)
     seq = with_log_format(load_sequence(a.sequence), a.log_format, a.sequence)
+    _check_fixture(a, seq)
+    from .state import layout
+
+    pset = layout(seq.fixture_name).params  # the model's parameters
     try:
         if a.follow or a.early_stop:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
@@ -127,7 +162,7 @@ def _calibrate(a) -> int:
 
             if opts.prior is not None:
                 opts.prior.check_site(seq.site)
-            es = EarlyStop.for_sequence(seq, _targets(a.target)) if a.early_stop else None
+            es = EarlyStop.for_sequence(seq, _targets(a.target), pset=pset) if a.early_stop else None
             fs = FollowSettings(idle_s=IDLE_TIMEOUT_S if a.idle_timeout is None else a.idle_timeout,
                                 early_stop=es, checkpoint=a.checkpoint, resume=a.resume, complete=not a.follow,
                                 strict=a.strict)
@@ -168,7 +203,9 @@ def _calibrate(a) -> int:
         emit({"event": "done", "result": str(a.output), "complete": res.complete, "warnings": res.warnings})
     rc = EXIT_OK
     if not res.complete:
-        why = "interrupted" if STOP.is_set() else "the log ended before the sequence"
+        ch = res.extra.get("follow", {}).get("log_changed")  # truncated or replaced while followed
+        why = "interrupted" if STOP.is_set() else f"{a.log} {ch['reason']} at {ch['at']}" if ch else \
+            "the log ended before the sequence"
         print(f"kfcal: {why}; the result so far is in {a.output}, marked incomplete", file=sys.stderr)
         rc = EXIT_INTERRUPTED if STOP.is_set() else EXIT_INCOMPLETE
     if viewer is not None and a.rerun_serve and _interactive():
@@ -198,6 +235,7 @@ def _add_prior_options(p) -> None:
 
 def _plan(a) -> int:
     """Predicted 1-sigma of a sequence with no log; with --optimize the shortest sequence to the targets."""
+    _check_files([("sequence", a.sequence), ("--prior", a.prior)], [("-o", a.output), ("--json", a.json)])
     import json
 
     from kfcal.sequences.seqfile import load_sequence
@@ -281,6 +319,9 @@ def _numbers(text: str, flag: str) -> list:
 
 def _study(a) -> int:
     """A Monte Carlo study on Dask: tolerance (face errors) or scheme (schemes against time spent)."""
+    flag, schemes = ("--scheme", [a.scheme]) if a.kind == "tolerance" else ("--schemes", a.schemes.split(","))
+    _check_files([(flag, x.strip()) for x in schemes],
+                 _in_dir("-o", a.output, "study.json", "study.csv", "study.png"), [("-o", a.output)])
     from . import study
 
     st = study.StudySettings(runs=a.runs, rate_hz=a.rate, static_s=a.static_s, seed=a.seed,
@@ -378,29 +419,55 @@ def _event_printer(status):
                          f"to do ({len(d['open'])} states open)")
         elif d["event"] == "early_stop":
             status.print(f"early stop after {d['positions']} positions at t={d['t']:.1f} s")
+        elif d["event"] == "log_changed":
+            status.print(f"the log {d['reason']} at {d['at']}: ending with the result so far")
     return show
 
 
+RRD_MAGIC = b"RRF"  # a Rerun recording's first bytes (rerun 0.41 writes RRF2, then its header)
+
+
+def _head(path: Path) -> bytes:
+    """The first bytes of a file ``kfcal view`` is to open."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(64)
+    except FileNotFoundError:
+        raise KfcalError("no such file", path=str(path)) from None
+    except OSError as e:
+        raise KfcalError(f"cannot read: {e.strerror}", path=str(path)) from None
+
+
 def _view(a) -> int:
+    import os
     import shutil
     import subprocess
 
     path = Path(a.path)
-    if path.suffix == ".json":
+    head = _head(path)
+    if not head.startswith(RRD_MAGIC):
+        if path.suffix != ".json" and not head.lstrip().startswith(b"{"):
+            raise KfcalError("neither a Rerun recording (a .rrd file starts with RRF2) nor a kfcal result (.json)",
+                             path=str(path))
         from .result import load_result
 
         rec = load_result(path).extra.get("recording")
         if not rec:
             raise KfcalError("this result has no recording (calibrate with --rerun-save FILE.rrd)", path=str(path))
         path = Path(rec)
-    if not path.exists():
-        raise KfcalError("no such file", path=str(path))
+        if not _head(path).startswith(RRD_MAGIC):
+            raise KfcalError(f"the recording of {a.path} is not a Rerun recording (it does not start with RRF2)",
+                             path=str(path))
     beside = Path(sys.executable).with_name("rerun")  # the venv's, when its bin folder is not on PATH
     exe = shutil.which("rerun") or (str(beside) if beside.exists() else None)
     if exe is None:
         raise KfcalError("the rerun viewer is not installed: pip install 'kfcal[viz]'")
     if not a.web and (a.web_port or a.grpc_port):
         raise KfcalError("--web-port and --grpc-port apply to --web")
+    if not a.web and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                               or os.environ.get("WAYLAND_DISPLAY")):
+        raise KfcalError(f"no display to open the viewer on (DISPLAY and WAYLAND_DISPLAY are unset): kfcal view "
+                         f"--web {a.path} serves it to a browser")
     if a.web:
         a.web_port, a.grpc_port = a.web_port or 9090, a.grpc_port or 9876
         cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(a.web_port), "--port",
@@ -424,12 +491,10 @@ def _view(a) -> int:
 def _show(a) -> int:
     import numpy as np
 
-    from kfcal.models import params
-
     from .result import load_result, load_truth
 
     res = load_result(a.result)
-    truth = load_truth(a.truth) if a.truth else None
+    truth = load_truth(a.truth, res.pset) if a.truth else None
     sig = res.sigma
     head = f"{'parameter':10s} {'value':>14s} {'1-sigma':>11s} {'unit':7s}"
     if truth is not None:
@@ -438,13 +503,15 @@ def _show(a) -> int:
           f"{'complete' if res.complete else 'INCOMPLETE'}, "
           f"{'trusted' if res.trusted else 'NOT TO BE TRUSTED' if res.health else 'not assessed'}")
     print(head)
-    for i, (n, u) in enumerate(zip(params.NAMES, params.UNITS)):
+    for i, (n, u) in enumerate(zip(res.pset.names, res.pset.units)):
         line = f"{n:10s} {res.values[i]:14.5f} {sig[i]:11.5f} {u:7s}"
         if truth is not None:
             e = res.values[i] - truth[i]
             line += f" {e:11.5f} {e / sig[i] if sig[i] > 0 else np.nan:9.2f}"
         if n in res.weak:
             line += "  (weakly observable)"
+        if n in res.held:
+            line += "  (held: zero in the accelerometer frame)"
         print(line)
     for k, v in res.innovations.items():
         print(f"innovations {k}: {v['count']} updates, mean NIS {v['mean_nis']:.2f} (expected {v['dof']})")
@@ -466,6 +533,7 @@ def _show(a) -> int:
 
 
 def _apply(a) -> int:
+    _check_files([("result", a.result), ("log", a.log), ("--log-format", a.log_format)], [("-o", a.output)])
     import numpy as np
 
     from kfcal.sequences.formats import load_log_format
@@ -498,6 +566,7 @@ def _apply(a) -> int:
 
 
 def _export(a) -> int:
+    _check_files([("result", a.result)], [("-o", a.output)])
     from .export import FORMATS, write_export
     from .compensate import refusal
     from .result import load_result
@@ -527,9 +596,19 @@ def _report(a) -> int:
     return 0
 
 
+def _noise(a) -> int:
+    from kfcal.sequences.formats import load_log_format
+
+    from .noise import run
+
+    return run(a.log, load_log_format(a.log_format) if a.log_format else None, a.output)
+
+
 def _demo(a) -> int:
     """The built-in example: simulate a tumbling log, calibrate it, show it against its truth."""
     d = Path(a.out_dir)
+    _check_files([], _in_dir("OUT_DIR", d, "log.csv", "sequence.toml", "truth.json", "result.json"),
+                 [("OUT_DIR", d)])
     for argv in (["simulate", str(d)],
                  ["calibrate", str(d / "log.csv"), "--sequence", str(d / "sequence.toml"), "-o", str(d / "result.json")],
                  ["show", str(d / "result.json"), "--truth", str(d / "truth.json")]):
@@ -696,6 +775,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--target", action="append", metavar="GROUP=VALUE",
                     help="a group's 1-sigma target (default: the early-stop targets and the run's)")
     rp.set_defaults(func=_report)
+    nz = sub.add_parser("noise", help="the Allan deviation and noise terms of a static recording, as a [noise] table")
+    nz.add_argument("log", help="a log of the unit at rest")
+    nz.add_argument("--log-format", metavar="FILE", help="a TOML file with the [log] table of LOG's format")
+    nz.add_argument("-o", "--output", required=True, metavar="DIR", help="noise.json, noise.toml, noise.png")
+    nz.set_defaults(func=_noise)
     return p
 
 

@@ -15,27 +15,36 @@ from .plan import fit_terms, noise_terms
 
 def diagnostics(prep, theta, stats, model: str) -> dict:
     """What a certificate's pictures need, as data: every rest block's residual against the model at
-    the final estimate (``rests``), the live 1-sigma after each position (``convergence``), the final
+    the final estimate (``rests``; where the fixture does not tie a rest's attitude, about the rest's
+    own mean, ``about``), the live 1-sigma after each position (``convergence``), the final
     pass's normalised innovations (``nis``) and the gates they were held to (``gates``), and each
     rest's own noise (``rest_noise``)."""
     site, layout = prep.seq.site, prep.layout
     fixture = prep.seq.fixture(layout.params)
     model_ = Model(layout, fixture, np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
     left_out = stats.outliers.blocks if stats is not None else set()
-    rests, h = [], {}
-    for blk in prep.plan.events:
-        if not isinstance(blk, RestBlock):
+    blocks = [b for b in prep.plan.events if isinstance(b, RestBlock)]
+    h = {}
+    for blk in blocks:
+        if blk.position in h:
             continue
-        # the attitude the fixture gives at the final estimate: a badly seated position shows as an
-        # offset of all its blocks, noise as their scatter about it
+        q = fixture.positions[blk.position]
+        if fixture.ties(q):  # the model's output in the attitude the fixture gives at the final estimate: a
+            # badly seated position shows as an offset of all its blocks, noise as their scatter about it
+            T = blk.n * prep.log.dt
+            m = blk.measurement(model_, fixture.attitude(theta, q), theta, *prep.noise.rest_var(T))
+            h[blk.position] = m.linearize()[0], "model"
+        else:  # an attitude only the gyros carry (no fixture): the blocks about their rest's own mean
+            mine = [b for b in blocks if b.position == blk.position]
+            h[blk.position] = sum(_display(b) * b.n for b in mine) / sum(b.n for b in mine), "rest mean"
+    rests = []
+    for blk in blocks:
         T = blk.n * prep.log.dt
         var_a, var_g = prep.noise.rest_var(T)
-        if blk.position not in h:  # the model's output at a position (the filter's own measurement): one for its blocks
-            C_b_n = fixture.attitude(theta, fixture.positions[blk.position])
-            h[blk.position] = blk.measurement(model_, C_b_n, theta, var_a, var_g).linearize()[0]
-        r = np.concatenate([blk.accel_mean / params.UG, blk.gyro_mean / params.DEG_PER_H]) - h[blk.position]
+        ref, about = h[blk.position]
+        r = _display(blk) - ref
         rests.append({"position": blk.position + 1, "t_end": float(blk.t_end), "duration_s": float(T),
-                      "accel_ug": r[:3].tolist(), "gyro_deg_h": r[3:].tolist(),
+                      "accel_ug": r[:3].tolist(), "gyro_deg_h": r[3:].tolist(), "about": about,
                       "accel_sigma_ug": (np.sqrt(var_a) / params.UG).tolist(),
                       "gyro_sigma_deg_h": (np.sqrt(var_g) / params.DEG_PER_H).tolist(),
                       **({"outlier": True} if blk.i0 in left_out else {})})
@@ -51,6 +60,11 @@ def diagnostics(prep, theta, stats, model: str) -> dict:
                   "rest": {"dof": 6, "nis": chi2.isf(GATE_PROBABILITY, 6)},
                   "contact": {"dof": 3, "nis": chi2.isf(GATE_PROBABILITY, 3)}},
     }
+
+
+def _display(blk) -> np.ndarray:
+    """A rest block's mean outputs in the rest measurement's units: [accel ug (3), gyro deg/h (3)]."""
+    return np.concatenate([blk.accel_mean / params.UG, blk.gyro_mean / params.DEG_PER_H])
 
 
 def rest_noise(prep) -> list:

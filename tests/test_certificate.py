@@ -152,8 +152,8 @@ def test_history_in_sigmas_of_the_change(unit):
 
 
 def test_refusals(unit):
-    """Another model, another unit, another parameter layout, an output over an input: exit 2, one line
-    naming the file; nothing written."""
+    """Another model, another unit, another parameter layout or frame, an output over an input: exit 2,
+    one line naming the file; nothing written."""
     d = unit
     one_line_error(run_cli("report", d / "r1.json", "-o", d / "x.html", "--previous", d / "trad.json", check=False),
                    "trad.json", "traditional model")
@@ -167,10 +167,15 @@ def test_refusals(unit):
     (d / "layout.json").write_text(json.dumps(layout))
     one_line_error(run_cli("report", d / "r1.json", "-o", d / "x.html", "--previous", d / "layout.json", check=False),
                    "layout.json", "missing dth_x6")
+    frame = _json(d / "r2.json")
+    frame["held"] = ["alpha_z1", "alpha_y1", "beta_x1"]  # as a result without a fixture has them
+    (d / "frame.json").write_text(json.dumps(frame))
+    one_line_error(run_cli("report", d / "r1.json", "-o", d / "x.html", "--previous", d / "frame.json", check=False),
+                   "frame.json", "another frame")
     for out in (d / "r1.json", d / "r2.json"):
         before = out.read_bytes()
         one_line_error(run_cli("report", d / "r1.json", "-o", out, "--previous", d / "r2.json", check=False),
-                       str(out), "overwrite an input")
+                       str(out), "never overwrites an input")
         assert out.read_bytes() == before
     assert not (d / "x.html").exists()
     one_line_error(run_cli("report", d / "r1.json", check=False), "name an output")

@@ -80,8 +80,10 @@ def _residuals(diag: dict):
             if col == 0:
                 ax.set_ylabel(f"{what} residual, {unit}")
         axs[row, 0].legend(fontsize=8, ncol=3, loc="best")
-    fig.suptitle("Every rest block: measured mean minus the model at the final estimate (bars: the model's 1 sigma"
-                 + ("; x: left out as an outlier" if out.any() else "") + ")", fontsize=10)
+    untied = any(x.get("about") == "rest mean" for x in rests)  # no fixture: the gyros alone carry the attitude
+    fig.suptitle("Every rest block: measured mean minus the model at the final estimate" + (
+        " (rests whose attitude the fixture does not give: minus the rest's own mean)" if untied else "")
+        + " (bars: the model's 1 sigma" + ("; x: left out as an outlier" if out.any() else "") + ")", fontsize=10)
     return fig
 
 
@@ -231,6 +233,10 @@ def _value_digits(sigma: float) -> str:
 
 
 def render_html(c: dict) -> str:
+    try:
+        import matplotlib  # noqa: F401  (the pictures: the plot extra, imported only here)
+    except ImportError:
+        raise KfcalError("the certificate's pictures need matplotlib: pip install 'kfcal[plot]'") from None
     e = escape
     lg = c["log"]
     trusted = c["trusted"]
@@ -268,7 +274,8 @@ def render_html(c: dict) -> str:
     rows = []
     for r in c["parameters"]:
         vd = _value_digits(r["sigma"])
-        note = "held at its prior (not estimated)" if r["held"] else ("weakly observable" if r["weak"] else "")
+        note = ("held at zero: it defines the frame" if r["frame"] else "held at its prior (not estimated)"
+                if r["held"] else "weakly observable" if r["weak"] else "")
         rows.append((e(r["name"]), e(r["unit"]), format(r["value"], vd), _f(r["sigma"], ".4g"),
                      _f(r["expanded"], ".4g"), _f(r["target"], "g"), _mark(r["met"]), e(note)))
     parts += [f"<h2>Parameters</h2><p class=\"note\">U: expanded uncertainty, k = {c['k']:g} times the 1 sigma "
