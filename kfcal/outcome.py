@@ -13,16 +13,29 @@ from kfcal.models.fixtures import FIXTURES
 from . import __version__
 from .diagnostics import diagnostics
 from .filter import PLACEMENT_FLOOR_ARCSEC
-from .health import assess_batch, assess_filter, converged_problem, undetermined_problem
+from .health import (assess_batch, assess_filter, converged_problem, drift_check, prior_problem,
+                     undetermined_problem)
 from .result import CalibrationResult
-from .runner import WEAK_RATIO, prior
+from .runner import NOISE_FLOOR, WEAK_RATIO, prior
+
+
+def _no_rests(model: str, passes) -> str:
+    """Why a run has no rests' residuals for the drift check (said in the result)."""
+    why = "no outlier decisions at the final linearisation, whose batch solution gives the rests' residuals"
+    if passes and passes[-1].get("kind") == "interrupted":
+        return f"the run was interrupted: {why}"
+    if model == "traditional":  # the ideal cube's misfit follows the faces down, slow in time: a trend
+        return "the traditional model's misfit (its ideal cube) would show as a trend: the NIS judges it"
+    return f"{why} (a run without them)"
+
 
 def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
-                complete: bool = True, batch: dict | None = None, fixture=None,
+                complete: bool = True, batch: dict | None = None, fixture=None, rests=None,
                 targets: dict | None = None) -> CalibrationResult:
     """The result file of a run: estimates (SI ``theta``), covariance (display units), and what a reader
-    needs to trust them.  ``stats``: the filter's (innovations, outlier decisions); ``batch``: the batch
-    solver's info, whose residuals then judge the result; ``fixture``: the
+    needs to trust them.  ``stats``: the filter's (innovations, outlier decisions, and the rests' residuals
+    of the batch solution those were decided on); ``batch``: the batch solver's info, whose residuals then
+    judge the result, with ``rests`` (:class:`kfcal.batch.RestResiduals`) its rests'; ``fixture``: the
     :class:`kfcal.fixture.FixturePrior` the run started from (recorded as ``prior``: file, sha256,
     groups, sigmas); ``targets``: the early-stop targets in force (a run with --early-stop), else the
     sequence file's ``[early_stop]``."""
@@ -38,7 +51,14 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     residuals = None
     if batch is not None:
         residuals, problems = assess_batch(batch, prep.noise)  # a batch result is judged by its own residuals
-    problems += converged_problem(passes) + undetermined_problem(pset, sig, sigma0, fixed)
+    else:
+        rests = None if stats is None else stats.outliers.rests
+    if model == "traditional":
+        rests = None
+    drift, p_drift = drift_check(rests, "filter" if batch is None else "batch", missing=_no_rests(model, passes))
+    problems += p_drift
+    problems += (converged_problem(passes) + undetermined_problem(pset, sig, sigma0, fixed)
+                 + prior_problem(pset, values, pset.from_si(theta0), sigma0, fixed))
     rejected["spike_samples"] = prep.plan.spikes
     rejected["samples_outside_positions"] = prep.plan.unused_samples
     for k, v in prep.log.faults.items():
@@ -47,6 +67,9 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     if prep.log.pauses:
         warnings.append("rests at no position of the cube, taken as pauses in their moves: " + ", ".join(
             f"{t0:.1f}-{t1:.1f} s ({ang:.0f} deg from the nearest position)" for t0, t1, ang in prep.log.pauses))
+    if prep.log.short_rests:
+        warnings.append("rests too short to be positions, left out: " + ", ".join(
+            f"{t0:.1f}-{t1:.1f} s" for t0, t1 in prep.log.short_rests))
     if prep.plan.reanchored:
         warnings.append("attitude chain re-anchored at position(s) "
                         + ", ".join(str(p + 1) for p in prep.plan.reanchored) + " after a gap while moving")
@@ -59,6 +82,13 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         warnings.append(f"prior of {', '.join(fixture.groups)} from {fixture.path} (sha256 {fixture.sha256[:12]}...)")
     if weak:
         warnings.append("weakly observable (posterior sigma > 0.3 prior sigma): " + ", ".join(weak))
+    floored = [k for k in ("gyro", "accel") if getattr(prep.noise, f"{k}_source") == "floor"]
+    if floored:
+        levels = {"gyro": f"{np.sqrt(NOISE_FLOOR['gyro']) * 180 / np.pi * 60:g} deg/rt(h)",
+                  "accel": f"{np.sqrt(NOISE_FLOOR['accel']) / params.UG:g} ug/rt(Hz)"}
+        warnings.append("noise: the rests show less " + " and ".join(floored) + " noise than kfcal's floor ("
+                        + ", ".join(levels[k] for k in floored) + "): a noise-free log (another tool's simulation?); "
+                        "its sigmas are those of the floor, upper bounds")
     held = FIXTURES[prep.seq.fixture_name].held
     if held:
         warnings.append(f"held at zero by the frame of fixture = \"{prep.seq.fixture_name}\" (b is the accelerometer "
@@ -94,7 +124,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                "placement_arcsec": max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC),
                **({"estimate": prep.noise.detail} if prep.noise.detail else {})},
         rejected=rejected, innovations=innov, weak=weak, linearization=list(passes), complete=complete,
-        health={"trusted": not problems, "problems": problems}, residuals=residuals,
+        health={"trusted": not problems, "problems": problems, "drift": drift}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],
         prior=None if fixture is None else fixture.record(),
         warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}), pset=pset, held=list(fx.held),

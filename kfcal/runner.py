@@ -57,7 +57,7 @@ class Prepared:
     @property
     def layout(self):
         """The state layout of the sequence's model (:func:`kfcal.state.layout`)."""
-        return state.layout(self.seq.fixture_name)
+        return state.layout(self.seq.fixture_name, state.drift_of(self.seq.noise))
 
 
 def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
@@ -102,7 +102,9 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         n = repair_spikes(log)
         if n:
             log.faults["spike_samples_repaired"] = log.faults.get("spike_samples_repaired", 0) + n
-    rests = detect_static(log, seq.site.gravity_mps2, opts.static)
+    rests = detect_static(log, seq.site.gravity_mps2, opts.static, short=log.short_rests)
+    if log.short_rests:
+        log.faults["short_rests_left_out"] = len(log.short_rests)
     kernels.ready("propagate")  # the moves' kernel (a first run's helper may still be compiling it)
     if seq.fixture_name == "hexahedron":  # the cube's positions: pauses told apart, positions identified, checked
         chain = Chain(log, seq, rests)  # the moves' rotations, once for the pause test, identifying and matching
@@ -132,6 +134,25 @@ def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
     return rests_as_positions(log, seq, intervals)
 
 
+# The smallest noise densities the filter uses: below the best units (0.0001 deg/rt(h) HRGs, 1 ug/rt(Hz)
+# accelerometers) by a hundred, above what double precision leaves of a noise-free log (another tool's
+# simulation), whose rests would otherwise give a singular covariance.
+NOISE_FLOOR = {"gyro": (1e-6 * np.pi / 180 / 60) ** 2, "accel": (0.01 * params.UG) ** 2}  # rad^2/s, (m/s^2)^2/s
+
+
+def _floor(noise: Noise) -> None:
+    """Estimated densities below NOISE_FLOOR raised to it, their source "floor" (said in the result)."""
+    for sensor in ("gyro", "accel"):
+        psd = getattr(noise, f"{sensor}_psd")
+        low = psd < NOISE_FLOOR[sensor]
+        if low.any():
+            setattr(noise, f"{sensor}_psd", np.where(low, NOISE_FLOOR[sensor], psd))
+            setattr(noise, f"{sensor}_source", "floor")
+            white = getattr(noise, f"{sensor}_white_psd")
+            if white is not None:
+                setattr(noise, f"{sensor}_white_psd", np.maximum(white, NOISE_FLOOR[sensor]))
+
+
 def block_length(log, opts: Options) -> float:
     """Rest blocks of at least opts.block_s and opts.block_samples: the live view's cadence at high
     rates, and a bounded number of updates a second of log at low rates."""
@@ -150,6 +171,7 @@ def noise_for(log, intervals, seq, terms=None, each=None) -> Noise:
         out.gyro_angle_var = (np.asarray(detail["gyro_angle_noise_arcsec"]) * params.ARCSEC) ** 2
         out.accel_white_psd = (np.asarray(detail["accel_white_vrw_ug_rthz"]) * params.UG) ** 2
         out.accel_velocity_var = (np.asarray(detail["accel_velocity_noise_ug_s"]) * params.UG) ** 2
+    _floor(out)
     if "gyro_arw_deg_rth" in nz:  # given: white, for the rests and the moves alike
         out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"
         out.gyro_white_psd = out.gyro_angle_var = None
@@ -197,7 +219,7 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.layout = state.layout(seq.fixture_name)
+        self.layout = state.layout(seq.fixture_name, state.drift_of(seq.noise))
         self.fixture = seq.fixture(self.layout.params)
         self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout, seq)
         self.cov0 = prior_covariance(opts.model, opts.prior, self.layout, seq)  # None: diagonal
@@ -210,6 +232,10 @@ class OnlineFilter:
         self.gates = tuple(g for g in self.final_gates if g == "rest" or "placement_arcsec" in seq.noise)
         self.events: list = []
         self.lin = self.theta0.copy()
+        first = seq.fixture_options.get("first_rest") if seq.fixture_name == "none" else None
+        if first is not None:  # no fixture: linearise first about the first rest's gyro output as the biases
+            b = self.layout.params.triad("gyro")[3:6]  # (a MEMS unit's several deg/s; the prior is unchanged)
+            self.lin[b] = np.where(self.fixed[b], self.lin[b], first[1])
         self.passes: list = []
         self.restarts = 0
         self.interrupted = False
@@ -251,7 +277,8 @@ class OnlineFilter:
             new = self.events[upto:]
             if merged and isinstance(merged[-1], RestBlock):  # a rest may go on across the two parts
                 new = [merged.pop()] + new
-            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts)
+            merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts,
+                                  merge=not self.layout.channels)
         self._merged_cache = (merged, len(self.events))
         return merged
 
@@ -350,11 +377,19 @@ class OnlineFilter:
         return self.eng, self.stats, self.passes
 
     def _converge(self, kind: str) -> None:
-        """Passes about the latest estimate until no estimate moves by more than converged_sigma."""
+        """Passes about the latest estimate until no estimate moves by more than converged_sigma.  Passes
+        that move it further each time (Gauss-Newton diverging: errors of MEMS size far from the
+        linearisation point, no fixture to hold the attitudes) take the damped batch solution instead."""
+        last = np.inf
         for _ in range(self.opts.max_passes):
             d = self.drift()
             if d <= self.opts.converged_sigma:
                 return
+            if d > last and d > DIVERGED_SIGMA and not self._recovering and self.opts.model != "traditional":
+                self._linearise_at_batch({"why": "relinearisation diverged", "moved_sigma": d})
+                last = np.inf
+                continue
+            last = d
             self.lin = self.eng.theta.copy()
             self.passes.append({"after_event": len(self.events) - 1, "kind": kind, "moved_sigma": d})
             self._replay()
@@ -420,6 +455,7 @@ class OnlineFilter:
             self._converge("placement")  # relinearise about the new noise's estimate
 
 
+DIVERGED_SIGMA = 10.0  # passes moving the estimate by more than this, and more each time, are diverging
 PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement
 PLACEMENT_RATIO = 1.5  # contact innovations' mean normalised square above this: about 4 sigma for 50 positions
 PLACEMENT_RATIO_DONE = 1.1  # once estimated, rounds go on until the ratio is within 10 % of one

@@ -15,7 +15,8 @@ from kfcal.models.fixtures import make_fixture
 from .formats import LogFormat, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
 
-TABLES = ("site", "sequence", "noise", "early_stop", "log", "prior")  # a sequence file's tables
+TABLES = ("site", "sequence", "noise", "early_stop", "log", "prior", "model")  # a sequence file's tables
+TERMS = ("accel_quadratic", "gyro_g_sensitivity")  # the conventions' [model] terms
 SITE_KEYS = ("latitude_deg", "gravity_mps2", "height_m", "slab_heading_deg")
 SEQUENCE_KEYS = ("scheme", "positions", "fixture", "initial_attitude_deg", "steps", "accuracy_arcsec")
 FIXTURE_KEYS = {"hexahedron": ("scheme", "positions"), "none": ("positions",),
@@ -106,7 +107,13 @@ NOISE_KEYS = {
     "gyro_arw_deg_rth": "gyro angle random walk, deg/sqrt(h)",
     "accel_vrw_ug_rthz": "accelerometer velocity random walk, ug/sqrt(Hz)",
     "placement_arcsec": "placement repeatability against the block, arcsec (1 sigma per axis)",
+    "gyro_bias_instability_deg_h": "gyro bias instability, deg/h (a first-order Gauss-Markov bias's 1 sigma)",
+    "accel_bias_instability_ug": "accelerometer bias instability, ug (a first-order Gauss-Markov bias's 1 sigma)",
+    "bias_time_constant_s": "the Gauss-Markov biases' correlation time, s",
+    "gyro_bias_rw_deg_h_rth": "gyro bias random walk, (deg/h)/sqrt(h)",
+    "accel_bias_rw_ug_rth": "accelerometer bias random walk, ug/sqrt(h)",
 }
+INSTABILITY_KEYS = ("gyro_bias_instability_deg_h", "accel_bias_instability_ug")
 
 
 def _number(tbl: dict, key: str, path: str, default=None):
@@ -200,6 +207,8 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         if v < 0:
             raise KfcalError(f"[noise] {k} must be >= 0", path=path)
         noise[k] = v
+    if any(noise.get(k, 0) > 0 for k in INSTABILITY_KEYS) and not noise.get("bias_time_constant_s", 0) > 0:
+        raise KfcalError("[noise] a bias instability needs its bias_time_constant_s (> 0, seconds)", path=path)
     from kfcal.models.params import GROUPS
 
     groups = {g.key for g in GROUPS}
@@ -216,7 +225,24 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         early[k] = v
     fmt = parse_log_table(doc["log"], path) if "log" in doc else None
     prior = parse_prior_table(doc.get("prior", {}), path)
+    _check_model_table(doc.get("model", {}), path)
     return Sequence(site, positions, scheme, noise, early, fmt, fixture, options, prior)
+
+
+def _check_model_table(tbl: dict, path: str) -> None:
+    """The [model] table: ``terms``, the conventions' extra error terms, which this kfcal does not estimate
+    yet: refused with that reason rather than calibrated without them."""
+    for k, v in tbl.items():
+        if k != "terms":
+            raise KfcalError(f"unknown [model] key {k!r} (known: terms)", path=path)
+        if not isinstance(v, list) or not all(isinstance(t, str) for t in v):
+            raise KfcalError("[model] terms must be a list of names", path=path)
+        for t in v:
+            if t not in TERMS:
+                raise KfcalError(f"[model] terms: unknown term {t!r} (known: {', '.join(TERMS)})", path=path)
+        if v:
+            raise KfcalError(f"[model] terms = {v}: the extra error terms are not estimated by this kfcal yet "
+                             "(the paper's 36 parameters, or the 24 sensor parameters without a cube)", path=path)
 
 
 def _turntable(seq_t: dict, path: str) -> tuple[list, dict]:
