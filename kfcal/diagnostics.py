@@ -70,7 +70,7 @@ def _display(blk) -> np.ndarray:
 def rest_noise(prep) -> list:
     """Each rest's white noise density per axis, fitted to that rest alone as the run's estimate is to all
     of them (:func:`kfcal.plan.estimate_noise`): a rest noisier than the others (a truck passing, a
-    warming unit) stands out.  Rests too short for the fit are left out."""
+    warming unit) stands out.  Rests too short for the fit, or without noise, are left out."""
     out = []
     kept = getattr(prep, "noise_terms", {})  # the noise estimate's (a followed log gave back their samples)
     for p, iv in enumerate(prep.intervals):
@@ -78,7 +78,10 @@ def rest_noise(prep) -> list:
         t = noise_terms(prep.log, iv) if t is None else t
         if np.count_nonzero(t[:-1, 7]) < 2:
             continue
-        white, _ = fit_terms(t, prep.log.dt)
+        with np.errstate(all="ignore"):  # a noise-free (simulated) rest: its fit does not exist
+            white, _ = fit_terms(t, prep.log.dt)
+        if not np.all(np.isfinite(white)):
+            continue
         out.append({"position": p + 1, "t_end": float(iv.t1),
                     "gyro_white_arw_deg_rth": (np.sqrt(white[3:]) * 180 / np.pi * 60).tolist(),
                     "accel_white_vrw_ug_rthz": (np.sqrt(white[:3]) / params.UG).tolist()})
