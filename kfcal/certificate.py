@@ -21,6 +21,7 @@ import numpy as np
 from kfcal.models.errors import KfcalError
 
 from .compensate import refusal
+from .earlystop import DEFAULT_TARGETS, EarlyStop
 from .export import export_data
 from .health import DOF, HEALTH_NIS_RATIO, HEALTH_SIGMAS, HEALTH_WINDOW, HEALTH_WINDOW_RATIO
 from .outputs import check_outputs
@@ -60,14 +61,10 @@ def unit_serial(result: CalibrationResult, given: str | None = None) -> tuple[st
 def targets_in_force(result: CalibrationResult, overrides: dict | None = None) -> dict:
     """Group -> 1-sigma target: kfcal's early-stop defaults, then the run's (its sequence file's
     ``[early_stop]``, ``--target``), then ``overrides`` (the report's ``--target``)."""
-    from .follow.earlystop import DEFAULT_TARGETS  # kfcal.follow: only here, not at import
-
     return {**DEFAULT_TARGETS, **result.targets, **(overrides or {})}
 
 
 def parameter_rows(result: CalibrationResult, targets: dict) -> list[dict]:
-    from .follow.earlystop import EarlyStop
-
     ps = result.pset
     tgt = EarlyStop(dict(targets), pset=ps).state_targets()  # per state, the rule's exclusions (dgamma0) untargeted
     sig = result.sigma

@@ -3,16 +3,23 @@
 Arguments in, printing out; the work is the library's.  Exit codes: EXIT_OK, EXIT_ERROR (a one-line
 error on bad input or usage), EXIT_INCOMPLETE (a result was written but does not cover the sequence),
 EXIT_INTERRUPTED (Ctrl-C or SIGTERM; the result so far was written).
+
+Each command imports what it runs, in its function: a run's start is measured (README, "The first
+run and the next"; ``kfcal calibrate`` hashes the log and starts a first run's compile before its heavy
+imports), and a command does not load another's parts (numpy, the filter, the viewer, Dask).
 """
 from __future__ import annotations
 
 import argparse
 import gc
+import shutil
 import signal
 import sys
 from pathlib import Path
 
 from kfcal.models.errors import KfcalError
+
+from . import aot
 
 EXIT_OK, EXIT_ERROR, EXIT_INCOMPLETE, EXIT_INTERRUPTED = 0, 2, 3, 130
 IDLE_TIMEOUT_S = 10.0  # --follow's default --idle-timeout
@@ -55,7 +62,7 @@ def _check_fixture(a, seq) -> None:
 def _simulate(a) -> int:
     _check_files([], _in_dir("OUT_DIR", a.out_dir, "log.csv", "sequence.toml", "truth.json"),
                  [("OUT_DIR", a.out_dir)])
-    from kfcal.sequences.simulate import SimConfig
+    from kfcal.sequences.simulate import SimConfig  # this command's (the module's note)
 
     from .api import simulate
 
@@ -72,7 +79,7 @@ def _simulate(a) -> int:
 def _check_files(inputs, outputs, folders=()) -> None:
     """Before a command's work: no output is an input or another output, each can be written where it
     goes (kfcal.outputs; a --checkpoint may replace the --resume it continues)."""
-    from .outputs import check_outputs
+    from .outputs import check_outputs  # tempfile with it: a command's, not the CLI's import
 
     check_outputs(inputs, outputs, folders, supersedes={("--checkpoint", "--resume")})
 
@@ -97,7 +104,7 @@ def _calibrate(a) -> int:
     # the imports and numba's start (its registries, at the first kernel) make about a million objects:
     # collecting as they come costs 0.1 s of a 1.2 s run; on again once the log is read (_started)
     gc.disable()
-    from kfcal.sequences.filehash import file_digest
+    from kfcal.sequences.filehash import file_digest  # this command's, in this order (the module's note)
 
     digest = None if (a.follow or a.early_stop) else file_digest(a.log)  # hashed beside the imports
     from . import kernels
@@ -117,7 +124,7 @@ def _calibrate(a) -> int:
         signal.signal(s_, stop)
     want_viewer = a.rerun or a.rerun_connect or a.rerun_save or a.rerun_serve
     if want_viewer:  # import the viewer (0.3 s) while the log is read: the parser releases the GIL
-        import threading
+        import threading  # with a viewer only
 
         threading.Thread(target=_import_viewer, daemon=True).start()
     quiet = a.quiet or a.json_events
@@ -135,11 +142,11 @@ def _calibrate(a) -> int:
         if not want_viewer:
             return None
         if rule is None:
-            from .follow.earlystop import EarlyStop  # kfcal.follow is not imported by a plain run (17 ms)
+            from .earlystop import EarlyStop  # the rule's targets: only a run with a viewer needs them here
 
             rule = EarlyStop.for_sequence(seq, pset=pset)
         try:
-            from kfcal.viz.rerun_stream import RerunStream
+            from kfcal.viz.rerun_stream import RerunStream  # the optional viewer (rerun-sdk, 0.3 s)
         except ImportError:
             raise KfcalError("the viewer needs rerun-sdk: pip install 'kfcal[viz]'") from None
         return RerunStream(save=a.rerun_save, spawn=a.rerun, connect=a.rerun_connect, serve=a.rerun_serve,
@@ -150,15 +157,15 @@ def _calibrate(a) -> int:
         raise KfcalError("no such file", path=a.log)
     seq = with_log_format(load_sequence(a.sequence), a.log_format, a.sequence)
     _check_fixture(a, seq)
-    from .state import layout
+    from .state import layout  # this command's (the module's note)
 
     pset = layout(seq.fixture_name).params  # the model's parameters
     try:
         if a.follow or a.early_stop:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same
             # result as --follow --early-stop on that file
-            from .follow import FollowSettings, Follower
-            from .follow.earlystop import EarlyStop
+            from .follow import FollowSettings, Follower  # not imported by a plain run (17 ms)
+            from .earlystop import EarlyStop
 
             if opts.prior is not None:
                 opts.prior.check_site(seq.site)
@@ -221,7 +228,7 @@ def _fixture(a):
         if a.prior_groups is not None:
             raise KfcalError("--prior-groups needs --prior RESULT.json")
         return None
-    from .fixture import FIXTURE_GROUPS, load_fixture_prior
+    from .fixture import FIXTURE_GROUPS, load_fixture_prior  # with --prior only (numpy with it)
 
     return load_fixture_prior(a.prior, a.prior_groups or ",".join(FIXTURE_GROUPS), a.model)
 
@@ -236,13 +243,14 @@ def _add_prior_options(p) -> None:
 def _plan(a) -> int:
     """Predicted 1-sigma of a sequence with no log; with --optimize the shortest sequence to the targets."""
     _check_files([("sequence", a.sequence), ("--prior", a.prior)], [("-o", a.output), ("--json", a.json)])
-    import json
+    import json  # this command's (the module's note)
 
     from kfcal.sequences.seqfile import load_sequence
     from kfcal.sequences.writer import atomic_open
 
     from . import design
     from .follow import DEFAULT_TARGETS
+    from .plantext import noise_line, prediction_lines, preset_lines
 
     if not a.optimize:
         for flag, v in (("-o", a.output), ("--beam", a.beam), ("--max-positions", a.max_positions)):
@@ -265,7 +273,7 @@ def _plan(a) -> int:
         if v is not None and v < low:
             raise KfcalError(f"{flag} must be at least {low}, got {v}")
     d = design.Design(seq.site, noise, timing, a.model, fixture, seq=seq)
-    print("noise: " + ", ".join(f"{k} {v['value']:g} ({v['source']})" for k, v in levels.items()))
+    print(noise_line(levels))  # before a search that may take a while
     if a.optimize:
         opt = design.optimize(d, seq.positions[0], targets, beam=a.beam or design.DEFAULT_BEAM,
                               max_positions=a.max_positions or design.MAX_POSITIONS)
@@ -273,35 +281,14 @@ def _plan(a) -> int:
     else:
         pred = d.predict(seq.positions)
     out = pred.to_json(targets)
-    print(f"{'parameter':10s} {'1-sigma':>11s} {'unit':7s}")
-    for n, v in out["parameters"].items():
-        print(f"{n:10s} {v['sigma']:11.4g} {v['unit']:7s}" + ("  (weakly observable)" if n in pred.weak else ""))
-    print(f"{'group':20s} {'largest 1-sigma':>15s} {'target':>8s}")
-    for k, g in out["groups"].items():
-        sm = "fixed" if g["sigma_max"] is None else f"{g['sigma_max']:.4g}"
-        tg = "-" if g["target"] is None else f"{g['target']:g}"
-        print(f"{k:20s} {sm:>15s} {tg:>8s} {g['unit']:7s} {'met' if g['met'] else 'NOT MET'}")
-    reach = out["reaches_targets"]
-    if a.optimize:
-        print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s (designed "
-              f"{design.TARGET_MARGIN:.0%} below the targets)")
-    else:
-        print(f"{len(pred.positions)} positions, {pred.duration_s:.0f} s; "
-              + (f"the targets are reached after {reach['positions']} positions ({reach['t_s']:.0f} s)" if reach
-                 else "the targets are not reached"))
+    print("\n".join(prediction_lines(out, pred, a.optimize)))
     out.update({"noise": levels, "timing": vars(timing), "model": a.model, "targets": targets,
                 "prior": None if fixture is None else fixture.record()})
     if a.optimize:
         out["optimized"] = {"start": list(seq.positions[0]), "beam": a.beam or design.DEFAULT_BEAM,
                             "sequences_searched": opt.searched, "presets": opt.presets}
-        for name, pr in opt.presets.items():
-            k = pr["reaches_targets_after"]
-            if k is None:
-                print(f"{name}: does not reach the targets in its {pr['positions']} positions "
-                      f"({pr['duration_s']:.0f} s); this one needs {len(pred.positions)}")
-            else:
-                print(f"{name}: reaches them after {k} of its {pr['positions']} positions ({pr['t_s']:.0f} s): "
-                      f"this saves {k - len(pred.positions)} positions and {pr['t_s'] - pred.duration_s:.0f} s")
+        for line in preset_lines(opt.presets, pred):
+            print(line)
         if a.output:
             text = design.optimized_sequence(seq, opt).to_toml()
             with atomic_open(a.output) as f:
@@ -326,7 +313,7 @@ def _study(a) -> int:
     flag, schemes = ("--scheme", [a.scheme]) if a.kind == "tolerance" else ("--schemes", a.schemes.split(","))
     _check_files([(flag, x.strip()) for x in schemes],
                  _in_dir("-o", a.output, "study.json", "study.csv", "study.png"), [("-o", a.output)])
-    from . import study
+    from . import study  # this command's (the module's note)
 
     st = study.StudySettings(runs=a.runs, rate_hz=a.rate, static_s=a.static_s, seed=a.seed,
                              gyro_arw_deg_rth=a.gyro_arw, accel_vrw_ug_rthz=a.accel_vrw, scheduler=a.scheduler,
@@ -383,7 +370,7 @@ def _log_report(info: dict) -> list[str]:
 
 def _import_viewer():
     try:
-        import kfcal.viz.rerun_stream  # noqa: F401
+        import kfcal.viz.rerun_stream  # noqa: F401  (the optional viewer, 0.3 s: in a thread beside the read)
     except ImportError:
         pass
 
@@ -396,7 +383,7 @@ def _targets(items) -> dict:
             out[k] = float(v)
         except ValueError:
             raise KfcalError(f"--target wants GROUP=VALUE, got {it!r}") from None
-        from kfcal.models.params import GROUPS
+        from kfcal.models.params import GROUPS  # numpy with it: not at the CLI's import (the module's note)
 
         if not sep or k not in {g.key for g in GROUPS}:
             raise KfcalError(f"--target: unknown group {k!r} (known: {', '.join(g.key for g in GROUPS)})")
@@ -443,8 +430,7 @@ def _head(path: Path) -> bytes:
 
 
 def _view(a) -> int:
-    import os
-    import shutil
+    import os  # this command's (the module's note)
     import subprocess
 
     path = Path(a.path)
@@ -453,7 +439,7 @@ def _view(a) -> int:
         if path.suffix != ".json" and not head.lstrip().startswith(b"{"):
             raise KfcalError("neither a Rerun recording (a .rrd file starts with RRF2) nor a kfcal result (.json)",
                              path=str(path))
-        from .result import load_result
+        from .result import load_result  # numpy with it: only for a result's recording
 
         rec = load_result(path).extra.get("recording")
         if not rec:
@@ -482,7 +468,7 @@ def _view(a) -> int:
         cmd = [exe, str(path)]
     if a.tab is None:
         return subprocess.call(cmd)
-    import tempfile
+    import tempfile  # with --tab only, as the optional viewer's layout (rerun-sdk)
 
     from kfcal.viz.blueprint import blueprint
 
@@ -493,7 +479,7 @@ def _view(a) -> int:
 
 
 def _show(a) -> int:
-    import numpy as np
+    import numpy as np  # this command's (the module's note)
 
     from .result import load_result, load_truth
 
@@ -545,7 +531,7 @@ def _show(a) -> int:
 
 def _apply(a) -> int:
     _check_files([("result", a.result), ("log", a.log), ("--log-format", a.log_format)], [("-o", a.output)])
-    import numpy as np
+    import numpy as np  # this command's (the module's note)
 
     from kfcal.sequences.formats import load_log_format
 
@@ -578,7 +564,7 @@ def _apply(a) -> int:
 
 def _export(a) -> int:
     _check_files([("result", a.result)], [("-o", a.output)])
-    from .export import FORMATS, write_export
+    from .export import FORMATS, write_export  # this command's (the module's note)
     from .compensate import refusal
     from .result import load_result
 
@@ -608,7 +594,7 @@ def _report(a) -> int:
 
 
 def _noise(a) -> int:
-    from kfcal.sequences.formats import load_log_format
+    from kfcal.sequences.formats import load_log_format  # this command's (the module's note)
 
     from .noise import run
 
@@ -644,8 +630,6 @@ class _Formatter(argparse.HelpFormatter):
 
     def __init__(self, prog, **kw):
         if _Formatter.width is None:
-            import shutil
-
             _Formatter.width = shutil.get_terminal_size().columns - 2
         super().__init__(prog, width=kw.pop("width", None) or _Formatter.width, **kw)
 
@@ -796,10 +780,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["bench"]:
+    if argv[:1] == ["bench"]:  # the benchmark's own options; its imports (numpy, kernels) only there
         from .bench import main as bench
 
-        return bench(argv[1:])
+        return bench(argv[1:], cli=main)
     parser = build_parser()
     a = parser.parse_args(argv)
     try:
@@ -822,8 +806,6 @@ def _build_ahead(a) -> None:
     (:mod:`kfcal.aot`), so that later runs start without numba."""
     if "numba" not in sys.modules:
         return
-    from . import aot
-
     if aot.wanted() and aot.spawn_build() is not None and not (getattr(a, "quiet", False)
                                                                 or getattr(a, "json_events", False)):
         print(f"kfcal: building the kernels ahead of time in the background (once, about {aot.BUILD_S:.0f} s): "

@@ -18,9 +18,11 @@ from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
 from . import chi2, events, kernels, state
+from .batch import solve_batch
 from .events import Anchor, Move, RestBlock, time_of
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
+from .outliers import decide
 from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests, noise_from_data, noise_to_data
 
 MODELS = ("hexahedron", "traditional")
@@ -162,15 +164,10 @@ def block_length(log, opts: Options) -> float:
 def noise_for(log, intervals, seq, terms=None, each=None) -> Noise:
     """The noise levels: the sequence file's where it gives them, else estimated from the rests
     (``terms``, ``each``: see :func:`kfcal.plan.estimate_noise`)."""
-    gyro_psd, accel_psd, detail = estimate_noise(log, intervals, terms=terms, each=each)
+    gyro_psd, accel_psd, detail, parts = estimate_noise(log, intervals, terms=terms, each=each)
     nz = seq.noise
     out = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0),
-                placement_source="given" if "placement_arcsec" in nz else "floor", detail=detail)
-    if detail.get("gyro_white_arw_deg_rth") is not None:  # the white and bounded parts (plan.Noise)
-        out.gyro_white_psd = (np.asarray(detail["gyro_white_arw_deg_rth"]) * np.pi / 180 / 60) ** 2
-        out.gyro_angle_var = (np.asarray(detail["gyro_angle_noise_arcsec"]) * params.ARCSEC) ** 2
-        out.accel_white_psd = (np.asarray(detail["accel_white_vrw_ug_rthz"]) * params.UG) ** 2
-        out.accel_velocity_var = (np.asarray(detail["accel_velocity_noise_ug_s"]) * params.UG) ** 2
+                placement_source="given" if "placement_arcsec" in nz else "floor", detail=detail, **parts)
     _floor(out)
     if "gyro_arw_deg_rth" in nz:  # given: white, for the rests and the moves alike
         out.gyro_psd, out.gyro_source = np.full(3, (nz["gyro_arw_deg_rth"] * np.pi / 180 / 60) ** 2), "given"
@@ -310,8 +307,6 @@ class OnlineFilter:
 
     def _linearise_at_batch(self, note: dict) -> None:
         """theta_lin at the batch solver's (damped) solution of the data so far, and the data run again."""
-        from .batch import solve_batch
-
         prep = Prepared(self.log, self.seq, None, Plan(events=self.events), self.noise)
         self.lin, _, _ = solve_batch(prep, self.theta0, self.sigma0, self.fixed, outliers=self.stats.outliers,
                                      prior_cov=self.cov0)
@@ -400,8 +395,6 @@ class OnlineFilter:
         data are run again with them and relinearised.  Returns True then."""
         if not self.final_gates:
             return False
-        from .outliers import decide
-
         anchors = {e.position for e in self.events if isinstance(e, Anchor)}
         prep = Prepared(self.log, self.seq, None, None, self.noise)
         new = decide(self.events, prep, self.theta0, self.sigma0, self.fixed, self.eng.theta, anchors, self.cov0)

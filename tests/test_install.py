@@ -108,17 +108,30 @@ def test_layers_import_only_downward_and_by_the_kfcal_name():
     assert not bare, bare
 
 
-def test_no_import_cycle_at_module_level():
-    """The module-level imports between kfcal's modules form no cycle (a package importing its own
-    modules, and a module its own package, aside)."""
+def _import_graph(module_level_only: bool, packages_run: bool = False) -> dict:
+    """{module: {module it imports}} between kfcal's modules, from every import statement (or only the
+    module-level ones); a package importing its own modules, and a module its own package, aside.
+    ``packages_run``: importing P.m runs P's ``__init__`` first, so an importer outside P imports P too,
+    and P its own modules."""
     mods = _modules()
+    packages = {m for m, f in mods.items() if f.name == "__init__.py"}
     edges: dict = {m: set() for m in mods}
     for mod, f in mods.items():
         for name, _, top_level in _imports(f, mod):
             while name not in mods and "." in name:  # a name imported from a module: that module
                 name = name.rsplit(".", 1)[0]
-            if top_level and name in mods and not (name.startswith(mod + ".") or mod.startswith(name + ".")):
+            if (module_level_only and not top_level) or name not in mods or mod.startswith(name + "."):
+                continue
+            if not name.startswith(mod + ".") or (packages_run and name != mod):
                 edges[mod].add(name)
+            if packages_run:
+                parts = name.split(".")
+                edges[mod] |= {p for p in (".".join(parts[:k]) for k in range(1, len(parts)))
+                               if p in packages and not mod.startswith(p + ".") and p != mod}
+    return edges
+
+
+def _cycles(edges: dict) -> list:
     state: dict = {}
     cycles: list = []
 
@@ -131,7 +144,24 @@ def test_no_import_cycle_at_module_level():
                 visit(n, path + [n])
         state[m] = "done"
 
-    for m in sorted(mods):
+    for m in sorted(edges):
         if m not in state:
             visit(m, [m])
+    return cycles
+
+
+def test_no_import_cycle_at_module_level():
+    """The module-level imports between kfcal's modules form no cycle (a package importing its own
+    modules, and a module its own package, aside)."""
+    cycles = _cycles(_import_graph(module_level_only=True))
+    assert not cycles, cycles
+
+
+def test_no_import_cycle_counting_imports_inside_functions():
+    """Nor do all of them, those inside functions included (and a package's ``__init__``, which
+    importing one of its modules runs): an import put off to a function (for a measured start-up cost,
+    an optional heavy part) must not hide a circle between two modules, each needing the other (the
+    module they both need is missing)."""
+    edges = _import_graph(module_level_only=False, packages_run=True)
+    cycles = _cycles(edges)
     assert not cycles, cycles

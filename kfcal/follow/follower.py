@@ -31,7 +31,7 @@ from ..result import CalibrationResult
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
 from .checkpoint import check_log, load_checkpoint, save_checkpoint
-from .earlystop import EarlyStop
+from ..earlystop import EarlyStop
 from .guidance import Guide
 
 GUIDANCE_PERIOD_S = 2.0  # the guidance is rewritten at most this often while a rest goes on (log time, s)
@@ -317,7 +317,8 @@ class Follower:
                 return "interrupted"
             stop = self.fs.early_stop is not None and self._early_stop_and_advice(iv)
             self._show(self.guide and self.guide.position_done(self.of, len(self.intervals) - 1, self.intervals,
-                                                               self.advice))
+                                                               self.advice, self.early if self.fs.early_stop is not None
+                                                               else None))
             if stop:
                 return "early_stop"
             if self.fs.checkpoint:
