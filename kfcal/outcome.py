@@ -1,12 +1,17 @@
 """A run's estimate made into the result file, with what a reader needs to trust it."""
 from __future__ import annotations
 
+from datetime import datetime, timezone
+from pathlib import Path
+
 import numpy as np
 
 from kfcal.models import params
+from kfcal.sequences.reader import log_serial
 from kfcal.models.fixtures import FIXTURES
 
 from . import __version__
+from .diagnostics import diagnostics
 from .filter import PLACEMENT_FLOOR_ARCSEC
 from .health import (assess_batch, assess_filter, converged_problem, drift_check, prior_problem,
                      undetermined_problem)
@@ -25,13 +30,15 @@ def _no_rests(model: str, passes) -> str:
 
 
 def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnings=(), extra=None,
-                complete: bool = True, batch: dict | None = None, fixture=None, rests=None) -> CalibrationResult:
+                complete: bool = True, batch: dict | None = None, fixture=None, rests=None,
+                targets: dict | None = None) -> CalibrationResult:
     """The result file of a run: estimates (SI ``theta``), covariance (display units), and what a reader
     needs to trust them.  ``stats``: the filter's (innovations, outlier decisions, and the rests' residuals
     of the batch solution those were decided on); ``batch``: the batch solver's info, whose residuals then
     judge the result, with ``rests`` (:class:`kfcal.batch.RestResiduals`) its rests'; ``fixture``: the
     :class:`kfcal.fixture.FixturePrior` the run started from (recorded as ``prior``: file, sha256,
-    groups, sigmas)."""
+    groups, sigmas); ``targets``: the early-stop targets in force (a run with --early-stop), else the
+    sequence file's ``[early_stop]``."""
     pset = prep.layout.params
     theta0, sigma0, fixed = prior(model, layout=prep.layout, seq=prep.seq)  # weakly observable: against the prior
     values = pset.from_si(theta)
@@ -96,6 +103,11 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     trange = log_.temperature_range()
     if trange is not None:
         log_info["temperature_degC"] = trange
+    if len(log_):
+        log_info["duration_s"] = float(log_.t[-1] - log_.t[0] + log_.dt)
+    serial = log_serial(log_.path, s.log_format) if log_.path and Path(log_.path).is_file() else None
+    if serial is not None:  # a guess about the log: where it came from goes with it
+        log_info["serial"] = serial
     return CalibrationResult(
         values=values, covariance=cov, model=model, method=method, scheme=s.scheme,
         site={"latitude_deg": s.site.latitude_deg, "gravity_mps2": s.site.gravity_mps2,
@@ -115,4 +127,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
         health={"trusted": not problems, "problems": problems, "drift": drift}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],
         prior=None if fixture is None else fixture.record(),
-        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}), pset=pset, held=list(fx.held))
+        warnings=warnings, kfcal_version=__version__, extra=dict(extra or {}), pset=pset, held=list(fx.held),
+        created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        targets=dict(prep.seq.early_stop if targets is None else targets),
+        diagnostics=diagnostics(prep, theta, stats, model))

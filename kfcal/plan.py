@@ -223,26 +223,39 @@ def _fit_channel(i_mean, x_mean, count):
     return a_new, b_new
 
 
-def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = None):
+def fit_terms(t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(white density N^2 per channel, (unit)^2/s; bounded part s^2) fitted to summed :func:`noise_terms`
+    ``t`` of rests sampled at ``dt``; channels [accel (3), gyro (3)]."""
+    cnt = t[:-1, 7]
+    ok = cnt > 0
+    block = _block(dt) * dt
+    white, s_e2 = np.zeros(6), np.zeros(6)
+    for c in range(6):
+        a, b = _fit_channel(t[:-1, c][ok] / cnt[ok], t[:-1, 6][ok] / cnt[ok], cnt[ok])
+        white[c], s_e2[c] = a / block, b
+    return white, s_e2
+
+
+def estimate_noise(log: ImuLog, intervals: list[Interval], terms: list | None = None, each: list | None = None):
     """The rests' noise (see NOISE_BLOCK_S): per channel the white density N^2 and the bounded part s^2,
     fitted to the rests' periodograms, robust to spikes.  Returns (gyro density rad^2/s, accel density
     (m/s^2)^2/s, detail): the densities the filter uses are N^2 + 2 s^2 / T for the mean rest length T
     (its rest updates have R = density / T, which then holds for a whole rest; the quantization's and
     dither's share is reported in ``detail``; ``parts``: the white densities and bounded variances per
     channel, SI, as the filter takes them).  ``terms``: :func:`noise_terms` of rests no longer in memory.
-    A rest with no noise at all gives zeros (the runner's floor raises them)."""
-    t = sum((noise_terms(log, iv) for iv in intervals), np.zeros(_TERMS_SHAPE))
+    ``each``: a list given to receive the :func:`noise_terms` of each of ``intervals``.  A rest with no
+    noise at all gives zeros (the runner's floor raises them)."""
+    mine = [noise_terms(log, iv) for iv in intervals]
+    if each is not None:
+        each.extend(mine)
+    t = sum(mine, np.zeros(_TERMS_SHAPE))
     t = t + sum(terms or [], np.zeros(_TERMS_SHAPE))
     rests, t_ref = t[-1, 1], t[-1, 0] / max(t[-1, 1], 1.0)
     cnt = t[:-1, 7]
     ok = cnt > 0
     if not ok.any():
         raise ValueError("no rest long enough to estimate noise")
-    block = _block(log.dt) * log.dt
-    white, s_e2 = np.zeros(6), np.zeros(6)
-    for c in range(6):
-        a, b = _fit_channel(t[:-1, c][ok] / cnt[ok], t[:-1, 6][ok] / cnt[ok], cnt[ok])
-        white[c], s_e2[c] = a / block, b
+    white, s_e2 = fit_terms(t, log.dt)
     psd = white + 2.0 * s_e2 / t_ref
     detail = {
         "model": "white noise N plus bounded angle/velocity noise s (quantization, dither), fitted to the rests' "

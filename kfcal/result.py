@@ -17,8 +17,10 @@ from kfcal.sequences.writer import atomic_open
 from kfcal.models.errors import KfcalError
 
 FORMAT = "kfcal-result"
-VERSION = 2  # 2: health, outliers, residuals, prior; noise sources per quantity
-READABLE = (1, 2)  # versions this kfcal reads (a version-1 file has no health: it loads as not assessed)
+VERSION = 3  # 2: health, outliers, residuals, prior; noise sources per quantity; 3: created_utc, targets,
+# diagnostics (what a certificate's pictures need), log duration_s and serial
+READABLE = (1, 2, 3)  # versions this kfcal reads (a version-1 file has no health: it loads as not assessed;
+# a version-2 file has no diagnostics: a certificate of it says so in place of its pictures)
 
 
 @dataclass
@@ -46,6 +48,9 @@ class CalibrationResult:
     prior: dict | None = None  # the fixture certificate it started from (file, sha256, groups)
     pset: params.ParameterSet = params.HEXAHEDRON  # the model's parameters (default: the paper's 36)
     held: list = field(default_factory=list)  # parameters the fixture's frame holds at zero (no fixture)
+    created_utc: str = ""  # when the result was made, ISO 8601 (version 3)
+    targets: dict = field(default_factory=dict)  # early-stop targets given (group -> 1 sigma); others: the defaults
+    diagnostics: dict | None = None  # rests' residuals, convergence, NIS series, gates (kfcal.diagnostics)
 
     @property
     def trusted(self) -> bool:
@@ -70,6 +75,7 @@ class CalibrationResult:
             "format": FORMAT,
             "version": VERSION,
             "kfcal_version": self.kfcal_version,
+            "created_utc": self.created_utc,
             "complete": self.complete,
             "model": self.model,
             "method": self.method,
@@ -98,6 +104,9 @@ class CalibrationResult:
             d["residuals"] = self.residuals
         if self.prior is not None:
             d["prior"] = self.prior
+        d["targets"] = self.targets
+        if self.diagnostics is not None:
+            d["diagnostics"] = self.diagnostics
         if self.extra:
             d["extra"] = self.extra
         return d
@@ -128,7 +137,9 @@ class CalibrationResult:
                        d.get("samples_rejected", {}), d.get("innovations", {}), d.get("weakly_observable", []),
                        d.get("linearization", []), d.get("complete", True), d.get("warnings", []),
                        d.get("kfcal_version", ""), d.get("extra", {}), d.get("health", {}), d.get("outliers", []),
-                       d.get("residuals"), d.get("prior"), pset, list(d.get("held", [])))
+                       d.get("residuals"), d.get("prior"), pset, list(d.get("held", [])),
+                       created_utc=d.get("created_utc", ""), targets=d.get("targets", {}),
+                       diagnostics=d.get("diagnostics"))
         except (KeyError, TypeError, ValueError) as e:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
 
@@ -151,15 +162,19 @@ def parameter_set_of(parameters: dict) -> params.ParameterSet:
     return pset
 
 
-def load_result(path: str | Path) -> CalibrationResult:
+def read_result_json(path: str | Path) -> dict:
+    """A result file's JSON as it is (before :meth:`CalibrationResult.from_json` checks it)."""
     p = Path(path)
     try:
-        d = json.loads(p.read_text(encoding="utf-8"))
+        return json.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise KfcalError("no such file", path=str(p)) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise KfcalError(f"cannot read a result: {e}", path=str(p)) from None
-    return CalibrationResult.from_json(d, str(p))
+
+
+def load_result(path: str | Path) -> CalibrationResult:
+    return CalibrationResult.from_json(read_result_json(path), str(path))
 
 
 def load_truth(path: str | Path, pset: params.ParameterSet = params.HEXAHEDRON) -> np.ndarray:

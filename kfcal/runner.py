@@ -53,6 +53,8 @@ class Prepared:
     intervals: list
     plan: object
     noise: Noise
+    sigma_history: list = field(default_factory=list)  # the filter's 1-sigma after each position (its live pass)
+    noise_terms: dict = field(default_factory=dict)  # position -> its rest's kfcal.plan.noise_terms (the estimate's)
 
     @property
     def layout(self):
@@ -118,9 +120,10 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
     else:
         kernels.ready("blocks")
         intervals, seq = rests, fixture_sequence(log, seq, rests)
-    noise = noise_for(log, intervals, seq)
+    each: list = []  # each rest's noise terms: the certificate's per-rest noise (kfcal.diagnostics)
+    noise = noise_for(log, intervals, seq, each=each)
     plan = build_plan(log, intervals, block_length(log, opts), seq.fixture(state.layout(seq.fixture_name).params))
-    return Prepared(log, seq, intervals, plan, noise)
+    return Prepared(log, seq, intervals, plan, noise, noise_terms=dict(enumerate(each)))
 
 
 def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
@@ -158,10 +161,10 @@ def block_length(log, opts: Options) -> float:
     return max(opts.block_s, opts.block_samples * log.dt)
 
 
-def noise_for(log, intervals, seq, terms=None) -> Noise:
+def noise_for(log, intervals, seq, terms=None, each=None) -> Noise:
     """The noise levels: the sequence file's where it gives them, else estimated from the rests
-    (``terms``: see :func:`kfcal.plan.estimate_noise`)."""
-    gyro_psd, accel_psd, detail, parts = estimate_noise(log, intervals, terms=terms)
+    (``terms``, ``each``: see :func:`kfcal.plan.estimate_noise`)."""
+    gyro_psd, accel_psd, detail, parts = estimate_noise(log, intervals, terms=terms, each=each)
     nz = seq.noise
     out = Noise(gyro_psd, accel_psd, nz.get("placement_arcsec", 0.0),
                 placement_source="given" if "placement_arcsec" in nz else "floor", detail=detail, **parts)
@@ -476,6 +479,7 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None, on_p
             on_position(of, p)
     out = of.finish()
     prep.noise = of.noise  # the placement repeatability may have been estimated
+    prep.sigma_history = of.sigma_history
     return out
 
 

@@ -330,7 +330,7 @@ class Follower:
         prep, info = self._follow()
         of, opts, viewer = self.of, self.opts, self.viewer
         eng, stats, passes = of.finish()
-        prep.noise = of.noise
+        prep.noise, prep.sigma_history = of.noise, of.sigma_history
         if viewer is not None:
             viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, eng.layout.params.from_si(eng.theta),
                          eng.sigma, f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
@@ -357,7 +357,8 @@ class Follower:
                                                       "is not used (calibrate the new log on its own)" if ch else ""))
         return make_result(prep, *eng.estimate(), stats, passes, opts.model,
                            "filter", warn, {"follow": info},
-                           complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior)
+                           complete=done_all or info["stop_reason"] == "early_stop", fixture=opts.prior,
+                           targets=self.fs.early_stop.targets if self.fs.early_stop is not None else None)
 
     def _follow(self):
         """The loop: poll, detect, filter, until a stop. Returns (Prepared of the data used, info)."""
@@ -406,13 +407,13 @@ class Follower:
         log.pauses = list(self.pauses)
         # the final passes with the noise of all rests (the batch run's), as a whole file would give
         of.log = log
-        of.noise = noise_for(log, [iv for p, iv in enumerate(intervals) if p not in self.noise_done], seq,
-                             list(self.noise_done.values()))
+        held, each = [p for p in range(len(intervals)) if p not in self.noise_done], []
+        of.noise = noise_for(log, [intervals[p] for p in held], seq, list(self.noise_done.values()), each=each)
         of.replay_first = True
         plan = Plan(events=of.events, spikes=self.spikes, reanchored=self.reanchored,
                     unused_samples=unused_samples(log, intervals))
-        prep = Prepared(log, replace(seq, positions=list(seq.positions[:len(intervals)]), early_stop={}, log_format=None),
-                        intervals, plan, of.noise)
+        prep = Prepared(log, replace(seq, positions=list(seq.positions[:len(intervals)])),  # its [log]: the serial
+                        intervals, plan, of.noise, noise_terms={**self.noise_done, **dict(zip(held, each))})
         total = seq.expected_positions or len(intervals)  # no fixture, no names: the rests the log held
         info = {"stop_reason": self.stop_reason, "positions_done": len(intervals),
                 "positions_total": total, "t_end": float(log.t[-1]),
