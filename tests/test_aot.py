@@ -64,7 +64,8 @@ def test_the_next_run_loads_the_built_kernels_without_numba_and_agrees_to_the_bi
     assert "compiling kernels" not in second.stderr and "building the kernels" not in second.stderr
     r_jit, r_aot = (json.loads((tmp / f).read_text()) for f in ("jit.json", "aot.json"))
     assert set(r_aot) == set(r_jit) and "covariance" in r_aot
-    assert [k for k in r_aot if r_aot[k] != r_jit[k]] == []  # estimates, sigmas, positions, health, log
+    # estimates, sigmas, positions, health, log; not the time each file was made
+    assert [k for k in r_aot if r_aot[k] != r_jit[k] and k != "created_utc"] == []
 
 
 def test_arguments_of_other_types_go_to_numba(built):
