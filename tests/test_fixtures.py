@@ -210,3 +210,18 @@ def test_a_noise_free_log_calibrates_at_the_noise_floor():
     assert res.noise["source"]["gyro"] == res.noise["source"]["accel"] == "floor"
     assert res.trusted and any("noise-free" in w for w in res.warnings)
     assert np.all(err <= 0.01 * res.sigma), np.max(err / res.sigma)
+
+
+def test_the_plan_of_a_turntable_program_predicts_its_calibration(table_log, tmp_path):
+    """`kfcal plan` on the turntable's program (the design engine with the table's attitudes) against a
+    calibration of a log of that program with the same noise given: every sigma within 8 % (the plan's
+    moves all take turn_s, the simulator's tumbles tumble_s)."""
+    d, _ = table_log
+    text = PSINS_19 + "\n[noise]\ngyro_arw_deg_rth = 0.001\naccel_vrw_ug_rthz = 10.0\n"
+    (tmp_path / "t.toml").write_text(text)
+    run_cli("calibrate", d / "log.csv", "--sequence", tmp_path / "t.toml", "-o", tmp_path / "r.json", "--quiet")
+    run_cli("plan", tmp_path / "t.toml", "--rate", 50, "--static-s", 10, "--json", tmp_path / "p.json")
+    r, p = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("r.json", "p.json"))
+    assert list(p) == list(r)
+    ratio = np.array([p[n]["sigma"] / r[n]["sigma"] for n in r])
+    assert np.all(np.abs(ratio - 1.0) < 0.08), ratio
