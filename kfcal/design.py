@@ -129,7 +129,8 @@ def fork(eng: FastEngine) -> FastEngine:
 _MODELS: dict = {}  # (layout, site) -> its events.Model (the cube at the site's heading)
 
 
-def _model(layout, site: Site) -> Model:
+def cube_model(layout, site: Site) -> Model:
+    """What the design's updates are made of: the cube at the site (its heading), gravity, Earth rate."""
     key = (layout, site.heading_rad, site.gravity_mps2, site.latitude_rad)
     hit = _MODELS.get(key)
     if hit is None:
@@ -138,11 +139,10 @@ def _model(layout, site: Site) -> Model:
     return hit
 
 
-def rest_update(eng: FastEngine, site, noise: Noise, rest_s: float) -> None:
+def rest_update(eng: FastEngine, m: Model, noise: Noise, rest_s: float) -> None:
     """A rest of ``rest_s`` seconds at the engine's attitude: one block of the accelerometer and gyro
-    means (R = noise density / length), the values those of the nominal (only the covariance counts).
-    ``site``: a Site (the cube there) or the design's :class:`kfcal.events.Model`."""
-    m = site if isinstance(site, Model) else _model(eng.layout, site)
+    means (R = noise density / length), the values those of the nominal (only the covariance counts);
+    ``m``: the design's :class:`kfcal.events.Model` (:func:`cube_model`, or a sequence's fixture)."""
     C, th = eng.C_nom, eng.theta_nom
     tix = eng.layout.params.triad
     blk = RestBlock(-1, 0, 0, 0.0, 0, forward(th, "accel", C.T @ m.g_n, tix=tix("accel")),
@@ -150,11 +150,10 @@ def rest_update(eng: FastEngine, site, noise: Noise, rest_s: float) -> None:
     eng.update(blk.measurement(m, C, th, *noise.rest_var(rest_s)), None)
 
 
-def contact(eng: FastEngine, site, noise: Noise, q, anchor: bool = False) -> None:
+def contact(eng: FastEngine, m: Model, noise: Noise, q, anchor: bool = False) -> None:
     """The contact of position ``q`` (``anchor``: the attitude fixed by it alone, as at a first position);
-    ``site``: a Site (the cube there) or the design's :class:`kfcal.events.Model`."""
+    ``m``: the design's :class:`kfcal.events.Model`."""
     placement = max(noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC)
-    m = site if isinstance(site, Model) else _model(eng.layout, site)
     if anchor:
         C = m.fixture.attitude(eng.theta_nom, q)
         eng.anchor(ContactMeasurement(m.layout, m.fixture, C, eng.theta_nom, q, placement))
@@ -168,8 +167,9 @@ def rest_gain(eng: FastEngine, site: Site, noise: Noise, q, rest_s: float, idx) 
     the attitude is taken from the contact alone (the live advisor's ranking)."""
     e = fork(eng)
     e.theta_nom, e.x = eng.theta.copy(), np.zeros_like(eng.x)  # about the estimate
-    contact(e, site, noise, q, anchor=True)
-    rest_update(e, site, noise, rest_s)
+    m = cube_model(eng.layout, site)
+    contact(e, m, noise, q, anchor=True)
+    rest_update(e, m, noise, rest_s)
     before, after = np.diag(eng.P)[idx], np.maximum(np.diag(e.P)[idx], 1e-300)
     return float(0.5 * np.sum(np.log(before / after)))
 
@@ -218,9 +218,10 @@ class Design:
             raise KfcalError("a hand placement (fixture = \"none\") has no attitudes to plan: list them as a "
                              "turntable's program, or plan the cube's")
         self.layout = state.layout(name, state.drift_of(seq.noise) if seq is not None else ())
-        self.cube = seq.fixture(self.layout.params) if seq is not None else \
-            make_fixture("hexahedron", self.layout.params, heading_rad=site.heading_rad)
-        self.em = Model(self.layout, self.cube, np.array([0.0, 0.0, site.gravity_mps2]), omega_ie_n(site.latitude_rad))
+        self.em = cube_model(self.layout, site) if seq is None else \
+            Model(self.layout, seq.fixture(self.layout.params), np.array([0.0, 0.0, site.gravity_mps2]),
+                  omega_ie_n(site.latitude_rad))
+        self.cube = self.em.fixture  # the attitudes of the positions
         self.theta0, self.sigma0, self.fixed = prior(model, fixture, self.layout, seq)
         self.cov0 = prior_covariance(model, fixture, self.layout, seq)
         self.lin = self.theta0.copy() if theta_lin is None else np.asarray(theta_lin, dtype=float).copy()

@@ -6,9 +6,6 @@ import shutil
 import sys
 import time
 
-import numpy as np
-
-from kfcal.models.cube import contact_C_b_s
 
 
 class NullViewer:
@@ -190,11 +187,5 @@ def viewer_hooks(viewer):
 
 def show_position(viewer, seq, intervals, i):
     """Position i to the viewer: what it is and the attitude to draw (the fixture's, ideal)."""
-    iv, q = intervals[i], seq.positions[i]
-    if seq.fixture_name == "hexahedron":
-        viewer.position(iv.t0, iv.t1, i, f"face {q[0]} on slab, face {q[1]} on block", contact_C_b_s(np.zeros(9), *q))
-    elif seq.fixture_name == "turntable":
-        viewer.position(iv.t0, iv.t1, i, f"commanded attitude {q + 1}", seq.fixture().C[q])
-    else:
-        names = seq.fixture_options.get("names")
-        viewer.position(iv.t0, iv.t1, i, f"rest {q + 1}" + (f" ({names[q]})" if names else ""))
+    iv, q, fx = intervals[i], seq.positions[i], seq.fixture()
+    viewer.position(iv.t0, iv.t1, i, fx.label(q), fx.drawn(q))

@@ -12,8 +12,7 @@ from kfcal.sequences.reader import read_log
 from kfcal.sequences.spikes import repair_spikes
 from kfcal.models.fixtures import FIXTURES
 from kfcal.sequences.seqfile import Sequence, load_sequence, prior_sigmas
-from kfcal.sequences.matching import (Chain, drop_pauses, identify_positions, match_commanded, match_named,
-                                      match_positions, rests_as_positions)
+from kfcal.sequences.matching import Chain, drop_pauses, identify_positions, match_positions, match_rests
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
@@ -119,21 +118,11 @@ def prepare(log: ImuLog | str, seq: Sequence | str, opts: Options) -> Prepared:
         match_positions(log, seq, intervals, chain=chain)
     else:
         kernels.ready("blocks")
-        intervals, seq = rests, fixture_sequence(log, seq, rests)
+        intervals, seq = rests, match_rests(log, seq, rests)
     each: list = []  # each rest's noise terms: the certificate's per-rest noise (kfcal.diagnostics)
     noise = noise_for(log, intervals, seq, each=each)
     plan = build_plan(log, intervals, block_length(log, opts), seq.fixture(state.layout(seq.fixture_name).params))
     return Prepared(log, seq, intervals, plan, noise, noise_terms=dict(enumerate(each)))
-
-
-def fixture_sequence(log, seq: Sequence, intervals: list) -> Sequence:
-    """The sequence of a turntable or of no fixture, checked against the rests found (every rest a
-    position; :func:`kfcal.sequences.matching.rests_as_positions`)."""
-    if seq.fixture_name == "turntable":
-        match_commanded(log, seq, intervals)
-        return seq
-    match_named(log, seq, intervals)
-    return rests_as_positions(log, seq, intervals)
 
 
 # The smallest noise densities the filter uses: below the best units (0.0001 deg/rt(h) HRGs, 1 ug/rt(Hz)

@@ -254,10 +254,15 @@ def match_named(log: ImuLog, seq: Sequence, intervals: list[Interval]) -> None:
         raise KfcalError(f"[sequence] positions names {len(names)} rests but {len(intervals)} were found "
                          f"(at {detail})", path=log.path)
     for i in range(1, len(intervals)):
-        if gap_between(log, intervals[i - 1].i1, intervals[i].i0):
-            raise KfcalError(f"samples are missing while the unit moved before rest {i + 1}: with no fixture the "
-                             "gyros alone carry the attitude, so the rests after a gap cannot be placed",
-                             path=log.path, time=intervals[i].t0)
+        _chain_holds(log, intervals, i)
+
+
+def _chain_holds(log: ImuLog, intervals: list[Interval], i: int) -> None:
+    """No fixture: the gyros alone carry the attitude to rest i, so no samples may be missing before it."""
+    if gap_between(log, intervals[i - 1].i1, intervals[i].i0):
+        raise KfcalError(f"samples are missing while the unit moved before rest {i + 1}: with no fixture the "
+                         "gyros alone carry the attitude, so the rests after a gap cannot be placed",
+                         path=log.path, time=intervals[i].t0)
 
 
 EARTH_RATE_SEEN = 0.1  # the gyros see the Earth rate when their bias prior and a rest's noise are below this share of it
@@ -286,10 +291,8 @@ def check_hand_placed(log: ImuLog, seq: Sequence, intervals: list[Interval], i: 
     if n is not None and i >= n:
         raise KfcalError(f"rest {i + 1} found but [sequence] positions names {n} rests", path=log.path,
                          time=intervals[i].t0)
-    if i > 0 and gap_between(log, intervals[i - 1].i1, intervals[i].i0):
-        raise KfcalError(f"samples are missing while the unit moved before rest {i + 1}: with no fixture the "
-                         "gyros alone carry the attitude, so the rests after a gap cannot be placed",
-                         path=log.path, time=intervals[i].t0)
+    if i > 0:
+        _chain_holds(log, intervals, i)
     return rests_as_positions(log, seq, intervals[:i + 1])
 
 
@@ -303,3 +306,13 @@ def check_rest(log: ImuLog, seq: Sequence, intervals: list[Interval], i: int) ->
     else:
         return check_hand_placed(log, seq, intervals, i)
     return seq
+
+
+def match_rests(log: ImuLog, seq: Sequence, intervals: list[Interval]) -> Sequence:
+    """A whole log's rests against a sequence without a cube (every rest a position): a turntable's
+    program checked step by step; no fixture's names and chain (:func:`rests_as_positions`)."""
+    if seq.fixture_name == "turntable":
+        match_commanded(log, seq, intervals)
+        return seq
+    match_named(log, seq, intervals)
+    return rests_as_positions(log, seq, intervals)

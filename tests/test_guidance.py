@@ -204,7 +204,7 @@ def test_the_advisors_rest_is_the_filters_rest_update(rest_s):
     through kfcal.design.rest_update) from the same covariance, with a large bounded noise (a dither
     residual, pulses) whose share of a rest's variance falls as 1/T^2: the sigmas agree."""
     from kfcal import state
-    from kfcal.design import fork, rest_update
+    from kfcal.design import cube_model, fork, rest_update
     from kfcal.follow.advisor import Ahead
     from kfcal.models.contact import position_attitude
     from kfcal.plan import Noise
@@ -221,6 +221,6 @@ def test_the_advisors_rest_is_the_filters_rest_update(rest_s):
                   accel_white_psd=np.full(3, (10 * params.UG) ** 2), accel_velocity_var=np.full(3, (20 * params.UG) ** 2))
     _, _, projected = next(Ahead(eng, noise, seq, 0, 10.0, resting=True).project(rest_s))
     e = fork(eng)
-    rest_update(e, seq.site, noise, rest_s)
+    rest_update(e, cube_model(e.layout, seq.site), noise, rest_s)
     filt = np.sqrt(np.diag(e.P)[state.DEFAULT.par])
     np.testing.assert_allclose(projected, filt, rtol=1e-6)
