@@ -18,7 +18,7 @@ from .batch import batch_solution
 from .outcome import make_result
 from .progress import show_position, viewer_hooks
 from .result import CalibrationResult
-from .runner import Options, prepare, prior, prior_covariance, run_filter
+from .runner import Options, prepare, prior, prior_covariance, run_filter, with_instability
 
 # The paper's Table 1 "calibration value" column, with face errors of
 # 45-210 arcsec and a slab tilt of about 30 arcsec (shared test vectors).
@@ -94,7 +94,8 @@ def calibrate(log: ImuLog | str | Path, sequence: Sequence | str | Path, model: 
 
         def on_position(of, p):
             viewer.guidance(guide.position_done(of, p, prep.intervals))
-    eng, stats, passes = run_filter(prep, opts, on_update, on_note, on_position)
+    noise0 = prep.noise  # the run may estimate the placement; a rerun with drift states starts from this
+    eng, stats, passes = with_instability(prep, opts, run_filter(prep, opts, on_update, on_note, on_position), noise0)
     if viewer is not None:
         viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, eng.layout.params.from_si(eng.theta), eng.sigma,
                      f"done: {len(passes)} linearisation passes; final estimate after relinearisation")

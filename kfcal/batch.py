@@ -163,13 +163,14 @@ class BatchProblem:
         rows = [rr for kind, _, rr in self.groups() if kind == "rest"]
         idx = np.array([np.arange(s.start, s.stop) for s in rows], int).reshape(-1, 6)  # (rests, 6)
         t = np.array([self.prep.log.t[(b.i0 + b.i1 - 1) // 2] for b in self.blocks], float)
+        span = np.array([(self.prep.log.t[b.i0], b.t_end) for b in self.blocks], float).reshape(-1, 2)
         dt = self.prep.log.dt
         sigma = np.array([np.sqrt(np.concatenate(self.prep.noise.rest_var(b.n * dt))) for b in self.blocks])
         cov = np.empty((6, len(rows), len(rows)))
         for c in range(6):
             Jc = J[idx[:, c]]
             cov[c] = np.eye(len(rows)) - Jc @ cov_u @ Jc.T
-        return RestResiduals(t, r[idx] if len(rows) else np.zeros((0, 6)), sigma.reshape(-1, 6), cov)
+        return RestResiduals(t, r[idx] if len(rows) else np.zeros((0, 6)), sigma.reshape(-1, 6), cov, span)
 
     def residuals_and_jacobian(self, u):
         prep, nf, P = self.prep, self.nf, self.P
@@ -280,6 +281,7 @@ class RestResiduals:
     r: np.ndarray  # (rests, 6) accel x, y, z, gyro x, y, z
     sigma: np.ndarray  # (rests, 6) the whitening: the sigma of each rest's mean output, SI (m/s^2, rad/s)
     cov: np.ndarray  # (6, rests, rests)
+    span: np.ndarray | None = None  # (rests, 2) each rest's start and end, s of the log
 
 
 @dataclass

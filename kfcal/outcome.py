@@ -13,6 +13,7 @@ from kfcal.models.fixtures import FIXTURES
 from . import __version__
 from .diagnostics import diagnostics
 from .filter import PLACEMENT_FLOOR_ARCSEC
+from . import instability
 from .health import (assess_batch, assess_filter, converged_problem, drift_check, prior_problem,
                      undetermined_problem)
 from .result import CalibrationResult
@@ -56,7 +57,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     if model == "traditional":
         rests = None
     drift, p_drift = drift_check(rests, "filter" if batch is None else "batch", missing=_no_rests(model, passes))
-    problems += p_drift
+    problems += p_drift + instability.problems(prep.noise.instability)
     problems += (converged_problem(passes) + undetermined_problem(pset, sig, sigma0, fixed)
                  + prior_problem(pset, values, pset.from_si(theta0), sigma0, fixed))
     rejected["spike_samples"] = prep.plan.spikes
@@ -122,7 +123,9 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                "gyro_arw_deg_rth": (np.sqrt(prep.noise.gyro_psd) * 180 / np.pi * 60).tolist(),
                "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
                "placement_arcsec": max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC),
-               **({"estimate": prep.noise.detail} if prep.noise.detail else {})},
+               **({"estimate": prep.noise.detail} if prep.noise.detail else {}),
+               "bias_instability": prep.noise.instability or instability.estimate(
+                   None, prep.seq.noise, why_none="not estimated in this mode (a followed run)")},
         rejected=rejected, innovations=innov, weak=weak, linearization=list(passes), complete=complete,
         health={"trusted": not problems, "problems": problems, "drift": drift}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],

@@ -139,6 +139,8 @@ class Noise:
     gyro_angle_var: np.ndarray | None = None
     accel_white_psd: np.ndarray | None = None  # the same for the accelerometers ((m/s^2)^2/s; (m/s)^2)
     accel_velocity_var: np.ndarray | None = None
+    # per triad the bias instability: given in [noise], or estimated from the log (kfcal.instability.estimate)
+    instability: dict = field(default_factory=dict)
 
     def rest_var(self, T: float) -> tuple[np.ndarray, np.ndarray]:
         """The variances of a T-second rest's mean outputs per axis (accel (m/s^2)^2, gyro (rad/s)^2):
@@ -299,10 +301,12 @@ def noise_to_data(n: Noise) -> dict:
     return {"gyro_psd": [float(v) for v in n.gyro_psd], "accel_psd": [float(v) for v in n.accel_psd],
             "placement_arcsec": float(n.placement_arcsec), "gyro_source": n.gyro_source,
             "accel_source": n.accel_source, "placement_source": n.placement_source, "detail": n.detail,
+            "instability": n.instability,
             **{k: None if getattr(n, k) is None else [float(v) for v in getattr(n, k)] for k in _BOUNDED_PARTS}}
 
 
 def noise_from_data(d: dict) -> Noise:
     return Noise(np.array(d["gyro_psd"], float), np.array(d["accel_psd"], float), float(d["placement_arcsec"]),
                  str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]), dict(d["detail"]),
-                 **{k: None if d[k] is None else np.array(d[k], float) for k in _BOUNDED_PARTS})
+                 **{k: None if d[k] is None else np.array(d[k], float) for k in _BOUNDED_PARTS},
+                 instability=dict(d.get("instability", {})))  # a checkpoint of before: none

@@ -16,7 +16,7 @@ from kfcal.sequences.matching import Chain, drop_pauses, identify_positions, mat
 from kfcal.sequences.static import StaticConfig, detect_static
 
 from kfcal.models.errors import KfcalError
-from . import chi2, events, kernels, state
+from . import chi2, events, instability, kernels, state
 from .batch import solve_batch
 from .events import Anchor, Move, RestBlock, time_of
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
@@ -469,6 +469,29 @@ def run_filter(prep: Prepared, opts: Options, on_update=None, on_note=None, on_p
     out = of.finish()
     prep.noise = of.noise  # the placement repeatability may have been estimated
     prep.sigma_history = of.sigma_history
+    return out
+
+
+def with_instability(prep: Prepared, opts: Options, out: tuple, noise0: Noise) -> tuple:
+    """The bias instability of the triads [noise] leaves open, estimated from the run's rests
+    (:mod:`kfcal.instability`); where the log shows one, the calibration run again with those drift
+    states (from the noise levels it started with, ``noise0``: its placement estimate is redone).
+    ``out``: the run's (engine, stats, passes), returned as they are when nothing changes (bitwise).
+    The finding goes to ``prep.noise.instability`` (the result's noise section)."""
+    eng, stats, passes = out
+    why = ""
+    if opts.model == "traditional":  # the ideal cube's misfit follows the faces down, slow in time: a drift
+        why = "the traditional model's misfit (its ideal cube) would be read as a drift"
+    elif passes and passes[-1].get("kind") == "interrupted":
+        why = "the run was interrupted"
+    rests = None if why or stats is None else stats.outliers.rests
+    found = instability.estimate(rests, prep.seq.noise, why_none=why or "no rests' residuals at the final linearisation")
+    keys = instability.noise_keys(found)
+    if keys:
+        prep.seq = replace(prep.seq, noise={**prep.seq.noise, **keys})
+        prep.noise = noise0
+        out = run_filter(prep, opts)
+    prep.noise.instability = found
     return out
 
 

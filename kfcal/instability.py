@@ -1,0 +1,274 @@
+"""The unit's bias instability from its own calibration log, when ``[noise]`` does not give it.
+
+After a calibration with constant biases, the rests' residuals (per channel, in time order, with the
+covariance the white-noise model predicts for them, :class:`kfcal.batch.RestResiduals`) hold what the
+fit left of a drift: r = M (e + D d), M the residual projector's rows of the channel (``rests.cov``), e
+the whitened white noise, d the drift's mean over each rest and D the whitening.  So r ~ N(0, s^2 M +
+M D K D M), K the drift's interval-mean covariance (:func:`kfcal.models.drift.interval_mean_covariance`):
+its restricted likelihood, exact for the linearised model whatever the fit absorbed, is maximised over
+
+- a white scale s^2 per channel, free: an excess of the rests' means that is white in time order (the
+  white level understated, or an error that follows the attitude, e.g. a gyro's g-sensitivity on a
+  scheme that mixes the attitudes) goes there and is never taken for drift;
+- a first-order Gauss-Markov bias (1 sigma, time constant tau; one tau for both triads, as
+  ``bias_time_constant_s``), or a random walk (its intensity).
+
+Only the residuals' time structure (their correlation from rest to rest) carries the drift.  A triad
+has a drift when the likelihood ratio against no drift (white scale still free) passes a threshold
+whose false-alarm probability is INSTABILITY_PROBABILITY per run (the calibration of the threshold:
+tests/test_instability.py, residuals drawn from the null at any scale).  Then the calibration is run
+again with those drift states, the result's noise saying source "log".  What a log can tell: a time
+constant between the rests' length (shorter: it averages out in a rest, white to the rests' means) and
+the log's span (longer: the drift is a random walk over the log, its sigma and tau not told apart:
+the random-walk equivalent q = 2 sigma^2 / tau is what is estimated, with the time constants the
+likelihood allows; often a time constant a few times shorter than the span is not told from a walk
+either, and the estimate is then the walk).  Not detected: no drift states, the result as before, with the 95 % upper bound of a
+random walk and of a Gauss-Markov bias at each time constant the log can tell.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from kfcal.models import params
+from kfcal.models.drift import ChannelDrift, interval_mean_covariance
+
+from . import chi2
+
+INSTABILITY_PROBABILITY = 1e-3  # the false-alarm probability per run (both triads): as the drift check's
+# the likelihood ratio's threshold per triad: chi-square with 2 degrees of freedom at half the probability
+# (Bonferroni over two triads).  Its null is not a textbook one (a variance at its boundary, a time
+# constant searched that the null does not have): drawn from the null of a 48-rotation run (400 triads),
+# its 90 and 99 % quantiles were 5.4 and 8.8, chi-square(2)'s 4.6 and 9.2, a tail that chi-square(2)
+# bounds from 1 % on (tests/test_instability.py measures it again)
+LR_THRESHOLD = chi2.isf(INSTABILITY_PROBABILITY / 2, 2)
+TAUS_PER_DECADE = 3  # the time constants tried (a likelihood that changes slowly with tau)
+LAMBDAS = np.geomspace(1e-4, 1e5, 145)  # drift variance over white scale, over the largest eigenvalue: 16 % steps
+TAU_LR = 3.841  # the two-sided 95 % profile-likelihood interval (chi-square 1)
+BOUND_LR = 2.706  # the one-sided 95 % profile-likelihood bound (chi-square 1 at 10 %)
+KEEP = 0.01  # residual directions the fit leaves under 1 % of their noise are not used (as the drift check)
+MIN_RESTS = 8
+TRIADS = {"accel": (params.UG, "ug", "accel_bias_instability_ug", "accel_bias_rw_ug_rth"),
+          "gyro": (params.DEG_PER_H, "deg/h", "gyro_bias_instability_deg_h", "gyro_bias_rw_deg_h_rth")}
+SPAN_KEY = "bias_time_constant_s"
+
+
+class _Channel:
+    """One channel's residuals, whitened in the directions the fit leaves (y0 ~ N(0, s^2 I) without
+    drift), and the map from a rest drift (display units) into them."""
+
+    def __init__(self, r, M, sigma_display):
+        w, U = np.linalg.eigh(0.5 * (M + M.T))
+        keep = w > KEEP
+        self.m = int(keep.sum())
+        Uk, sw = U[:, keep], np.sqrt(w[keep])
+        self.y0 = Uk.T @ r / sw
+        self.A = (sw[:, None] * Uk.T) / sigma_display[None, :]  # y0 += A d (A = S U^T D; S U^T M = S^2 U^T...)
+        # (U_k^T M = diag(w_k) U_k^T: the drift's part M D d in these coordinates is sqrt(w_k) U_k^T D d)
+
+    def spectrum(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(mu, y^2): the drift's covariance per unit variance (``K``, rests x rests) in these coordinates,
+        diagonalised (eigenvalues mu), and the residuals' squares in its eigenvectors."""
+        G = self.A @ K @ self.A.T
+        mu, V = np.linalg.eigh(0.5 * (G + G.T))
+        return np.maximum(mu, 0.0), (V.T @ self.y0) ** 2
+
+    def profile(self, spec, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s^2, lnL) at each drift variance over white scale ``lam`` (the drift's variance lam s^2), the
+        white scale s^2 profiled out (lnL up to a constant; lam = 0 is no drift)."""
+        mu, y2 = spec
+        d = 1.0 + lam[:, None] * mu[None, :]
+        s2 = (y2[None, :] / d).sum(axis=1) / self.m
+        return s2, -0.5 * (np.log(d).sum(axis=1) + self.m * np.log(s2))
+
+    def excess(self) -> dict:
+        """The rests' scatter against what their white noise predicts: Q = |y0|^2 against chi-square(m)."""
+        q = float(self.y0 @ self.y0)
+        return {"ratio": q / self.m, "dof": self.m, "p": chi2.sf(q, self.m)}
+
+
+def _allan(r_display: np.ndarray, cov_display: np.ndarray, t: np.ndarray) -> list:
+    """The Allan deviation of the rests' mean residuals in time order (clusters of k = 1, 2, 4, ... rests,
+    adjacent clusters' means differenced), measured and as the white noise model predicts it (from the
+    residuals' covariance): a drift rises above the prediction at the longer clusters."""
+    n, out, k = len(r_display), [], 1
+    spacing = float(np.median(np.diff(t))) if n > 1 else 0.0
+    while 2 * k <= n and n // k >= 3:
+        J = n // k - 1
+        a = np.zeros((J, n))
+        for j in range(J):
+            a[j, j * k:(j + 1) * k] = -1.0 / k
+            a[j, (j + 1) * k:(j + 2) * k] = 1.0 / k
+        meas = float(np.sqrt(0.5 * np.mean((a @ r_display) ** 2)))
+        pred = float(np.sqrt(0.5 * np.mean(np.einsum("ji,ik,jk->j", a, cov_display, a))))
+        out.append({"rests": k, "tau_s": k * spacing, "adev": meas, "white_adev": pred})
+        k *= 2
+    return out
+
+
+def _given(noise: dict, sensor: str) -> dict | None:
+    """What [noise] gives of a triad's drift (None: nothing)."""
+    _, unit, k_gm, k_rw = TRIADS[sensor]
+    if k_gm not in noise and k_rw not in noise:
+        return None
+    d = {"source": "given", "unit": unit}
+    if noise.get(k_gm, 0.0) > 0:
+        d.update(sigma=float(noise[k_gm]), tau_s=float(noise[SPAN_KEY]))
+    if noise.get(k_rw, 0.0) > 0:
+        d["random_walk"] = float(noise[k_rw])
+    if len(d) == 2:
+        d["source"] = "given: none"  # explicitly zero: the drift model refused; the log is still read (a check)
+    return d
+
+
+def estimate(rests, noise: dict, why_none: str = "") -> dict:
+    """Per triad ("accel", "gyro"): the drift [noise] gives, or the log's estimate (see the module).
+
+    ``rests``: :class:`kfcal.batch.RestResiduals` of a run without drift states for the triads to
+    estimate (None: ``why_none`` says why there are none).  Each triad's dict has "source" ("given",
+    "given: none", "log", "not detected", "not estimated"), the figures and what was measured;
+    :func:`noise_keys` turns the "log" ones into [noise] keys."""
+    out, todo = {}, []
+    for sensor in TRIADS:
+        g = _given(noise, sensor)
+        if g is not None and g["source"] == "given":
+            out[sensor] = g
+        else:
+            todo.append(sensor)
+            out[sensor] = g or {}
+    if not todo:
+        return out
+    n = 0 if rests is None or rests.span is None else len(rests.t)
+    if n < MIN_RESTS:
+        why = why_none if rests is None else f"{n} rests: at least {MIN_RESTS} are needed"
+        for sensor in todo:
+            out[sensor] = {**out[sensor], "source": out[sensor].get("source", "not estimated"),
+                           "not_estimated": why}
+        return out
+    a, b = rests.span[:, 0] - rests.span[0, 0], rests.span[:, 1] - rests.span[0, 0]
+    T = float(b[-1])
+    rest_s = float(np.median(b - a))
+    tau_fixed = float(noise[SPAN_KEY]) if noise.get(SPAN_KEY, 0.0) > 0 else None
+    taus = (np.array([tau_fixed]) if tau_fixed is not None else
+            np.geomspace(rest_s, T, max(2, int(np.ceil(TAUS_PER_DECADE * np.log10(T / rest_s))) + 1)))
+    kernels = [interval_mean_covariance(ChannelDrift(1.0, tau, 0.0), a, b) for tau in taus]
+    kernels.append(interval_mean_covariance(ChannelDrift(0.0, 0.0, 1.0), a, b))  # the random walk, last
+    fits = {}
+    for sensor in todo:
+        unit, uname, _, _ = TRIADS[sensor]
+        c0 = 0 if sensor == "accel" else 3
+        chans = [_Channel(rests.r[:, c], rests.cov[c], rests.sigma[:, c] / unit) for c in range(c0, c0 + 3)]
+        # one drift (variance over white scale) for the triad's three channels, each its white scale:
+        # [noise] gives one figure per triad, and pooled the three channels tell it with one unknown
+        prof = []  # per kernel: (lam, s2 (3, L), lnL (L,)), the lnL summed over the channels
+        for K in kernels:
+            specs = [ch.spectrum(K) for ch in chans]
+            lam = np.concatenate([[0.0], LAMBDAS / max(max(sp[0].max() for sp in specs), 1e-300)])
+            s2, ll = zip(*(ch.profile(sp, lam) for ch, sp in zip(chans, specs)))
+            prof.append((lam, np.array(s2), np.sum(ll, axis=0)))
+        fits[sensor] = (chans, prof, unit, uname, c0)
+    # the likelihood ratio against no drift (lam = 0: the same for every kernel), the best kernel's
+    lr = {s: 2.0 * max(p[2].max() - p[2][0] for p in f[1]) for s, f in fits.items()}
+    drifting = [s for s in todo if lr[s] > LR_THRESHOLD]
+    # the time constant: common to the triads that drift (one bias_time_constant_s), from their joint lnL
+    ll_gm = sum(np.array([p[2].max() for p in fits[s][1][:-1]]) for s in drifting) if drifting else None
+    j_tau = int(np.argmax(ll_gm)) if drifting else None
+    for sensor in todo:
+        chans, prof, unit, uname, c0 = fits[sensor]
+        names = [f"{sensor}_{x}" for x in "xyz"]
+        measured = {"likelihood_ratio": lr[sensor], "threshold": LR_THRESHOLD,
+                    "probability": INSTABILITY_PROBABILITY, "rests": n, "span_s": T, "rest_s": rest_s,
+                    "excess": {nm: ch.excess() for nm, ch in zip(names, chans)},
+                    "allan": {nm: _allan(rests.r[:, c0 + i] * rests.sigma[:, c0 + i] / unit,
+                                         _display_cov(rests, c0 + i, unit), rests.t)
+                              for i, nm in enumerate(names)}}
+        tells = (f"a log of {T:.0f} s with rests of {rest_s:.0f} s tells a time constant between them: shorter, a "
+                 "drift averages out within a rest (white to the rests' means); longer, it is a random walk over "
+                 "the log (sigma and tau not told apart: its equivalent q = 2 sigma^2 / tau is what the log tells)")
+        d = {**out[sensor], "unit": uname, "measured": measured, "can_tell": tells}
+        if d.get("source") != "given: none":
+            d["source"] = "not detected"
+        if sensor in drifting:
+            use_rw = prof[-1][2].max() >= prof[j_tau][2].max() or (tau_fixed is None and j_tau == len(taus) - 1)
+            lam, s2, ll = prof[-1] if use_rw else prof[j_tau]
+            j = int(np.argmax(ll))
+            # each channel's drift variance lam s_c^2 (or intensity); the triad's the largest (a filter given
+            # less drift than a channel has is overconfident on it), as the white levels
+            per = [float(lam[j] * v) for v in s2[:, j]]
+            k = int(np.argmax(per))
+            # the time constants the likelihood allows (2 ln L within 3.84 of its best; the random walk is
+            # tau beyond the span)
+            best = max(p[2].max() for p in prof)
+            ok = [float(tau) for tau, p in zip(taus, prof) if 2.0 * (best - p[2].max()) <= TAU_LR]
+            unbounded = 2.0 * (best - prof[-1][2].max()) <= TAU_LR
+            measured["tau_95_s"] = [min(ok) if ok else float(taus[-1]), None if unbounded else max(ok)]
+            if use_rw:
+                q = per[k]  # unit^2 / s
+                lo = measured["tau_95_s"][0]
+                est = {"model": "random walk", "random_walk": float(np.sqrt(q * 3600.0)),
+                       "random_walk_unit": f"{uname}/sqrt(h)", "per_channel_random_walk":
+                           dict(zip(names, (float(np.sqrt(v * 3600.0)) for v in per))),
+                       "note": (f"time constant not identified: a Gauss-Markov bias of any time constant from {lo:.0f} s "
+                                "up (beyond the log's span) fits as well, as this random walk over the log (q = 2 "
+                                f"sigma^2 / tau: sigma {np.sqrt(q * lo / 2.0):.3g} {uname} at tau = {lo:.0f} s, more at "
+                                "longer ones); the calibration carries the random walk")}
+            else:
+                est = {"model": "gauss-markov", "sigma": float(np.sqrt(per[k])), "tau_s": float(taus[j_tau]),
+                       "per_channel_sigma": dict(zip(names, (float(np.sqrt(v)) for v in per)))}
+                if tau_fixed is not None:
+                    est["note"] = f"tau from [noise] {SPAN_KEY} ({tau_fixed:g} s)"
+            d.update(est)
+            if d["source"] != "given: none":
+                d["source"] = "log"
+        else:
+            d["upper_bound_95"] = _bounds(prof, taus)
+        out[sensor] = d
+    return out
+
+
+def _display_cov(rests, c: int, unit: float) -> np.ndarray:
+    s = rests.sigma[:, c] / unit
+    return s[:, None] * rests.cov[c] * s[None, :]
+
+
+def _bounds(prof, taus) -> dict:
+    """The 95 % upper bounds (one-sided, profile likelihood; the largest channel's): a random walk's
+    intensity (display unit / sqrt(h)) and a Gauss-Markov bias's sigma at each time constant."""
+    def bound(p):
+        lam, s2, ll = p
+        j = int(np.flatnonzero(2.0 * (ll.max() - ll) <= BOUND_LR).max())
+        return float(lam[j] * s2[:, j].max())
+    return {"random_walk": float(np.sqrt(bound(prof[-1]) * 3600.0)),
+            "sigma_at_tau": [[float(tau), float(np.sqrt(bound(p)))] for tau, p in zip(taus, prof)]}
+
+
+def noise_keys(found: dict) -> dict:
+    """The [noise] keys of the triads estimated from the log ("log"), to run the calibration again with."""
+    keys = {}
+    for sensor, d in found.items():
+        if d.get("source") != "log":
+            continue
+        _, _, k_gm, k_rw = TRIADS[sensor]
+        if d["model"] == "random walk":
+            keys[k_rw] = d["random_walk"]
+        else:
+            keys[k_gm] = d["sigma"]
+            keys[SPAN_KEY] = d["tau_s"]
+    return keys
+
+
+def problems(found: dict) -> list:
+    """A drift the log shows where [noise] refuses one (its keys at zero): the sigmas are too small."""
+    out = []
+    for sensor, d in found.items():
+        if d.get("source") != "given: none" or not ("sigma" in d or "random_walk" in d):
+            continue
+        _, uname, k_gm, k_rw = TRIADS[sensor]
+        fig = (f"a random walk of {d['random_walk']:.3g} {uname}/sqrt(h)" if d["model"] == "random walk" else
+               f"a Gauss-Markov instability of {d['sigma']:.3g} {uname} (tau {d['tau_s']:.0f} s)")
+        m = d["measured"]
+        out.append({"check": "drift_refused", "sensor": sensor, "measured": m,
+                    "message": f"the rests' residuals show {fig} of the {sensor} biases (likelihood ratio "
+                               f"{m['likelihood_ratio']:.3g} over {m['rests']} rests, threshold {m['threshold']:.3g} at "
+                               f"false-alarm probability {m['probability']:g}) where [noise] gives none: the sigmas are "
+                               f"too small; leave out {k_gm} / {k_rw} (kfcal then estimates it) or give it"})
+    return out
