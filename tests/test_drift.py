@@ -64,6 +64,7 @@ def test_a_bias_instability_needs_its_time_constant():
 
 
 DRIFT = {"gyro_bias_instability_deg_h": 0.003, "accel_bias_instability_ug": 3.0, "bias_time_constant_s": 300.0}
+NO_DRIFT = {"gyro_bias_instability_deg_h": 0.0, "accel_bias_instability_ug": 0.0}
 
 
 def _run(seed, model_drift: bool, method="filter", rate=25, static=10):
@@ -74,7 +75,8 @@ def _run(seed, model_drift: bool, method="filter", rate=25, static=10):
     truth = params.from_si(params.from_dict(DEMO_TRUTH))
     for n, v in zip(BIASES, tj["bias_drift_mean"]["accel_ug"] + tj["bias_drift_mean"]["gyro_deg_h"]):
         truth[params.INDEX[n]] += v  # a drifting bias's truth: its mean over the log
-    res = calibrate(log, replace(seq, noise=dict(DRIFT)) if model_drift else seq, method=method)
+    # no drift model: refused in [noise] (zeros), else kfcal estimates the instability from the log
+    res = calibrate(log, replace(seq, noise=dict(DRIFT) if model_drift else dict(NO_DRIFT)), method=method)
     return res, truth
 
 
@@ -87,8 +89,8 @@ def test_filter_with_drift_states_is_at_the_batch_bound():
 
 def test_sigmas_hold_under_a_bias_instability_given_in_noise():
     """Monte Carlo (8 seeds): z-scores against the truth (biases: their mean over the log) have an rms
-    within 0.8-1.25 with the drift in [noise]; without it (3 of the seeds) the sigmas are too small (rms
-    above 1.25)."""
+    within 0.8-1.25 with the drift in [noise]; with [noise] refusing it (3 of the seeds) the sigmas are too
+    small (rms above 1.25)."""
     z_drift, z_white = [], []
     for seed in range(8):
         for on, out in ((True, z_drift), (False, z_white)) if seed < 3 else ((True, z_drift),):

@@ -86,14 +86,18 @@ def test_too_few_rests_is_said_not_silent(null_rests):
 
 
 DRIFT_UG, DRIFT_DEG_H, DRIFT_TAU_S = 3.0, 0.003, 300.0
+REFUSED = {"accel_bias_instability_ug": 0.0, "gyro_bias_instability_deg_h": 0.0}  # [noise]: "no drift"
 
 
 @pytest.fixture(scope="module")
 def drifting(tmp_path_factory):
     """A 48-rotation log at 50 Hz with 30 s rests (31 minutes) and a Gauss-Markov bias instability, written
-    as a user's files, with the true drift of each rest (its mean over the rest) per channel."""
+    as a user's files, with the true drift of each rest (its mean over the rest) per channel.  Its [noise]
+    refuses a drift model (the instabilities at zero): left out, kfcal would estimate it from the log
+    (tests/test_instability.py)."""
     d = tmp_path_factory.mktemp("drift")
-    seq = Sequence(Site(45.75, 9.80665, 0.0, 0.0), preset_positions("48-rotation"), "48-rotation")
+    seq = Sequence(Site(45.75, 9.80665, 0.0, 0.0), preset_positions("48-rotation"), "48-rotation",
+                   noise=dict(REFUSED))
     cfg = SimConfig(rate_hz=50, static_s=30, seed=3, gyro_bias_instability_deg_h=DRIFT_DEG_H,
                     accel_bias_instability_ug=DRIFT_UG, bias_instability_tau_s=DRIFT_TAU_S)
     log, truth = simulate_log(params.from_dict(DEMO_TRUTH), seq, cfg)
