@@ -1,6 +1,7 @@
 """The drift check (kfcal.health.drift_check): the rests' residuals in time order flag a drifting bias the
 noise model does not carry, at its stated false-alarm probability, for the filter and the batch method."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,8 @@ from kfcal.health import CHANNELS, DRIFT_MIN_RESTS, DRIFT_PROBABILITY, drift_che
 from kfcal.models import params
 from kfcal.runner import Options, prepare, run_filter
 from kfcal.sequences.schemes import preset_positions
-from kfcal.sequences.seqfile import Sequence, Site
+from kfcal.result import load_result
+from kfcal.sequences.seqfile import Sequence, Site, parse_sequence
 from kfcal.sequences.simulate import SimConfig, simulate_log
 from kfcal.sequences.writer import write_log
 
@@ -61,15 +63,17 @@ def test_the_trend_test_is_exact_under_its_null(null_rests):
 def test_drift_free_logs_pass_at_the_stated_rate():
     """Real drift-free runs: the channels' p-values are uniform, and the runs flagged are no more than
     the stated probability allows (P(2 or more of 12 at 1e-3) < 1e-4)."""
-    ps, flagged = [], 0
+    ps, flagged, estimated = [], 0, 0
     for seed in range(1, NULL_RUNS + 1):
         res = calibrate(*short_log(seed))
         d = res.health["drift"]
         assert d["rests"] == 24 and "not_run" not in d
         ps += [d["channels"][c]["p"] for c in CHANNELS]
         flagged += any(p["check"] == "drift" for p in res.health["problems"])
+        # nor is a drift estimated from the log (kfcal.instability, at the same false-alarm probability)
+        estimated += any(v["source"] == "log" for v in res.noise["bias_instability"].values())
     assert d["probability"] == DRIFT_PROBABILITY
-    assert flagged <= 1
+    assert flagged <= 1 and estimated <= 1
     ps = np.sort(ps)
     ks = np.max(np.abs(ps - (np.arange(1, len(ps) + 1) - 0.5) / len(ps)))
     assert ks < 1.95 / np.sqrt(len(ps))  # Kolmogorov-Smirnov at 0.1 %
@@ -103,6 +107,11 @@ def drifting(tmp_path_factory):
     log, truth = simulate_log(params.from_dict(DEMO_TRUTH), seq, cfg)
     write_log(d / "log.csv", log)
     (d / "sequence.toml").write_text(seq.to_toml(), encoding="utf-8")
+    values = params.from_si(params.from_dict(DEMO_TRUTH))  # a bias's truth: its mean over the log
+    for n, v in zip(("Bax", "Bay", "Baz", "Bgx", "Bgy", "Bgz"),
+                    truth.bias_drift_mean["accel_ug"] + truth.bias_drift_mean["gyro_deg_h"]):
+        values[params.INDEX[n]] += v
+    np.save(d / "truth.npy", values)
     path = np.hstack([truth.drift["accel"] / params.UG, truth.drift["gyro"] / params.DEG_PER_H])
     rest = np.array([path[(log.t > t0) & (log.t <= t1)].mean(axis=0) for t0, t1 in truth.static_intervals])
     # the white noise of a rest's mean per channel (ug, deg/h)
@@ -135,3 +144,25 @@ def test_an_unmodelled_drift_is_flagged(drifting, method):
         # the fitted trend is the true spread's slow part plus what the noise alone gives it
         true = np.sqrt(np.mean(spread[:, c] ** 2))
         assert m["noise_trend_rms"] < true and 0.5 * true < m["trend_rms"] < true + 3 * m["noise_trend_rms"]
+
+
+def test_the_drift_left_out_of_noise_is_estimated_from_the_log(drifting):
+    """The same log, its [noise] not refusing a drift: kfcal estimates it from the rests (source "log"),
+    runs again with it, and the result is trusted, the drift check passing; 31 minutes of a 300 s
+    Gauss-Markov bias: the true time constant within the range the log allows, every estimate within
+    4 sigma of the truth (a bias's: its mean over the log)."""
+    d, _, _ = drifting
+    seq = parse_sequence((d / "sequence.toml").read_text())
+    (d / "open.toml").write_text(replace(seq, noise={}).to_toml(), encoding="utf-8")
+    run_cli("calibrate", d / "log.csv", "--sequence", d / "open.toml", "-o", d / "open.json")
+    raw = json.loads((d / "open.json").read_text())
+    assert raw["health"]["trusted"], [p["message"] for p in raw["health"]["problems"]]
+    acc = raw["noise"]["bias_instability"]["accel"]
+    assert acc["source"] == "log"
+    lo, hi = acc["measured"]["tau_95_s"]
+    assert lo <= DRIFT_TAU_S and (hi is None or DRIFT_TAU_S <= hi), (lo, hi)
+    # 0.003 deg/h is far below a 30 s rest's gyro noise (0.01 deg/h): the gyros' is not told
+    assert raw["noise"]["bias_instability"]["gyro"]["source"] == "not detected"
+    res, truth = load_result(d / "open.json"), (d / "truth.npy")
+    z = (res.values - np.load(truth)) / res.sigma
+    assert np.abs(z).max() < 4
