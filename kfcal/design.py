@@ -45,7 +45,7 @@ from kfcal.sequences.static import StaticConfig
 from . import state
 from .events import Model, RestBlock
 from .filter import PLACEMENT_FLOOR_ARCSEC, FastEngine
-from .earlystop import DEFAULT_TARGETS, EarlyStop
+from .earlystop import DEFAULT_TARGETS, EarlyStop, reported_sigma
 from .measurements import ContactMeasurement
 from .plan import Noise
 from .runner import WEAK_RATIO, prior, prior_covariance
@@ -254,7 +254,7 @@ class Design:
         eng.advance(self.timing.static_s - self.timing.trim_s)
         rest_update(eng, self.em, self.noise, self.rest_s())
         t = self.timing.static_s
-        return Node((q,), eng, t, [eng.sigma.copy()], [t])
+        return Node((q,), eng, t, [reported_sigma(eng)], [t])
 
     def step(self, node: Node, q) -> Node:
         """``node`` followed by a move to ``q``, its contact and rest (``node`` is left as it was)."""
@@ -267,7 +267,7 @@ class Design:
         contact(eng, self.em, self.noise, q)
         eng.advance(t - self.timing.trim_s)
         rest_update(eng, self.em, self.noise, self.rest_s())
-        return Node(node.positions + (q,), eng, t, node.history + [eng.sigma.copy()], node.times + [t])
+        return Node(node.positions + (q,), eng, t, node.history + [reported_sigma(eng)], node.times + [t])
 
     def run(self, positions) -> Node:
         node = self.start(positions[0])

@@ -12,6 +12,14 @@ DEFAULT_TARGETS = {"accel_scale": 5.0, "accel_bias": 5.0, "accel_misalignment": 
                    "gyro_bias": 0.005, "gyro_misalignment": 0.5, "faces": 1.0, "slab": 2.0}
 
 
+def reported_sigma(eng) -> np.ndarray:
+    """An engine's parameter sigmas as the result would report them if the run stopped now (display
+    units; drifting biases: their mean over the span so far, :meth:`kfcal.layout.Layout.reported_sigma`):
+    what the rule judges, what the plan predicts, what the advisor projects."""
+    t, t0 = getattr(eng, "t", None), getattr(eng, "t0", None)
+    return eng.layout.reported_sigma(eng.P, None if t is None or t0 is None else t - t0)
+
+
 @dataclass
 class EarlyStop:
     """Stop once every targeted state is at its target or has settled short of it.

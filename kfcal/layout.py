@@ -117,6 +117,30 @@ class Layout:
             Lm[self.params.triad(sensor)[3 + axis], cols[-1]] = 1.0 / T
         return Lm
 
+    def reported_sigma(self, P: np.ndarray, span_s: float | None) -> np.ndarray:
+        """The parameters' one-sigma as a result reports them (display units), from the state covariance
+        ``P``: each drifting bias as its mean over the ``span_s`` seconds so far (B + s / T).  Not the
+        constant B's alone, which the early-stop rule would misjudge: a walk's B is the bias at the start
+        (its sigma settles above what the mean's reaches), a Gauss-Markov's falls as 1 / sqrt(T).
+        Without drift states (or before any time has passed): the parameters' own, as they were."""
+        if not self.channels or span_s is None or span_s <= 0:
+            return np.sqrt(np.maximum(np.diag(P)[self.par], 0.0))
+        Lm = self.mean_bias(span_s)
+        return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", Lm, P, Lm), 0.0))
+
+    def propagate_drift(self, P: np.ndarray, dt: float) -> np.ndarray:
+        """``P`` with the drift states carried over ``dt`` seconds (their exact transition; the identity
+        elsewhere, as the filter's); ``P`` itself when there are none."""
+        if not self.channels or dt <= 0:
+            return P
+        F, Q = self.drift_transition(dt)
+        g = self.drift_cols
+        P = P.copy()
+        P[g, :] = F @ P[g, :]
+        P[:, g] = P[:, g] @ F.T
+        P[np.ix_(g, g)] += Q
+        return 0.5 * (P + P.T)
+
     def display(self, sensor_cols: np.ndarray) -> np.ndarray:
         """SI per state unit of ``sensor_cols``, over an arcsec (rad -> arcsec of the attitude rows)."""
         return self.scale[sensor_cols] / params.ARCSEC

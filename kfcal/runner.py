@@ -18,6 +18,7 @@ from kfcal.sequences.static import StaticConfig, detect_static
 from kfcal.models.errors import KfcalError
 from . import chi2, events, instability, kernels, state
 from .batch import solve_batch
+from .earlystop import reported_sigma
 from .events import Anchor, Move, RestBlock, time_of
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
@@ -332,7 +333,7 @@ class OnlineFilter:
                              f"data so far run again about it")
             self.passes.append({"after_event": len(self.events) - 1, "kind": "relinearize", "moved_sigma": d})
             self._replay()
-        self.sigma_history.append(self.eng.sigma.copy())
+        self.sigma_history.append(reported_sigma(self.eng))
         return True
 
     def finish(self):

@@ -125,3 +125,40 @@ def test_fast_engine_matches_the_filterpy_reference_with_drift_states():
     sf, sr = np.sqrt(np.diag(fast.P)), np.sqrt(np.diag(ref.P))
     np.testing.assert_allclose(sf, sr, rtol=1e-3)
     assert np.max(np.abs(fast.x - ref.x) / sr) < 0.02
+
+
+def test_the_early_stop_rule_and_the_advisor_judge_the_bias_the_result_reports():
+    """A plan with a PSINS-class random walk (60 ug/sqrt(h)): the sigmas the early-stop rule reads after
+    each position are the result's (a drifting bias's: its mean over the span so far, the plan's final
+    prediction), not the constant part's (a walk's: the bias at the start, 7 ug where the mean's is 0.4:
+    the rule took the biases for settled short of their 5 ug target); the rule stops within the
+    sequence with the biases at their target; and the advisor's projection from the tenth position, with
+    the drift carried over the moves and rests, is the plan's own continuation within 5 % (frozen, it was
+    ten times off)."""
+    from kfcal import design
+    from kfcal.earlystop import EarlyStop
+    from kfcal.follow.advisor import Ahead
+    from kfcal.sequences.schemes import preset_positions
+    from kfcal.sequences.seqfile import Sequence, Site
+
+    seq = Sequence(Site(45.75, 9.80665), preset_positions("48-rotation"), "48-rotation",
+                   noise={"accel_bias_rw_ug_rth": 60.0})
+    noise, _ = design.design_noise(seq.noise)
+    timing = design.Timing(rate_hz=50, static_s=20, turn_s=6.0, tumble_s=6.0)
+    plan = design.Design(seq.site, noise, timing, seq=seq)
+    L = plan.layout
+    bias = [L.params.index[n] for n in ("Bax", "Bay", "Baz")]
+    node = plan.run(seq.positions)
+    pred = plan.predict(seq.positions)
+    np.testing.assert_allclose(node.history[-1], pred.sigma, rtol=1e-9)  # what the result would say
+    assert np.all(node.eng.sigma[bias] > 10 * pred.sigma[bias])  # the constant part's: not what is reported
+    rule = EarlyStop.for_sequence(seq, pset=L.params)
+    for k in range(1, len(node.history) + 1):
+        st = rule.status(node.history[:k], plan.fixed, {q[0] for q in seq.positions[:k]})
+        if st["stop"]:
+            break
+    assert st["stop"] and all(L.params.names[i] in st["met"] for i in bias)
+    ten = plan.run(seq.positions[:10])
+    ahead = Ahead(ten.eng, noise, seq, 10, timing.turn_s)
+    proj = np.array([s for _, _, s in ahead.project(timing.static_s - 2 * timing.trim_s)])
+    np.testing.assert_allclose(proj[:, bias], np.array(node.history[10:])[:, bias], rtol=0.05)

@@ -119,6 +119,8 @@ class Ahead:
         theta = eng.theta
         self.P0, self.seq, self.done, self.move_s, self.noise, self.theta = eng.P, seq, done, move_s, noise, theta
         self.layout = eng.layout
+        t, t0 = getattr(eng, "t", None), getattr(eng, "t0", None)  # the drifting biases' span so far, s
+        self.span0 = 0.0 if t is None or t0 is None else t - t0
         self.model = m = _model(eng.layout, seq)
         self.steps = []  # per position j >= done: (move (A, G, Q) and contact (H, R), or None; rest H)
         moves, contacts, rests = {}, {}, {}  # a sequence comes back to the same positions and moves
@@ -141,13 +143,14 @@ class Ahead:
         P, t = self.P0, 0.0
         # a rest's R (display units) depends on its length, not on the position
         R = _rest(self.model, self.theta, self.noise, self.steps[0][0], rest_s)[1] if self.steps else None
+        L = self.layout
         for q, arrive, H in self.steps:
-            if arrive is not None:
-                P = _update(_propagate(P, arrive[0]), *arrive[1])
+            if arrive is not None:  # drifting biases drift over the move and the rest (the rest's mean at its end)
+                P = _update(_propagate(L.propagate_drift(P, self.move_s), arrive[0]), *arrive[1])
                 t += self.move_s
-            P = _update(P, H, R)
+            P = _update(L.propagate_drift(P, rest_s), H, R)
             t += rest_s
-            yield q, t, np.sqrt(np.maximum(np.diag(P)[self.layout.par], 0.0))
+            yield q, t, L.reported_sigma(P, self.span0 + t)
 
     def run(self, rule, history: list, fixed: np.ndarray, rest_s: float, give_up_s: float = np.inf) -> dict | None:
         """When ``rule`` would be met with rests of ``rest_s`` s; ``history``: the sigmas (display units)

@@ -31,7 +31,7 @@ from ..result import CalibrationResult
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
 from .checkpoint import check_log, load_checkpoint, save_checkpoint
-from ..earlystop import EarlyStop
+from ..earlystop import EarlyStop, reported_sigma
 from .guidance import Guide
 
 GUIDANCE_PERIOD_S = 2.0  # the guidance is rewritten at most this often while a rest goes on (log time, s)
@@ -250,7 +250,7 @@ class Follower:
             of.noise = replace(new, placement_arcsec=of.noise.placement_arcsec,
                                placement_source=of.noise.placement_source)
             of._replay()
-            of.sigma_history[-1] = of.eng.sigma.copy()
+            of.sigma_history[-1] = reported_sigma(of.eng)
 
     def _early_stop_and_advice(self, iv) -> bool:
         """After a position: the early-stop rule and the advised next position. True: stop."""
@@ -341,7 +341,7 @@ class Follower:
             short = es["settled_short"]
             # the rule was met on the live sigmas; the final passes (all rests' noise) may move them a little
             tgt = self.fs.early_stop.state_targets()
-            es["above_target_after_final"] = [n for n, s_, t_ in zip(eng.layout.params.names, eng.sigma, tgt)
+            es["above_target_after_final"] = [n for n, s_, t_ in zip(eng.layout.params.names, reported_sigma(eng), tgt)
                                               if np.isfinite(t_) and s_ > t_ and n not in short]
             if es["above_target_after_final"]:
                 warn.append("the early-stop rule was met on the live sigmas; after the final passes these are "

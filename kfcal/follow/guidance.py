@@ -20,7 +20,7 @@ from kfcal.models.cube import OPPOSITE
 from kfcal.sequences.schemes import turn_quarters
 
 from .advisor import Ahead, best_rest
-from ..earlystop import EarlyStop
+from ..earlystop import EarlyStop, reported_sigma
 
 MOVE_S_ASSUMED = 5.0  # a move's duration before the log has shown one, s (a turn or tumble by hand)
 SHOWN_OPEN = 6  # open states named in the viewer (the furthest from their targets first)
@@ -219,7 +219,7 @@ class Guide:
 
     def _status(self, of):
         faces = {self.seq.positions[i][0] for i in range(len(of.sigma_history))}
-        return self.rule.status(of.sigma_history or [of.eng.sigma], of.fixed, faces)
+        return self.rule.status(of.sigma_history or [reported_sigma(of.eng)], of.fixed, faces)
 
     def _predict(self, of, done: int, t: float, pace, resting: bool = False):
         """The rest the positions from ``done`` need and the early stop, at the pace and at that rest."""
@@ -239,7 +239,7 @@ class Guide:
         st = self.status or self._status(of)
         g = Guidance(t=float(t), phase=phase, index=p + 1, total=len(seq.positions), faces=tuple(seq.positions[p]),
                      rest_s=float(rest_s), rest_needed_s=self.need.get(p), open=list(st["open"]),
-                     ratios=self._ratios(of.eng.sigma, st["open"]), targeted=self.targeted,
+                     ratios=self._ratios(reported_sigma(of.eng), st["open"]), targeted=self.targeted,
                      settled_short=list(st["settled_short"]), rule_met=bool(st["stop"]), advice=self.advice)
         if p + 1 < len(seq.positions):
             g.next_index, g.next_faces = p + 2, tuple(seq.positions[p + 1])
