@@ -524,6 +524,10 @@ def _show(a) -> int:
         worst = min(drift["channels"].items(), key=lambda kv: kv[1].get("p", 1.0))
         print(f"health: drift check over {drift['rests']} rests: smallest p-value {worst[1]['p']:.2g} ({worst[0]}; "
               f"flagged below {drift['probability'] / len(drift['channels']):.2g})")
+    from .instability import summary  # this command's (the module's note)
+
+    for line in summary(res.noise.get("bias_instability", {})):
+        print(f"noise: {line}")
     for line in _log_report(res.log):
         print(line)
     return 0

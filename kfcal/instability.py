@@ -210,7 +210,7 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
                        "note": (f"time constant not identified: a Gauss-Markov bias of any time constant from {lo:.0f} s "
                                 "up (beyond the log's span) fits as well, as this random walk over the log (q = 2 "
                                 f"sigma^2 / tau: sigma {np.sqrt(q * lo / 2.0):.3g} {uname} at tau = {lo:.0f} s, more at "
-                                "longer ones); the calibration carries the random walk")}
+                                "longer ones)")}
             else:
                 est = {"model": "gauss-markov", "sigma": float(np.sqrt(per[k])), "tau_s": float(taus[j_tau]),
                        "per_channel_sigma": dict(zip(names, (float(np.sqrt(v)) for v in per)))}
@@ -271,4 +271,22 @@ def problems(found: dict) -> list:
                                f"{m['likelihood_ratio']:.3g} over {m['rests']} rests, threshold {m['threshold']:.3g} at "
                                f"false-alarm probability {m['probability']:g}) where [noise] gives none: the sigmas are "
                                f"too small; leave out {k_gm} / {k_rw} (kfcal then estimates it) or give it"})
+    return out
+
+
+def summary(found: dict) -> list[str]:
+    """One line per triad for ``kfcal show``: where its bias instability came from and the figure."""
+    out = []
+    for sensor, d in found.items():
+        src, u = d.get("source", "not estimated"), d.get("unit", TRIADS[sensor][1])
+        if "sigma" in d or "random_walk" in d:
+            fig = ", ".join(([f"Gauss-Markov {d['sigma']:.3g} {u}, tau {d['tau_s']:.0f} s"] if "sigma" in d else [])
+                            + ([f"random walk {d['random_walk']:.3g} {u}/sqrt(h)"] if "random_walk" in d else []))
+        elif "upper_bound_95" in d:
+            fig = f"below a random walk of {d['upper_bound_95']['random_walk']:.3g} {u}/sqrt(h) (95 %)"
+        else:
+            fig = d.get("not_estimated", "none")
+        m = d.get("measured")
+        lr = f"; likelihood ratio {m['likelihood_ratio']:.3g}, threshold {m['threshold']:.3g}" if m else ""
+        out.append(f"bias instability {sensor}: {src}: {fig}{lr}" + (f" ({d['note']})" if "note" in d else ""))
     return out
