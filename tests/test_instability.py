@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
+from test_drift_health import null_rests, short_log  # noqa: F401 (null_rests: a drift-free run's rests, a fixture)
 from kfcal import chi2, instability
 from kfcal.api import DEMO_TRUTH, calibrate, simulate
 from kfcal.models import allan, params
 from kfcal.result import load_result
-from kfcal.runner import Options, prepare, run_filter
 from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.simulate import SimConfig
 from kfcal.sequences.writer import write_log
@@ -24,19 +24,6 @@ DATA = Path(__file__).parent / "data"
 ACCEL_PULSE = 125 * params.UG  # the record's accelerometer pulse, m/s per pulse (its third header line)
 BIASES = ("Bax", "Bay", "Baz")
 REFUSED = {"accel_bias_instability_ug": 0.0, "gyro_bias_instability_deg_h": 0.0}  # [noise]: "no drift"
-
-
-def short_log(seed):
-    return simulate(None, scheme="24-position", config=SimConfig(rate_hz=50, static_s=8, seed=seed))[:2]
-
-
-@pytest.fixture(scope="module")
-def null_rests():
-    """A drift-free 24-position run's rests' residuals with the covariance the model predicts for them."""
-    log, seq = short_log(1)
-    opts = Options()
-    prep = prepare(log, seq, opts)
-    return run_filter(prep, opts)[1].outliers.rests
 
 
 def test_the_threshold_holds_its_false_alarm_rate(null_rests):
