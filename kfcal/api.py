@@ -40,11 +40,14 @@ def simulate(out_dir: str | Path | None = None, truth: dict | None = None, schem
 
     Returns (ImuLog, Sequence, truth json dict).
     """
+    cfg = config or SimConfig()
+    terms = tuple(t for t, v in zip(params.TERMS, (cfg.accel_quadratic_ug_g2, cfg.gyro_g_sensitivity_deg_h_g))
+                  if any(v))  # the sequence file's [model] terms: those simulated
     seq = Sequence(Site(latitude_deg, gravity_mps2, 0.0, slab_heading_deg),
                    list(positions) if positions is not None else preset_positions(scheme),
-                   scheme if positions is None else "custom")
+                   scheme if positions is None else "custom", terms=terms)
     theta = params.from_dict(truth if truth is not None else DEMO_TRUTH)
-    log, tr = simulate_log(theta, seq, config)
+    log, tr = simulate_log(theta, seq, cfg)
     tj = tr.to_json(seq)
     if out_dir is not None:
         d = Path(out_dir)

@@ -111,14 +111,14 @@ class BatchProblem:
         before it, as the filter propagates: the nominal its free placement unknown perturbs."""
         if self._carried is None:
             dt, th, out = self.prep.log.dt, self.theta_nom, {}
-            gyro = self.layout.params.triad("gyro")
+            log, ps = self.prep.log, self.layout.params
             for i0, i1, p in self.moves:
                 if self.tied[p]:
                     continue
                 C0 = out.get(p - 1)
                 if C0 is None:
                     C0 = self.fixture.attitude(th, self.fixture.positions[p - 1])
-                sums = move_sums(self.prep.log.dtheta[i0:i1], dt, th, self.prep.noise.move_psd, gyro)
+                sums = move_sums(log.dtheta[i0:i1], dt, th, self.prep.noise.move_psd, dvel=log.dvel[i0:i1], pset=ps)
                 out[p] = compose(sums, i1 - i0, dt, C0, self.w_ie)[0]
             self._carried = out
         return self._carried
@@ -215,7 +215,7 @@ class BatchProblem:
             var_a, var_g = prep.noise.rest_var(T)
             for sensor, ref, z, var in (("accel", self.g_n, blk.accel_mean, var_a),
                                         ("gyro", self.w_ie, blk.gyro_mean, var_g)):
-                m = TriadRestMeasurement(L, sensor, ref, C[blk.position], th, z, np.diag(var))
+                m = TriadRestMeasurement(L, sensor, ref, C[blk.position], th, z, np.diag(var), g_n=self.g_n)
                 w = 1.0 / np.sqrt(np.diag(m.R))
                 h, H = m.linearize()  # at the block's attitude and th (x = 0)
                 Jb = H[:, L.att] @ dC[blk.position]
@@ -227,11 +227,11 @@ class BatchProblem:
                 rows_r.append((h - m.z) * w)
                 rows_J.append(Jb * w[:, None])
         # moves: integrated gyro against the geometry
-        gyro = L.params.triad("gyro")
+        gyro = L.params.move_index()  # the gyro triad's, then the g-sensitivity's if the model has it
         scale_g = L.params.scale[gyro] / ARC
         col_of = {int(j): k for k, j in enumerate(self.free)}
         ahead = prefetch([(i0, i1, prep.log.dtheta[i0:i1]) for i0, i1, _ in self.moves], dt, th,
-                         prep.noise.move_psd, gyro)
+                         prep.noise.move_psd, dvel=prep.log.dvel, pset=L.params)
         for i0, i1, p in self.moves:
             C_end, A, G, Q = compose(ahead[i0, i1].result(), i1 - i0, dt, C[p - 1], self.w_ie,
                                      prep.noise.gyro_angle_var)  # as the filter's moves

@@ -133,7 +133,8 @@ def _baseline(prep, max_samples: int = 20000) -> tuple[int, float]:
         kf.predict()
         eng.x, eng.P = kf.x.ravel(), kf.P
         m = RestMeasurement(TriadRestMeasurement(L, "accel", g_n, eng.C_nom, eng.theta_nom, log.dvel[k] / log.dt, Ra),
-                            TriadRestMeasurement(L, "gyro", w_ie, eng.C_nom, eng.theta_nom, log.dtheta[k] / log.dt, Rg))
+                            TriadRestMeasurement(L, "gyro", w_ie, eng.C_nom, eng.theta_nom, log.dtheta[k] / log.dt, Rg,
+                                                 g_n=g_n))
         eng.update(m, None)
     return n, time.perf_counter() - tic
 

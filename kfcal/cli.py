@@ -68,12 +68,24 @@ def _simulate(a) -> int:
 
     cfg = SimConfig(rate_hz=a.rate, static_s=a.static, form=a.form, seed=a.seed,
                     gyro_arw_deg_rth=a.gyro_arw, accel_vrw_ug_rthz=a.accel_vrw,
-                    placement_arcsec=a.placement)
+                    placement_arcsec=a.placement,
+                    accel_quadratic_ug_g2=_terms(a.accel_quadratic, 3, "--accel-quadratic"),
+                    gyro_g_sensitivity_deg_h_g=_terms(a.gyro_g_sensitivity, 9, "--gyro-g-sensitivity"))
     log, seq, _ = simulate(a.out_dir, scheme=a.scheme, latitude_deg=a.latitude, slab_heading_deg=a.heading,
                            config=cfg)
     print(f"wrote {a.out_dir}/log.csv ({len(log)} samples at {a.rate:g} Hz, {log.t[-1]:.0f} s, {a.form}), "
           f"{a.out_dir}/sequence.toml ({seq.scheme}, {len(seq.positions)} positions), {a.out_dir}/truth.json")
     return 0
+
+
+def _terms(text: str | None, n: int, flag: str) -> tuple:
+    """``n`` comma-separated numbers of a simulated term's option (zeros when not given)."""
+    if text is None:
+        return (0.0,) * n
+    vals = _numbers(text, flag)
+    if len(vals) != n:
+        raise KfcalError(f"{flag} takes {n} comma-separated numbers, got {len(vals)}")
+    return tuple(vals)
 
 
 def _check_files(inputs, outputs, folders=()) -> None:
@@ -650,6 +662,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--accel-vrw", type=float, default=10.0, help="ug/sqrt(Hz)")
     s.add_argument("--placement", type=float, default=0.0, help="placement repeatability, arcsec")
     s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--accel-quadratic", metavar="K2X,K2Y,K2Z",
+                   help="simulate the accelerometers' quadratic term, ug/g^2 (the sequence gets [model] terms)")
+    s.add_argument("--gyro-g-sensitivity", metavar="SGXX,...,SGZZ",
+                   help="simulate the gyros' g-sensitivity, 9 values row by row, (deg/h)/g")
     s.set_defaults(func=_simulate)
     dm = sub.add_parser("demo", help="simulate, calibrate and show the built-in example in OUT_DIR")
     dm.add_argument("out_dir", nargs="?", default="demo")

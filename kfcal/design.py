@@ -144,9 +144,10 @@ def rest_update(eng: FastEngine, m: Model, noise: Noise, rest_s: float) -> None:
     means (R = noise density / length), the values those of the nominal (only the covariance counts);
     ``m``: the design's :class:`kfcal.events.Model` (:func:`cube_model`, or a sequence's fixture)."""
     C, th = eng.C_nom, eng.theta_nom
-    tix = eng.layout.params.triad
-    blk = RestBlock(-1, 0, 0, 0.0, 0, forward(th, "accel", C.T @ m.g_n, tix=tix("accel")),
-                    forward(th, "gyro", C.T @ m.omega_ie_n, tix=tix("gyro")))
+    ps = eng.layout.params
+    tix, xix = ps.triad, ps.terms_index()
+    blk = RestBlock(-1, 0, 0, 0.0, 0, forward(th, "accel", C.T @ m.g_n, tix=tix("accel"), xix=xix),
+                    forward(th, "gyro", C.T @ m.omega_ie_n, tix=tix("gyro"), xix=xix, f_in=C.T @ m.g_n))
     eng.update(blk.measurement(m, C, th, *noise.rest_var(rest_s)), None)
 
 
@@ -179,9 +180,12 @@ def _position(q):
     return int(q) if isinstance(q, (int, np.integer)) else tuple(q)
 
 
-def nominal_move(C0: np.ndarray, C1: np.ndarray, n_move: int, n_pad: int, dt: float, w_ie: np.ndarray) -> np.ndarray:
+def nominal_move(C0: np.ndarray, C1: np.ndarray, n_move: int, n_pad: int, dt: float, w_ie: np.ndarray,
+                 g_n: np.ndarray) -> tuple:
     """True gyro increments (n, 3) rad from C_b^n = C0 to C1: ``n_pad`` samples at rest, the simulator's
-    minimum-jerk rotation over ``n_move`` samples (no wobble), ``n_pad`` at rest."""
+    minimum-jerk rotation over ``n_move`` samples (no wobble), ``n_pad`` at rest; and the specific
+    force's increments (n, 3) m/s in b along it (gravity ``g_n`` seen from the turning body: a turn
+    about the unit's centre adds no acceleration worth a g-sensitivity's notice)."""
     tau = np.arange(1, n_move + 1) / n_move
     s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
     C = exp_so3_batch(s[:, None] * log_so3(C1 @ C0.T)) @ C0
@@ -189,7 +193,9 @@ def nominal_move(C0: np.ndarray, C1: np.ndarray, n_move: int, n_pad: int, dt: fl
     E = exp_so3(w_ie * dt)  # n turns with the Earth: C_{k-1}^T Exp(w_ie dt) C_k
     before = np.concatenate([C0[None], C[:-1]])
     turn = log_so3_batch(np.transpose(before, (0, 2, 1)) @ E @ C)
-    return np.concatenate([np.tile(C0.T @ (w_ie * dt), (n_pad, 1)), turn, np.tile(C1.T @ (w_ie * dt), (n_pad, 1))])
+    dv = np.concatenate([np.tile(C0.T @ g_n * dt, (n_pad, 1)), before.transpose(0, 2, 1) @ g_n * dt,
+                         np.tile(C1.T @ g_n * dt, (n_pad, 1))])
+    return np.concatenate([np.tile(C0.T @ (w_ie * dt), (n_pad, 1)), turn, np.tile(C1.T @ (w_ie * dt), (n_pad, 1))]), dv
 
 
 @dataclass
@@ -217,7 +223,7 @@ class Design:
         if name == "none":
             raise KfcalError("a hand placement (fixture = \"none\") has no attitudes to plan: list them as a "
                              "turntable's program, or plan the cube's")
-        self.layout = state.layout(name, state.drift_of(seq.noise) if seq is not None else ())
+        self.layout = state.layout(name) if seq is None else state.of_sequence(seq)
         self.em = cube_model(self.layout, site) if seq is None else \
             Model(self.layout, seq.fixture(self.layout.params), np.array([0.0, 0.0, site.gravity_mps2]),
                   omega_ie_n(site.latitude_rad))
@@ -239,11 +245,14 @@ class Design:
         if hit is None:
             tm = self.timing
             C0, C1 = (self.cube.attitude(self.lin, x) for x in (p, q))
-            true = nominal_move(C0, C1, max(2, int(round(tm.move_s(p, q) * tm.rate_hz))),
-                                int(round(tm.trim_s * tm.rate_hz)), self.dt, self.w_ie)
-            gyro = self.layout.params.triad("gyro")
-            raw = forward(self.lin, "gyro", true, self.dt, tix=gyro)  # what the gyros output along it
-            hit = self._moves[(p, q)] = (raw, move_sums(raw, self.dt, self.lin, self.noise.move_psd, gyro))
+            true, f_dv = nominal_move(C0, C1, max(2, int(round(tm.move_s(p, q) * tm.rate_hz))),
+                                      int(round(tm.trim_s * tm.rate_hz)), self.dt, self.w_ie, self.em.g_n)
+            ps = self.layout.params
+            xix = ps.terms_index()
+            # what the sensors output along it
+            raw = forward(self.lin, "gyro", true, self.dt, tix=ps.triad("gyro"), xix=xix, f_in=f_dv)
+            dvel = forward(self.lin, "accel", f_dv, self.dt, tix=ps.triad("accel"), xix=xix)
+            hit = self._moves[(p, q)] = (raw, move_sums(raw, self.dt, self.lin, self.noise.move_psd, dvel=dvel, pset=ps))
         return hit
 
     def start(self, q) -> Node:

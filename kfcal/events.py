@@ -87,7 +87,7 @@ class RestBlock:
         return RestMeasurement(
             TriadRestMeasurement(model.layout, "accel", model.g_n, C_nom, theta_nom, self.accel_mean, np.diag(var_a)),
             TriadRestMeasurement(model.layout, "gyro", model.omega_ie_n, C_nom, theta_nom, self.gyro_mean,
-                              np.diag(var_g)))
+                                 np.diag(var_g), g_n=model.g_n))
 
     def to_data(self) -> list:
         return ["rest", int(self.position), int(self.i0), int(self.i1), float(self.t_end), int(self.n),

@@ -43,7 +43,7 @@ def move_blocks(layout, A, G, Q):
     rad^2) in the state's units: (A, G in arcsec per state unit, Q in arcsec^2, the gyro columns).  A
     drifting gyro bias enters the move as the bias does (its drift over a move of seconds, against a
     correlation time of minutes, is left out)."""
-    gyro = layout.triad_cols("gyro")
+    gyro = layout.move_cols  # the gyro triad's, then the g-sensitivity's if the model has it
     Gs = G * layout.display(gyro)
     terms = layout.drift_terms("gyro")
     if terms:
@@ -145,12 +145,13 @@ class FastEngine:
         self.P = 0.5 * (self.P + self.P.T)
 
     def propagate(self, dtheta: np.ndarray, dt: float, omega_ie_n: np.ndarray, gyro_psd: np.ndarray,
-                  angle_var: np.ndarray | None = None, sums=None) -> None:
+                  angle_var: np.ndarray | None = None, sums=None, dvel: np.ndarray | None = None) -> None:
         """Over a move's gyro increments dtheta (n, 3) rad with white noise of density gyro_psd (rad^2/s);
         ``angle_var``: the gyros' bounded angle noise, rad^2 per body axis (it enters the move's
-        attitude at its two ends); ``sums``: the move's :func:`move_sums` at theta_nom, if computed ahead."""
+        attitude at its two ends); ``sums``: the move's :func:`move_sums` at theta_nom, if computed ahead;
+        ``dvel``: the same samples' accelerometer increments (n, 3) m/s (a model with g-sensitivity)."""
         if sums is None:
-            sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd, self.layout.params.triad("gyro"))
+            sums = move_sums(dtheta, dt, self.theta_nom, gyro_psd, dvel=dvel, pset=self.layout.params)
         C_end, A, G, Q = compose(sums, dtheta.shape[0], dt, self.C_nom, omega_ie_n, angle_var)
         transition(self.x, self.P, *move_blocks(self.layout, A, G, Q))
         self.C_nom = C_end
@@ -298,7 +299,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
         # about a fixed point the moves do not depend on the filter: compute them ahead, in threads
         moves = [(ev.i0, ev.i1, log.dtheta[ev.i0:ev.i1]) for ev in plan.events if isinstance(ev, Move)]
         if len(moves) > 1:
-            ahead = prefetch(moves, log.dt, engine.theta_nom, noise.move_psd, engine.layout.params.triad("gyro"))
+            ahead = prefetch(moves, log.dt, engine.theta_nom, noise.move_psd, dvel=log.dvel, pset=engine.layout.params)
     for k, ev in enumerate(plan.events):
         if should_stop is not None and should_stop():
             stats.stopped_at = k  # between events: the engine is consistent
@@ -307,7 +308,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             args = (log.dtheta[ev.i0:ev.i1], log.dt, model.omega_ie_n, noise.move_psd, noise.gyro_angle_var)
             f = ahead.get((ev.i0, ev.i1))
             if f is None or f.cancel():  # not started yet: this thread computes it rather than wait
-                engine.propagate(*args)
+                engine.propagate(*args, dvel=log.dvel[ev.i0:ev.i1])
             else:
                 engine.propagate(*args, sums=f.result())
             engine.advance(time_of(ev, log.t))

@@ -60,15 +60,22 @@ class Layout:
         s = self.params.slices[key]
         return slice(s.start + 3, s.stop + 3)
 
+    @property
+    def move_cols(self) -> np.ndarray:
+        """The state columns a move's attitude depends on (:meth:`kfcal.models.params.ParameterSet.move_index`)."""
+        return self.params.move_index() + 3
+
     def triad_cols(self, sensor: str) -> np.ndarray:
         """The state columns of a triad's 12 parameters (scale, bias, misalignments)."""
         return self.params.triad(sensor) + 3
 
     @property
     def rest_cols(self) -> np.ndarray:
-        """The columns a rest's H touches: the attitude, the accelerometer and gyro triads, then the drift
+        """The columns a rest's H touches: the attitude, the accelerometer and gyro triads, the extra terms
+        the model has (K2, Sg: :meth:`kfcal.models.params.ParameterSet.terms_index`), then the drift
         states that add to a channel's output (:attr:`drift_rows` gives their rows)."""
-        return np.concatenate([np.arange(3), self.triad_cols("accel"), self.triad_cols("gyro"),
+        xix = self.params.terms_index()
+        return np.concatenate([np.arange(3), self.triad_cols("accel"), self.triad_cols("gyro"), xix[xix >= 0] + 3,
                                [c for _, _, ch, cols in self.channels for c in cols[:-1]]]).astype(np.int64)
 
     @property

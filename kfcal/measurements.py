@@ -11,7 +11,7 @@ import numpy as np
 
 from kfcal.models import params
 from kfcal.models.rotations import I3, exp_so3, jac_left, jac_left_inv, jac_right_inv, log_so3, skew
-from kfcal.models.sensors import MISALIGNMENT_TABLE, triad_rows
+from kfcal.models.sensors import G0, MISALIGNMENT_TABLE, g_sensitivity_rows, quadratic_rows, triad_rows
 
 from .restupdate import rest_update, rest_update_args
 
@@ -90,13 +90,19 @@ class TriadRestMeasurement:
     """Mean output of a sensor triad at rest over a block of samples.
 
     h(x) = diag(1+dK) M C_true^T ref_n + B, with ref_n = [0, 0, g] (accel,
-    m/s^2) or omega_ie^n (gyro, rad/s); expressed in ug or deg/h.
+    m/s^2) or omega_ie^n (gyro, rad/s); expressed in ug or deg/h; plus the model's extra terms
+    (:mod:`kfcal.models.sensors`): the accelerometers' K2, the gyros' Sg C_true^T g_n (``g_n``: gravity
+    in n, m/s^2, which a gyro rest needs when the model has Sg).
     """
 
     dim = 3
 
-    def __init__(self, layout, sensor, ref_n, C_nom, theta_nom, z_si, R_si):
+    def __init__(self, layout, sensor, ref_n, C_nom, theta_nom, z_si, R_si, g_n=None):
         self.layout, self.sensor, self.kind = layout, sensor, sensor
+        self.xix = layout.params.terms_index()
+        self.g_n = ref_n if sensor == "accel" else g_n
+        if sensor == "gyro" and g_n is None and (self.xix[3:] >= 0).any():
+            raise ValueError("a gyro rest of a model with g-sensitivity needs g_n")
         self.unit = params.UG if sensor == "accel" else params.DEG_PER_H
         self.tix = layout.params.triad(sensor)
         self.cols = self.tix + 3
@@ -124,11 +130,26 @@ class TriadRestMeasurement:
         f_b = C.T @ self.ref_n
         M, y, J = np.empty((3, 3)), np.empty(3), np.empty((3, 12))
         triad_rows(theta, self.tix, MISALIGNMENT_TABLE, f_b, M, y, J)  # the triad model (kfcal.models.sensors)
-        dK = theta[self.tix[:3]]
-        Hm = np.zeros((3, self.layout.N))
+        dK, xix, L = theta[self.tix[:3]], self.xix, self.layout
+        fac, q2, Sg = np.ones(3), np.zeros(3), np.zeros((3, 3))
+        if self.sensor == "accel":
+            quadratic_rows(theta, xix, self.tix, y, fac, q2)
+            terms = [(i, k, q2[i]) for i, k in enumerate(xix[:3]) if k >= 0]
+        else:
+            fa = C.T @ self.g_n if self.g_n is not None else np.zeros(3)
+            g_sensitivity_rows(theta, xix, fa, y, Sg)
+            terms = [(i, k, fa[j] / G0) for i in range(3) for j, k in enumerate(xix[3 + 3 * i:6 + 3 * i]) if k >= 0]
+        Hm = np.zeros((3, L.N))
         # C_true^T ref = C^T Exp(-phi) ref ~ C^T (ref + ref x phi)
-        Hm[:, self.layout.att] = (dK[:, None] + 1.0) * (M @ C.T @ skew(self.ref_n) @ Jl) * (ARCSEC / self.unit)
-        Hm[:, self.cols] = J * (self.layout.scale[self.cols] / self.unit)
+        att = (fac * (dK + 1.0))[:, None] * (M @ C.T @ skew(self.ref_n))
+        if self.g_n is not None and self.sensor == "gyro":
+            att = att + Sg @ C.T @ skew(self.g_n)
+        Hm[:, L.att] = att @ Jl * (ARCSEC / self.unit)
+        J[:, :3] *= fac[:, None]  # K2's factor on the scale and misalignment derivatives, not the bias's
+        J[:, 6:] *= fac[:, None]
+        Hm[:, self.cols] = J * (L.scale[self.cols] / self.unit)
+        for i, k, d in terms:
+            Hm[i, k + 3] = d * L.scale[k + 3] / self.unit
         for axis, c in self.drift:
             Hm[axis, c] = self.layout.scale[c] / self.unit
         return y / self.unit, Hm

@@ -13,7 +13,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from kfcal.models import params
 from kfcal.models.attitude import end_angle_noise
 from kfcal.models.rotations import exp_so3, jac_right
-from kfcal.models.sensors import MISALIGNMENT_ENTRIES, triad
+from kfcal.models.sensors import G0, MISALIGNMENT_ENTRIES, g_sensitivity, inverse, triad
 
 from .filter import FastEngine, _nis
 
@@ -27,12 +27,16 @@ class ReferenceEngine(FastEngine):
         super().__init__(*args, **kw)
         self.kf = ExtendedKalmanFilter(dim_x=self.layout.N, dim_z=3)
 
-    def propagate(self, dtheta, dt, omega_ie_n, gyro_psd, angle_var=None):
+    def propagate(self, dtheta, dt, omega_ie_n, gyro_psd, angle_var=None, dvel=None):
         kf = self.kf
         kf.x, kf.P = self.x.reshape(-1, 1).copy(), self.P.copy()
         L = self.layout
-        gyro = L.triad_cols("gyro")
+        gyro = L.move_cols  # the gyro triad's 12, then the g-sensitivity's 9 if the model has it
         dK, B, M = triad(self.theta_nom, "gyro", L.params.triad("gyro"))
+        xix = L.params.terms_index()
+        Sg = g_sensitivity(self.theta_nom, xix)  # / g0; zeros without the term
+        has_g = len(gyro) > 12
+        dv = inverse(self.theta_nom, "accel", dvel, dt, L.params.triad("accel"), xix) if has_g else None
         Minv = np.linalg.inv(M)
         E = exp_so3(-omega_ie_n * dt)
         Ng = Minv @ np.diag(np.asarray(gyro_psd) * dt / (1.0 + dK) ** 2) @ Minv.T
@@ -44,14 +48,16 @@ class ReferenceEngine(FastEngine):
         g = self.dcols
         if len(g) and self.t is not None:  # the drifting biases, sample by sample
             F[np.ix_(g, g)], Q[np.ix_(g, g)] = L.drift_transition(dt)
-        for y in dtheta:
-            u = (y - B * dt) / (1.0 + dK)
+        for n, y in enumerate(dtheta):
+            u = (y - B * dt - (Sg @ dv[n] if has_g else 0.0)) / (1.0 + dK)
             th = Minv @ u
             C = E @ C @ exp_so3(th)
-            J = np.zeros((3, 12))  # d(compensated increment)/d(gyro parameters), SI
+            J = np.zeros((3, len(gyro)))  # d(compensated increment)/d(gyro parameters), SI
             for i in range(3):
                 J[:, i] = -Minv[:, i] * u[i] / (1.0 + dK[i])
                 J[:, 3 + i] = -Minv[:, i] * dt / (1.0 + dK[i])
+                for j in range(3 if has_g else 0):  # Sg_ij: a bias of dv_j / g0 on gyro i
+                    J[:, 12 + 3 * i + j] = -Minv[:, i] * dv[n, j] / (G0 * (1.0 + dK[i]))
             for k, (i, j, s) in enumerate(MISALIGNMENT_ENTRIES):
                 J[:, 6 + k] = -s * Minv[:, i] * th[j]
             W = C @ jac_right(th)

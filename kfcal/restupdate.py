@@ -18,9 +18,12 @@ from numpy.linalg import LinAlgError
 
 from kfcal.models import params
 from kfcal.models.jit import helper, kernel
-from kfcal.models.sensors import MISALIGNMENT_TABLE, triad_rows
+from kfcal.models.sensors import G0, MISALIGNMENT_TABLE, g_sensitivity_rows, quadratic_rows, triad_rows
 
-_triad = helper(triad_rows, cache=True, inline="always")  # the triad model of kfcal.models.sensors, inlined
+# the triad model and its extra terms (kfcal.models.sensors), inlined
+_triad = helper(triad_rows, cache=True, inline="always")
+_quadratic = helper(quadratic_rows, cache=True, inline="always")
+_g_sensitivity = helper(g_sensitivity_rows, cache=True, inline="always")
 
 REST_PARTS = np.array([[0, 6], [0, 3], [3, 3]])  # (first row, rows) of a rest's update, its accel and gyro means
 
@@ -97,24 +100,31 @@ def kalman_update(x, P, y, S, PHt, gate, parts):
 
 
 @kernel("f8[::1] f8[:, ::1] f8[:, ::1] f8[::1] f8[::1] f8[::1] f8[::1] f8[::1] f8 f8[:, ::1] f8 f8 f8 i8[:, ::1] "
-        "i8[:, ::1] i8[::1] f8[::1] i8[::1]", cache=True, nogil=True)
-def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, arcsec, parts, tix, cols, colscale, drows):
+        "i8[:, ::1] i8[::1] i8[::1] f8[::1] i8[::1]", cache=True, nogil=True)
+def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, arcsec, parts, tix, xix, cols, colscale,
+                drows):
     """In place on x, P if accepted. Returns (nis, nis_accel, nis_gyro, accepted).
 
     z: [accel mean / ug, gyro mean / (deg/h)]; Rdiag: their variances (same units); C = C_b^n;
     g_n, w_ie: gravity and Earth rate (n frame); parts: REST_PARTS; the layout (:func:`rest_update_args`):
-    tix (2, 12) the accelerometer and gyro triads' theta indices, cols the state columns a rest's H
-    touches (the attitude's 3, the two triads' 12, then drift states that add to one row's output),
-    colscale their SI per state unit, drows the row (0..5) of each drift column.
+    tix (2, 12) the accelerometer and gyro triads' theta indices, xix (12,) the extra terms' (K2, Sg; -1
+    where the model has none), cols the state columns a rest's H touches (the attitude's 3, the two
+    triads' 12, the extra terms the model has, in xix's order, then drift states that add to one row's
+    output), colscale their SI per state unit, drows the row (0..5) of each drift column.
     """
     nc = cols.shape[0]
-    H = np.zeros((6, nc))  # H on the columns ``cols`` of the state: attitude, accel triad, gyro triad
+    H = np.zeros((6, nc))  # H on the columns ``cols`` of the state: attitude, accel triad, gyro triad, ...
     h = np.zeros(6)
     f = np.zeros(3)
     A = np.zeros((3, 3))
+    fa = np.zeros(3)  # the specific force in b and its d / d phi: the gyros' g-sensitivity sees them
+    Aa = np.zeros((3, 3))
     M = np.zeros((3, 3))
     yt = np.zeros(3)
     J = np.zeros((3, 12))
+    fac = np.ones(3)
+    q2 = np.zeros(3)
+    Sg = np.zeros((3, 3))
     for tr in range(2):  # the rows of a triad's mean output at rest, ref (n frame) seen through C
         r0 = 3 * tr
         ref, unit = (g_n, w_ie)[tr], (ug, degh)[tr]
@@ -124,17 +134,38 @@ def rest_update(x, P, C, theta, g_n, w_ie, z, Rdiag, gate, mis, ug, degh, arcsec
             A[i, 1] = C[2, i] * ref[0] - C[0, i] * ref[2]
             A[i, 2] = C[0, i] * ref[1] - C[1, i] * ref[0]
         _triad(theta, tix[tr], mis, f, M, yt, J)
+        if tr == 0:
+            _quadratic(theta, xix, tix[0], yt, fac, q2)
+            for i in range(3):
+                fa[i] = f[i]
+                for j in range(3):
+                    Aa[i, j] = A[i, j]
+        else:
+            for i in range(3):
+                fac[i] = 1.0
+            _g_sensitivity(theta, xix, fa, yt, Sg)
         for i in range(3):
             s = 1.0 + theta[tix[tr, i]]  # 1 + dK_i
             h[r0 + i] = yt[i] / unit
-            for j in range(3):  # d/d phi: (1+dK) M C^T [ref x]
-                H[r0 + i, j] = s * (M[i, 0] * A[0, j] + M[i, 1] * A[1, j] + M[i, 2] * A[2, j]) * arcsec / unit
+            for j in range(3):  # d/d phi: (1+dK) M C^T [ref x], through K2's factor; the gyros' + Sg d f / d phi
+                d = fac[i] * s * (M[i, 0] * A[0, j] + M[i, 1] * A[1, j] + M[i, 2] * A[2, j])
+                if tr == 1:
+                    d += Sg[i, 0] * Aa[0, j] + Sg[i, 1] * Aa[1, j] + Sg[i, 2] * Aa[2, j]
+                H[r0 + i, j] = d * arcsec / unit
             for k in range(12):
                 c = 3 + 12 * tr + k
-                H[r0 + i, c] = J[i, k] * colscale[c] / unit
+                H[r0 + i, c] = J[i, k] * (1.0 if 3 <= k < 6 else fac[i]) * colscale[c] / unit
+    c = 27
+    for k in range(12):  # the extra terms' columns: K2_i on accel row i, Sg_ij on gyro row i
+        if xix[k] >= 0:
+            if k < 3:
+                H[k, c] = q2[k] * colscale[c] / ug
+            else:
+                H[3 + (k - 3) // 3, c] = fa[(k - 3) % 3] / G0 * colscale[c] / degh
+            c += 1
     for k in range(drows.shape[0]):  # a drifting bias adds to its channel's output
         r = drows[k]
-        H[r, 27 + k] = colscale[27 + k] / (ug if r < 3 else degh)
+        H[r, c + k] = colscale[c + k] / (ug if r < 3 else degh)
     y = np.zeros(6)
     for r in range(6):
         acc = z[r] - h[r]
@@ -193,5 +224,6 @@ def _rest_update_args(layout):
     ps = layout.params
     tix = np.ascontiguousarray(np.stack([ps.triad("accel"), ps.triad("gyro")]), dtype=np.int64)
     cols = layout.rest_cols
-    return (MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.ARCSEC, REST_PARTS, tix, cols,
+    return (MISALIGNMENT_TABLE, params.UG, params.DEG_PER_H, params.ARCSEC, REST_PARTS, tix,
+            np.ascontiguousarray(ps.terms_index()), cols,
             np.ascontiguousarray(layout.scale[cols]), layout.drift_rows)

@@ -58,7 +58,7 @@ class Prepared:
     @property
     def layout(self):
         """The state layout of the sequence's model (:func:`kfcal.state.layout`)."""
-        return state.layout(self.seq.fixture_name, state.drift_of(self.seq.noise))
+        return state.of_sequence(self.seq)
 
 
 def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
@@ -77,7 +77,8 @@ def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
     theta0, sigma0 = np.zeros(ps.n), ps.prior_sigma.copy()
     if seq is not None:
         for key, s in prior_sigmas(seq.prior).items():
-            sigma0[ps.slices[key]] = s
+            if ps.has(key):  # the extra terms' keys where the model has them
+                sigma0[ps.slices[key]] = s
         held = FIXTURES[seq.fixture_name].held
         fixed[[ps.index[n] for n in held]] = True
     if fixture is not None:
@@ -205,7 +206,7 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.layout = state.layout(seq.fixture_name, state.drift_of(seq.noise))
+        self.layout = state.of_sequence(seq)
         self.fixture = seq.fixture(self.layout.params)
         self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout, seq)
         self.cov0 = prior_covariance(opts.model, opts.prior, self.layout, seq)  # None: diagonal

@@ -16,10 +16,19 @@ from .layout import Layout
 
 
 @lru_cache(maxsize=None)  # one object per model: the kernels' arguments are kept per layout
-def layout(fixture: str = "hexahedron", drift: tuple = ()) -> Layout:
-    """The state layout of a model held by ``fixture``: the sensors' groups, then the fixture's, then
-    the drifting biases' states (``drift``: ((sensor, kfcal.models.drift.ChannelDrift), ...))."""
-    return Layout(params.ParameterSet(params.SENSOR_GROUPS + fixture_groups(fixture)), drift)
+def layout(fixture: str = "hexahedron", drift: tuple = (), terms: tuple = ()) -> Layout:
+    """The state layout of a model held by ``fixture``: the sensors' groups, then the fixture's, then the
+    extra terms' (``terms``: [model] terms, :data:`kfcal.models.params.TERMS`; after the fixture's, so
+    that the paper's model keeps its columns), then the drifting biases' states (``drift``: ((sensor,
+    kfcal.models.drift.ChannelDrift), ...))."""
+    extra = tuple(t for t in params.TERMS if t in terms)  # the conventions' order, whatever the file's
+    return Layout(params.ParameterSet(params.SENSOR_GROUPS + fixture_groups(fixture) + extra), drift)
+
+
+def of_sequence(seq) -> Layout:
+    """The layout of a sequence's model (:class:`kfcal.sequences.seqfile.Sequence`): its fixture, its
+    [model] terms and its [noise] drift."""
+    return layout(seq.fixture_name, drift_of(seq.noise), seq.terms)
 
 
 def drift_of(noise: dict) -> tuple:

@@ -17,7 +17,9 @@ PPM = 1e-6
 UG = 1e-6 * G0_STANDARD  # m/s^2
 DEG_PER_H = np.pi / 180.0 / 3600.0  # rad/s
 
-SI_PER_UNIT = {"ppm": PPM, "ug": UG, "arcsec": ARCSEC, "deg/h": DEG_PER_H}
+# The extra terms' units (conventions "More error terms"): K2 multiplies (m_i f / g0)^2 and Sg multiplies
+# f_j / g0, both dimensionless, so that their SI values are those of the output they add to.
+SI_PER_UNIT = {"ppm": PPM, "ug": UG, "arcsec": ARCSEC, "deg/h": DEG_PER_H, "ug/g2": UG, "deg/h/g": DEG_PER_H}
 
 
 @dataclass(frozen=True)
@@ -64,10 +66,16 @@ GROUPS: tuple[Group, ...] = (
         600.0,
     ),
     Group("slab", "slab", ("dth_x0", "dth_y0", "dgamma0"), "arcsec", 300.0, (("dgamma0", 60.0),)),
+    # the conventions' extra terms, behind [model] terms (none by default); their priors by grade in
+    # kfcal.sequences.seqfile.GRADES
+    Group("accel_quadratic", "accelerometer quadratic", ("K2ax", "K2ay", "K2az"), "ug/g2", 100.0),
+    Group("gyro_g_sensitivity", "gyro g-sensitivity",
+          ("Sgxx", "Sgxy", "Sgxz", "Sgyx", "Sgyy", "Sgyz", "Sgzx", "Sgzy", "Sgzz"), "deg/h/g", 10.0),
 )
 GROUP_BY_KEY = {g.key: g for g in GROUPS}
 SENSOR_GROUPS = ("accel_scale", "accel_bias", "accel_misalignment", "gyro_scale", "gyro_bias", "gyro_misalignment")
 TRIAD_PARTS = ("scale", "bias", "misalignment")  # a triad's 12 parameters, in the order of the triad model
+TERMS = ("accel_quadratic", "gyro_g_sensitivity")  # the extra terms' groups, in the order of terms_index
 
 
 class ParameterSet:
@@ -75,7 +83,7 @@ class ParameterSet:
     display units.  Built from group keys (:data:`GROUPS`); everything that indexes ``theta`` asks its
     set, so that a model with other groups (no cube, extra terms) needs no other code."""
 
-    def __init__(self, keys=tuple(g.key for g in GROUPS)):
+    def __init__(self, keys=tuple(g.key for g in GROUPS if g.key not in TERMS)):
         self.groups = tuple(GROUP_BY_KEY[k] for k in keys)
         self.names = tuple(n for g in self.groups for n in g.names)
         self.n = len(self.names)
@@ -110,6 +118,30 @@ class ParameterSet:
         if hit is None:
             hit = self._triads[sensor] = self.indices(*(f"{sensor}_{part}" for part in TRIAD_PARTS))
             hit.flags.writeable = False
+        return hit
+
+    def terms_index(self) -> np.ndarray:
+        """The theta indices of the extra terms (12,): K2ax K2ay K2az, then Sgxx .. Sgzz row by row; -1
+        for a term the model does not have (a read-only array, kept: the kernels' argument)."""
+        hit = self._triads.get("terms")
+        if hit is None:
+            hit = np.full(12, -1, dtype=np.int64)
+            for k, (key, n) in enumerate(((TERMS[0], 3), (TERMS[1], 9))):
+                if self.has(key):
+                    hit[3 * k:3 * k + n] = np.arange(self.n)[self.slices[key]]
+            hit.flags.writeable = False
+            self._triads["terms"] = hit
+        return hit
+
+    def move_index(self) -> np.ndarray:
+        """The theta indices a move's attitude depends on: the gyro triad's 12, then the gyro
+        g-sensitivity's 9 if the model has it (the columns of :func:`kfcal.models.attitude.move_sums`' G)."""
+        hit = self._triads.get("move")
+        if hit is None:
+            g = self.triad("gyro")
+            hit = np.concatenate([g, self.indices(TERMS[1])]) if self.has(TERMS[1]) else g
+            hit.flags.writeable = False
+            self._triads["move"] = hit
         return hit
 
     def to_si(self, values_display: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from .formats import LogFormat, load_log_format, parse_log_table
 from .schemes import PRESETS, position_problem, preset_positions
 
 TABLES = ("site", "sequence", "noise", "early_stop", "log", "prior", "model")  # a sequence file's tables
-TERMS = ("accel_quadratic", "gyro_g_sensitivity")  # the conventions' [model] terms
+TERMS = params.TERMS  # the conventions' [model] terms
 SITE_KEYS = ("latitude_deg", "gravity_mps2", "height_m", "slab_heading_deg")
 SEQUENCE_KEYS = ("scheme", "positions", "fixture", "initial_attitude_deg", "steps", "accuracy_arcsec")
 FIXTURE_KEYS = {"hexahedron": ("scheme", "positions"), "none": ("positions",),
@@ -50,6 +50,7 @@ class Sequence:
     fixture_name: str = "hexahedron"  # what holds the unit (kfcal.models.fixtures.FIXTURES)
     fixture_options: dict = field(default_factory=dict)  # the fixture's own keywords (turntable, none)
     prior: dict = field(default_factory=dict)  # the [prior] table: grade and per-group sigmas
+    terms: tuple = ()  # [model] terms: the extra error terms the model has (kfcal.models.params.TERMS)
 
     @property
     def expected_positions(self) -> int | None:
@@ -95,6 +96,8 @@ class Sequence:
             lines += ["", "[noise]"] + [f"{k} = {v!r}" for k, v in self.noise.items()]
         if self.early_stop:
             lines += ["", "[early_stop]"] + [f"{k} = {float(v)!r}" for k, v in self.early_stop.items()]
+        if self.terms:
+            lines += ["", "[model]", "terms = [" + ", ".join(f'"{t}"' for t in self.terms) + "]"]
         if self.prior:
             lines += ["", "[prior]"] + [f'{k} = "{v}"' if k == "grade" else f"{k} = {float(v)!r}"
                                         for k, v in self.prior.items()]
@@ -223,13 +226,19 @@ def parse_sequence(text: str, path: str = "<sequence>") -> Sequence:
         early[k] = v
     fmt = parse_log_table(doc["log"], path) if "log" in doc else None
     prior = parse_prior_table(doc.get("prior", {}), path)
-    _check_model_table(doc.get("model", {}), path)
-    return Sequence(site, positions, scheme, noise, early, fmt, fixture, options, prior)
+    terms = _model_terms(doc.get("model", {}), path)
+    for k in prior:
+        if PRIOR_KEYS.get(k) in TERMS and PRIOR_KEYS[k] not in terms:
+            raise KfcalError(f"[prior] {k}: the model has no {PRIOR_KEYS[k]} term (add it to [model] terms)", path=path)
+    return Sequence(site, positions, scheme, noise, early, fmt, fixture, options, prior, terms)
 
 
-def _check_model_table(tbl: dict, path: str) -> None:
-    """The [model] table: ``terms``, the conventions' extra error terms, which this kfcal does not estimate
-    yet: refused with that reason rather than calibrated without them."""
+def _model_terms(tbl: dict, path: str) -> tuple:
+    """The [model] table's ``terms``: the conventions' extra error terms (each once, in the conventions'
+    order, :data:`kfcal.models.params.TERMS`)."""
+    if not isinstance(tbl, dict):
+        raise KfcalError("[model] must be a table", path=path)
+    out: tuple = ()
     for k, v in tbl.items():
         if k != "terms":
             raise KfcalError(f"unknown [model] key {k!r} (known: terms)", path=path)
@@ -238,9 +247,10 @@ def _check_model_table(tbl: dict, path: str) -> None:
         for t in v:
             if t not in TERMS:
                 raise KfcalError(f"[model] terms: unknown term {t!r} (known: {', '.join(TERMS)})", path=path)
-        if v:
-            raise KfcalError(f"[model] terms = {v}: the extra error terms are not estimated by this kfcal yet "
-                             "(the paper's 36 parameters, or the 24 sensor parameters without a cube)", path=path)
+        if len(set(v)) != len(v):
+            raise KfcalError(f"[model] terms = {v}: a term named twice", path=path)
+        out = tuple(t for t in TERMS if t in v)
+    return out
 
 
 def _turntable(seq_t: dict, path: str) -> tuple[list, dict]:
@@ -292,11 +302,16 @@ def _rest_names(seq_t: dict, path: str):
 
 PRIOR_KEYS = {"accel_scale_ppm": "accel_scale", "accel_bias_ug": "accel_bias",
               "accel_misalignment_arcsec": "accel_misalignment", "gyro_scale_ppm": "gyro_scale",
-              "gyro_bias_deg_h": "gyro_bias", "gyro_misalignment_arcsec": "gyro_misalignment"}
+              "gyro_bias_deg_h": "gyro_bias", "gyro_misalignment_arcsec": "gyro_misalignment",
+              "accel_quadratic_ug_g2": "accel_quadratic", "gyro_g_sensitivity_deg_h_g": "gyro_g_sensitivity"}
 GRADES = {  # one-sigma priors by sensor grade (conventions "Sensor grade: [prior]"), in the keys' units
-    "navigation": (2000.0, 3000.0, 3600.0, 2000.0, 2.0, 3600.0),
-    "tactical": (5000.0, 20000.0, 3600.0, 5000.0, 100.0, 3600.0),
-    "mems": (50000.0, 200000.0, 10800.0, 50000.0, 20000.0, 10800.0),
+    # the last two, the extra terms' (not in the conventions' table: kfcal's choice), from datasheets: a
+    # navigation-grade pendulous accelerometer's K2 of 10-30 ug/g^2 (PSINS' example), a MEMS one's
+    # hundreds; a ring laser gyro's g-sensitivity near nothing, an HRG's or a tactical FOG's about 1
+    # (deg/h)/g, a MEMS gyro's 0.01-0.1 (deg/s)/g (the Xsens recording: up to 0.15).
+    "navigation": (2000.0, 3000.0, 3600.0, 2000.0, 2.0, 3600.0, 100.0, 10.0),
+    "tactical": (5000.0, 20000.0, 3600.0, 5000.0, 100.0, 3600.0, 1000.0, 100.0),
+    "mems": (50000.0, 200000.0, 10800.0, 50000.0, 20000.0, 10800.0, 10000.0, 2000.0),
 }
 
 

@@ -64,6 +64,10 @@ class SimConfig:
     temperature_noise_c: float = 0.02
     form: str = "rates"
     seed: int = 1
+    # the conventions' extra terms (kfcal.models.sensors): K2 per accelerometer, ug/g^2; the gyros'
+    # g-sensitivity, (deg/h)/g, row by row (Sgxx Sgxy ... Sgzz); zero: the paper's model
+    accel_quadratic_ug_g2: tuple = (0.0, 0.0, 0.0)
+    gyro_g_sensitivity_deg_h_g: tuple = (0.0,) * 9
 
 
 @dataclass
@@ -77,10 +81,15 @@ class SimTruth:
     drift: dict | None = None
 
     def to_json(self, sequence: Sequence) -> dict:
+        c = self.config  # the extra terms too (zero but where simulated): results with them have a truth
+        extra = {n: {"value": float(v), "unit": g.unit}
+                 for g, vals in zip(_TERM_GROUPS, (c.accel_quadratic_ug_g2, c.gyro_g_sensitivity_deg_h_g))
+                 for n, v in zip(g.names, vals)}
         return {
             "kind": "kfcal-simulation-truth",
             "version": 1,
-            "parameters": {n: {"value": v, "unit": u} for (n, v), u in zip(params.to_dict(self.theta).items(), params.UNITS)},
+            "parameters": {n: {"value": v, "unit": u} for (n, v), u in zip(params.to_dict(self.theta).items(), params.UNITS)}
+            | extra,
             "site": asdict(sequence.site),
             "positions": [list(p) if isinstance(p, tuple) else p for p in sequence.positions],
             "bias_drift_mean": self.bias_drift_mean,
@@ -88,6 +97,23 @@ class SimTruth:
             "placement_arcsec": (self.placement_rad / params.ARCSEC).tolist() if self.placement_rad is not None else None,
             "config": asdict(self.config),
         }
+
+
+_TERM_GROUPS = tuple(params.GROUP_BY_KEY[k] for k in params.TERMS)
+_WITH_TERMS = params.ParameterSet(tuple(g.key for g in params.HEXAHEDRON.groups) + params.TERMS)
+
+
+def _with_terms(theta: np.ndarray, cfg: SimConfig):
+    """(theta, triad indices, xix) of the sensors' model with the simulated extra terms, or the paper's
+    (xix None) when they are zero."""
+    extra = np.concatenate([cfg.accel_quadratic_ug_g2, cfg.gyro_g_sensitivity_deg_h_g]).astype(float)
+    if len(extra) != 12:
+        raise ValueError("accel_quadratic_ug_g2 takes 3 values, gyro_g_sensitivity_deg_h_g 9")
+    if not extra.any():
+        return theta, params.HEXAHEDRON, None
+    ps = _WITH_TERMS
+    full = np.concatenate([theta, ps.to_si(np.concatenate([np.zeros(len(theta)), extra]))[len(theta):]])
+    return full, ps, ps.terms_index()
 
 
 def _smoothstep(tau):
@@ -178,10 +204,12 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
 
     arw = cfg.gyro_arw_deg_rth * np.pi / 180.0 / 60.0  # rad/sqrt(s)
     vrw = cfg.accel_vrw_ug_rthz * params.UG  # (m/s^2)/sqrt(Hz)
-    gyro_out = forward(theta, "gyro", d_theta, dt) + rng.normal(0.0, arw * np.sqrt(dt), (N, 3))
+    th_s, ps, xix = _with_terms(theta, cfg)
+    gyro_out = forward(th_s, "gyro", d_theta, dt, ps.triad("gyro"), xix, f_in=f_b * dt) \
+        + rng.normal(0.0, arw * np.sqrt(dt), (N, 3))
     drift = {"gyro": bias_walk(cfg.gyro_bias_instability_deg_h * params.DEG_PER_H)}
     gyro_out += drift["gyro"] * dt
-    acc_out = forward(theta, "accel", f_b * dt, dt) + rng.normal(0.0, vrw * np.sqrt(dt), (N, 3))
+    acc_out = forward(th_s, "accel", f_b * dt, dt, ps.triad("accel"), xix) + rng.normal(0.0, vrw * np.sqrt(dt), (N, 3))
     drift["accel"] = bias_walk(cfg.accel_bias_instability_ug * params.UG)
     acc_out += drift["accel"] * dt
     for t0, t1, ug in cfg.accel_disturbances:
