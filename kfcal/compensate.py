@@ -7,14 +7,17 @@ In the cube frame b defined by faces 1 and 2 (CONVENTIONS.md, "Frames"), for eac
 
 with dK, B, M the result's scale factors, biases and misalignment matrix (rows as the conventions
 write them).  ``K = M^-1 diag(1 + dK)^-1`` and ``B`` are what :mod:`kfcal.export` writes for a
-navigation program.
+navigation program.  A model with the extra terms (``[model] terms``) inverts them exactly first:
+the accelerometers' u + K2 u^2 / g0^2 = y - B by its stable root, u = 2 (y - B) / (1 + sqrt(1 + 4 K2
+(y - B) / g0^2)) (per interval for increments), x = K u; the gyros' y - B - G f, G = Sg / g0 and f the
+compensated specific force (so a gyro with g-sensitivity needs its accelerometers).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from kfcal.models.errors import KfcalError
-from kfcal.models.sensors import triad
+from kfcal.models.sensors import g_sensitivity, inverse, quadratic, triad
 
 from .result import CalibrationResult
 
@@ -39,6 +42,19 @@ def matrices(result: CalibrationResult, sensor: str) -> tuple[np.ndarray, np.nda
     return np.linalg.inv(M) / (1.0 + dK)[None, :], B.copy()
 
 
+def terms(result: CalibrationResult) -> dict:
+    """The result's extra terms, SI: {"K2": (3,) m/s^2 per g^2, "G": (3, 3) Sg / g0, (rad/s) per
+    (m/s^2)}, each only where its model has it."""
+    ps = result.pset
+    xix = ps.terms_index()
+    out = {}
+    if ps.has("accel_quadratic"):
+        out["K2"] = quadratic(result.theta, xix)
+    if ps.has("gyro_g_sensitivity"):
+        out["G"] = g_sensitivity(result.theta, xix)
+    return out
+
+
 def compensate(result: CalibrationResult, gyro: np.ndarray | None = None, accel: np.ndarray | None = None,
                dt: float | np.ndarray | None = None, force: bool = False):
     """Compensated (gyro, accel) in the cube frame from sensor outputs (N, 3) (either may be None).
@@ -50,15 +66,23 @@ def compensate(result: CalibrationResult, gyro: np.ndarray | None = None, accel:
     why = refusal(result)
     if why and not force:
         raise KfcalError(f"not applied: {why} (force to apply it anyway)")
-    out = []
-    for sensor, y in (("gyro", gyro), ("accel", accel)):
+    out = {}
+    extra = terms(result)
+    if "G" in extra and gyro is not None and accel is None:
+        raise KfcalError("the result's gyro g-sensitivity needs the accelerometers' outputs to compensate the gyros")
+    for sensor, y in (("accel", accel), ("gyro", gyro)):  # the accelerometers first: the gyros' Sg takes them
         if y is None:
-            out.append(None)
+            out[sensor] = None
             continue
         y = np.asarray(y, dtype=float)
         if y.ndim != 2 or y.shape[1] != 3:
             raise KfcalError(f"{sensor}: expected an (N, 3) array, got shape {y.shape}")
+        if extra:
+            w = None if dt is None else np.broadcast_to(np.asarray(dt, float), len(y))
+            out[sensor] = inverse(result.theta, sensor, y, w, result.pset.triad(sensor), result.pset.terms_index(),
+                                  f_in=out.get("accel"))
+            continue
         K, B = matrices(result, sensor)
         bias = B[None, :] if dt is None else np.multiply.outer(np.broadcast_to(np.asarray(dt, float), len(y)), B)
-        out.append((y - bias) @ K.T)
-    return out[0], out[1]
+        out[sensor] = (y - bias) @ K.T
+    return out["gyro"], out["accel"]
