@@ -169,9 +169,9 @@ def _calibrate(a) -> int:
         raise KfcalError("no such file", path=a.log)
     seq = with_log_format(load_sequence(a.sequence), a.log_format, a.sequence)
     _check_fixture(a, seq)
-    from .state import layout  # this command's (the module's note)
+    from .state import of_sequence  # this command's (the module's note)
 
-    pset = layout(seq.fixture_name).params  # the model's parameters
+    pset = of_sequence(seq).params  # the model's parameters
     try:
         if a.follow or a.early_stop:
             # a whole file with --early-stop is followed as a complete log: the same rule, the same

@@ -406,7 +406,7 @@ def optimize(design: Design, start, targets: dict | None = None, beam: int = DEF
     """
     targets = dict(DEFAULT_TARGETS if targets is None else targets)
     aim = {k: v * (1.0 - TARGET_MARGIN) for k, v in targets.items()}
-    tgt = state_targets(aim)
+    tgt = state_targets(aim, design.layout.params)
     fixed = design.fixed
     moves = {p: operator_moves(p) for p in ALL_POSITIONS}
     level = [design.start(tuple(start))]

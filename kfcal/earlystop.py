@@ -7,9 +7,14 @@ import numpy as np
 
 from kfcal.models import params
 
+from . import state
+
 # Targets (1 sigma, display units) for navigation-grade sensors: what a 1 nmi/h-class SINS needs
 DEFAULT_TARGETS = {"accel_scale": 5.0, "accel_bias": 5.0, "accel_misalignment": 1.0, "gyro_scale": 1.0,
-                   "gyro_bias": 0.005, "gyro_misalignment": 0.5, "faces": 1.0, "slab": 2.0}
+                   "gyro_bias": 0.005, "gyro_misalignment": 0.5, "faces": 1.0, "slab": 2.0,
+                   # the extra terms' (where the model has them): a K2 error of 5 ug/g^2 is the bias target
+                   # at 1 g; a g-sensitivity error moves a gyro's bias by it per g of a 90 deg tumble
+                   "accel_quadratic": 5.0, "gyro_g_sensitivity": 0.005}
 
 
 @dataclass
@@ -33,8 +38,8 @@ class EarlyStop:
     def for_sequence(cls, seq, overrides: dict | None = None, pset=None) -> "EarlyStop":
         """The default targets, then the sequence file's ``[early_stop]``, then ``overrides`` (e.g. the
         command line's ``--target``), each group's value replacing the one before; ``pset``: the model's
-        parameters (default: the paper's)."""
-        return cls({**DEFAULT_TARGETS, **seq.early_stop, **(overrides or {})}, pset=pset or params.HEXAHEDRON)
+        parameters (default: the sequence's model's, :func:`kfcal.state.of_sequence`)."""
+        return cls({**DEFAULT_TARGETS, **seq.early_stop, **(overrides or {})}, pset=pset or state.of_sequence(seq).params)
 
     def state_targets(self) -> np.ndarray:
         """The target of each parameter (display units; nan: not targeted), in the model's order."""

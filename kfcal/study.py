@@ -39,7 +39,8 @@ from .earlystop import EarlyStop
 KINDS = ("tolerance", "scheme")
 # the groups of the rows, with the parameters the early-stop rule targets (dgamma0, which Earth rate
 # alone sees, is left out of the slab's RMS as it is of the early-stop targets)
-GROUP_NAMES = {g.key: [n for n in g.names if n not in EarlyStop().exclude] for g in params.GROUPS}
+# a study simulates the paper's model (no extra terms): its groups
+GROUP_NAMES = {g.key: [n for n in g.names if n not in EarlyStop().exclude] for g in params.HEXAHEDRON.groups}
 DEFAULT_SITE = Site(45.75, 9.80665)  # the simulator's and the demo's
 # How each model is fitted.  The traditional model cannot fit a real cube's data: the filter's
 # Gauss-Newton relinearisation then falls back to the batch solver's damped solution, when it gets
@@ -315,7 +316,7 @@ def _settings(st: StudySettings) -> dict:
 
 
 def _units() -> dict:
-    return {g.key: g.unit for g in params.GROUPS}
+    return {g.key: g.unit for g in params.HEXAHEDRON.groups}
 
 
 # -- output ------------------------------------------------------------------------------------------

@@ -81,9 +81,9 @@ def test_tolerance_study_on_a_localhost_cluster(cluster, tmp_path):
     rows = {(r["model"], r["face_arcsec"]): r for r in st["rows"]}
     assert set(rows) == {(m, f) for m in ("hexahedron", "traditional") for f in (10.0, 30.0, 100.0)}
     assert all(r["runs"] == 3 for r in rows.values())
-    from kfcal.follow import DEFAULT_TARGETS
+    from kfcal.models import params
 
-    assert set(rows["hexahedron", 10.0]["rms_error"]) == set(DEFAULT_TARGETS)
+    assert set(rows["hexahedron", 10.0]["rms_error"]) == {g.key for g in params.HEXAHEDRON.groups}
     for g in ALIASED:
         hexa = [rows["hexahedron", f]["rms_error"][g] for f in (10.0, 30.0, 100.0)]
         trad = [rows["traditional", f]["rms_error"][g] for f in (10.0, 30.0, 100.0)]

@@ -36,7 +36,7 @@ from .blueprint import AT_TARGET, TIME, blueprint
 
 SEQ = "position"
 COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
-          [227, 119, 194], [127, 127, 127], [188, 189, 34]]
+          [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]  # the 8 groups, the extra terms' 2
 GHOST_OFFSET = [1.6, 0.0, 0.0]  # where the next position's cube is drawn, beside the cube (cube edges: 1)
 FLUSH_S = 1.0  # buffered updates are sent after this long at the latest (wall time, s): live plots keep up
 _IDEAL = np.zeros(9)  # the cube is drawn ideal (its nine face errors are arcseconds)
@@ -142,7 +142,7 @@ class RerunStream:
                 colors=[c, c, c], widths=[2.0, 0.8, 0.8]), static=True)
         for gi, g in enumerate(ps.groups):
             names = [n for n in g.names if not np.isnan(self.targets[ps.index[n]])]
-            for n, c in zip(names, _shades(COLORS[gi], len(names))):
+            for n, c in zip(names, _shades(COLORS[gi % len(COLORS)], len(names))):
                 self.rec.log(ratio_entity(n, gof), rr.SeriesLines(names=[f"{n} log10(σ/target)"], colors=[c],
                                                              widths=[1.5]), static=True)
         self.rec.log(AT_TARGET, rr.SeriesLines(names=["at target (σ = target)"], colors=[[110, 110, 110]],

@@ -11,7 +11,8 @@ import numpy as np
 
 from kfcal.models.attitude import compose, move_sums
 from kfcal.models.earth import omega_ie_n
-from kfcal.models.rotations import log_so3
+from kfcal.models.rotations import exp_so3_batch, log_so3
+from kfcal.models.sensors import forward
 from kfcal.sequences.seqfile import Sequence
 
 from ..events import Model, RestBlock
@@ -66,8 +67,14 @@ def _move(model: Model, theta, noise: Noise, q_from, q_to, move_s: float):
     nominal relative attitude, in ``move_s`` seconds."""
     C0, C1 = model.fixture.attitude(theta, q_from), model.fixture.attitude(theta, q_to)
     dt = move_s / MOVE_STEPS
-    dtheta = np.tile(log_so3(C0.T @ C1) / MOVE_STEPS, (MOVE_STEPS, 1))  # body-frame increments, rad
-    sums = move_sums(dtheta, dt, theta, noise.move_psd, model.layout.params.triad("gyro"))
+    step = log_so3(C0.T @ C1) / MOVE_STEPS
+    dtheta = np.tile(step, (MOVE_STEPS, 1))  # body-frame increments, rad
+    ps = model.layout.params
+    dvel = None
+    if ps.has("gyro_g_sensitivity"):  # what the accelerometers output along the turn: gravity seen turning
+        C = C0 @ exp_so3_batch(np.arange(MOVE_STEPS)[:, None] * step)
+        dvel = forward(theta, "accel", np.einsum("kji,j->ki", C, model.g_n) * dt, dt, ps.triad("accel"), ps.terms_index())
+    sums = move_sums(dtheta, dt, theta, noise.move_psd, dvel=dvel, pset=ps)
     _, A, G, Q = compose(sums, MOVE_STEPS, dt, C0, model.omega_ie_n, noise.gyro_angle_var)  # as FastEngine.propagate
     return move_blocks(model.layout, A, G, Q)
 

@@ -231,7 +231,8 @@ class Guide:
                            "at_pace": at_pace, "at_need": at_need}
 
     def _ratios(self, sigma, open_):
-        r = {n: float(sigma[params.INDEX[n]] / self.targets[params.INDEX[n]]) for n in open_}
+        ix = self.rule.pset.index  # the model's order (its extra terms too)
+        r = {n: float(sigma[ix[n]] / self.targets[ix[n]]) for n in open_}
         return dict(sorted(r.items(), key=lambda kv: -kv[1]))
 
     def _make(self, of, p, t, phase, rest_s) -> Guidance:
