@@ -15,7 +15,6 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from kfcal.models import params
 from kfcal.models.cube import OPPOSITE
 from kfcal.sequences.schemes import turn_quarters
 
