@@ -95,7 +95,7 @@ def test_optimized_sequence_calibrates_to_its_targets(tmp_path):
                                                                                           seed=22))
     run_cli("calibrate", tmp_path / "sim" / "log.csv", "--sequence", new, "-o", tmp_path / "r.json")
     res = load_result(tmp_path / "r.json")
-    for g in params.GROUPS:  # every targeted state (dgamma0, which Earth rate alone sees, is not)
+    for g in res.pset.groups:  # every targeted state (dgamma0, which Earth rate alone sees, is not)
         s = np.array([res.sigma[params.INDEX[nm]] for nm in g.names if nm != "dgamma0"])
         assert np.all(s <= targets[g.key]), (g.key, s, targets[g.key])
     z = (res.values - load_truth(tmp_path / "sim" / "truth.json")) / res.sigma
@@ -169,7 +169,7 @@ def fixture_runs(tmp_path_factory):
     run_cli("calibrate", d / "u1" / "log.csv", "--sequence", d / "u1" / "sequence.toml", "-o", d / "cert.json")
     unit2 = dict(DEMO_TRUTH)
     r = np.random.default_rng(25)
-    for g in params.GROUPS:
+    for g in params.HEXAHEDRON.groups:
         if g.key not in ("faces", "slab"):
             for n in g.names:
                 unit2[n] = float(r.normal() * g.prior_sigma)

@@ -1,5 +1,7 @@
 """kfcal's own calibration as a peer method (:data:`kfcal.peers.score.Calibrator`): a hand placement
-(``fixture = "none"``, the mems grade's prior) through the filter, its rests found by kfcal itself."""
+(``fixture = "none"``, the mems grade's prior) through the filter, its rests found by kfcal itself;
+the model with the gyros' g-sensitivity and the accelerometers' quadratic term ([model] terms: a MEMS
+unit's gyros see g, :data:`TERMS`), compensated by :func:`kfcal.compensate.compensate`."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,20 +10,24 @@ from kfcal.sequences.imulog import ImuLog
 from kfcal.sequences.seqfile import Sequence, Site
 
 from ..api import calibrate
-from ..compensate import matrices
-from .score import Compensation, RawLog, Rests, TriadCompensation
+from ..compensate import compensate
+from .score import Compensation, RawLog, Rests
 
 LATITUDE_DEG = 41.9  # the recording's site (its README)
+TERMS = ("accel_quadratic", "gyro_g_sensitivity")
 
 
-def calibrator(log: RawLog, rests: Rests = ()) -> Compensation:
+def calibrator(log: RawLog, rests: Rests = (), terms: tuple = TERMS) -> Compensation:
     """kfcal on one half of a raw recording (the rests given are not used: kfcal finds its own)."""
     imu = ImuLog.from_arrays(log.t, (log.gyro - log.offset) * log.gyro_scale, (log.accel - log.offset) * log.accel_scale,
                              gyro_unit="rad/s", accel_unit="m/s^2", name=log.source or "<half>")
-    seq = Sequence(Site(LATITUDE_DEG, log.gravity), [], fixture_name="none", prior={"grade": "mems"})
+    seq = Sequence(Site(LATITUDE_DEG, log.gravity), [], fixture_name="none", prior={"grade": "mems"}, terms=terms)
     res = calibrate(imu, seq)
-    comp = [TriadCompensation.from_si(*matrices(res, s), log.offset, sc)
-            for s, sc in (("gyro", log.gyro_scale), ("accel", log.accel_scale))]
-    return Compensation(comp[0], comp[1], "kfcal", {"trusted": res.trusted, "problems": [p["check"] for p in
-                                                                                          res.health["problems"]],
-                                                    "rests": len(res.positions), "values": np.asarray(res.values)})
+
+    def joint(gyro, accel):  # counts -> SI, as the calibration read them, then the result's inverse model
+        return compensate(res, (np.asarray(gyro, float) - log.offset) * log.gyro_scale,
+                          (np.asarray(accel, float) - log.offset) * log.accel_scale, force=True)
+    return Compensation(None, None, "kfcal", {"trusted": res.trusted, "problems": [p["check"] for p in
+                                                                                    res.health["problems"]],
+                                              "rests": len(res.positions), "values": np.asarray(res.values),
+                                              "result": res}, joint=joint)

@@ -69,11 +69,18 @@ class TriadCompensation:
 
 @dataclass(frozen=True)
 class Compensation:
-    """A calibration of both triads as functions raw counts (N, 3) -> SI (N, 3) in b."""
-    gyro: Callable[[np.ndarray], np.ndarray]
-    accel: Callable[[np.ndarray], np.ndarray]
+    """A calibration of both triads as functions raw counts (N, 3) -> SI (N, 3) in b; ``joint``, where
+    a triad's compensation needs the other's outputs (a gyro g-sensitivity: the specific force), takes
+    both: (gyro counts, accel counts) -> (omega_b, f_b), and is what :func:`score` uses."""
+    gyro: Callable[[np.ndarray], np.ndarray] | None
+    accel: Callable[[np.ndarray], np.ndarray] | None
     name: str = ""
     info: dict = field(default_factory=dict)  # whatever the method reports (estimates, rests used, ...)
+    joint: Callable[[np.ndarray, np.ndarray], tuple] | None = None
+
+    def both(self, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(omega_b rad/s, f_b m/s^2) of raw counts (N, 3) each."""
+        return self.joint(gyro, accel) if self.joint is not None else (self.gyro(gyro), self.accel(accel))
 
 
 # The plug point: a calibration method is any callable (log of one half, that half's rests) ->
@@ -139,8 +146,7 @@ def score(log: RawLog, comp: Compensation, rests: Rests) -> Scores:
     """The two residuals of ``comp`` on ``rests`` of ``log`` (and the moves between them)."""
     if len(rests) < 2:
         raise KfcalError(f"{log.source}: scoring needs at least two rests, got {len(rests)}")
-    f_b = comp.accel(log.accel)
-    omega_b = comp.gyro(log.gyro)
+    omega_b, f_b = comp.both(log.gyro, log.accel)
     f_mean = rest_means(f_b, rests)
     norm = np.linalg.norm(f_mean, axis=1)
     u = f_mean / norm[:, None]
