@@ -170,7 +170,8 @@ class BatchProblem:
         for c in range(6):
             Jc = J[idx[:, c]]
             cov[c] = np.eye(len(rows)) - Jc @ cov_u @ Jc.T
-        return RestResiduals(t, r[idx] if len(rows) else np.zeros((0, 6)), sigma.reshape(-1, 6), cov, span)
+        f_b = np.array([b.accel_mean for b in self.blocks], float).reshape(-1, 3)
+        return RestResiduals(t, r[idx] if len(rows) else np.zeros((0, 6)), sigma.reshape(-1, 6), cov, span, f_b)
 
     def residuals_and_jacobian(self, u):
         prep, nf, P = self.prep, self.nf, self.P
@@ -282,6 +283,7 @@ class RestResiduals:
     sigma: np.ndarray  # (rests, 6) the whitening: the sigma of each rest's mean output, SI (m/s^2, rad/s)
     cov: np.ndarray  # (6, rests, rests)
     span: np.ndarray | None = None  # (rests, 2) each rest's start and end, s of the log
+    f_b: np.ndarray | None = None  # (rests, 3) each rest's mean specific force output, m/s^2 (its attitude)
 
 
 @dataclass

@@ -47,6 +47,8 @@ TAU_LR = 3.841  # the two-sided 95 % profile-likelihood interval (chi-square 1)
 BOUND_LR = 2.706  # the one-sided 95 % profile-likelihood bound (chi-square 1 at 10 %)
 KEEP = 0.01  # residual directions the fit leaves under 1 % of their noise are not used (as the drift check)
 MIN_RESTS = 8
+ATTITUDE_RCOND = 1e-3  # attitude columns below this share of the largest are not left out (on a cube, the
+# products of the small components the face errors leave: nothing an attitude error would show in)
 TRIADS = {"accel": (params.UG, "ug", "accel_bias_instability_ug", "accel_bias_rw_ug_rth"),
           "gyro": (params.DEG_PER_H, "deg/h", "gyro_bias_instability_deg_h", "gyro_bias_rw_deg_h_rth")}
 SPAN_KEY = "bias_time_constant_s"
@@ -56,14 +58,20 @@ class _Channel:
     """One channel's residuals, whitened in the directions the fit leaves (y0 ~ N(0, s^2 I) without
     drift), and the map from a rest drift (display units) into them."""
 
-    def __init__(self, r, M, sigma_display):
+    def __init__(self, r, M, sigma_display, X=None):
+        """``X`` (rests, k): what follows the attitude, left out of the drift (its coefficients free)."""
         w, U = np.linalg.eigh(0.5 * (M + M.T))
         keep = w > KEEP
-        self.m = int(keep.sum())
         Uk, sw = U[:, keep], np.sqrt(w[keep])
         self.y0 = Uk.T @ r / sw
-        self.A = (sw[:, None] * Uk.T) / sigma_display[None, :]  # y0 += A d (A = S U^T D; S U^T M = S^2 U^T...)
-        # (U_k^T M = diag(w_k) U_k^T: the drift's part M D d in these coordinates is sqrt(w_k) U_k^T D d)
+        # the drift's part M D d in these coordinates (U_k^T M = diag(w_k) U_k^T): sqrt(w_k) U_k^T D d
+        self.A = (sw[:, None] * Uk.T) / sigma_display[None, :]
+        if X is not None and X.shape[1]:  # the residual directions an attitude-dependent error takes, out
+            u, s, _ = np.linalg.svd(self.A @ X, full_matrices=True)
+            k = int(np.sum(s > ATTITUDE_RCOND * max(s.max(), 1e-300)))  # a column the rests do not vary: none
+            Q = u[:, k:]  # orthonormal: the white part stays white
+            self.y0, self.A = Q.T @ self.y0, Q.T @ self.A
+        self.m = len(self.y0)
 
     def spectrum(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(mu, y^2): the drift's covariance per unit variance (``K``, rests x rests) in these coordinates,
@@ -84,6 +92,22 @@ class _Channel:
         """The rests' scatter against what their white noise predicts: Q = |y0|^2 against chi-square(m)."""
         q = float(self.y0 @ self.y0)
         return {"ratio": q / self.m, "dof": self.m, "p": chi2.sf(q, self.m)}
+
+
+def attitude_terms(f_b) -> np.ndarray | None:
+    """What an error that follows the attitude adds to a rest's mean, as columns (rests, 9): the specific
+    force direction's components and their products, a smooth function of which way is down to second
+    order (a gyro's g-sensitivity, an accelerometer's quadratic term, whether the model has them or
+    not; on a cube, any function of the face down).  Left out of the drift (their coefficients free): an
+    excess of the rests' means that they explain is not taken for a drift, whatever the rests' order in
+    time.  So only rests at the same attitude at different times tell a drift: on the presets each face
+    is down for one stretch of the log, where a drift slower than the stretch and an attitude error are
+    one pattern (a sequence that comes back to each face tells them apart)."""
+    if f_b is None:
+        return None
+    u = f_b / np.maximum(np.linalg.norm(f_b, axis=1, keepdims=True), 1e-300)
+    i, j = np.triu_indices(3)
+    return np.column_stack([u, u[:, i] * u[:, j]])
 
 
 def _allan(r_display: np.ndarray, cov_display: np.ndarray, t: np.ndarray) -> list:
@@ -150,13 +174,14 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
     tau_fixed = float(noise[SPAN_KEY]) if noise.get(SPAN_KEY, 0.0) > 0 else None
     taus = (np.array([tau_fixed]) if tau_fixed is not None else
             np.geomspace(rest_s, T, max(2, int(np.ceil(TAUS_PER_DECADE * np.log10(T / rest_s))) + 1)))
+    X = attitude_terms(rests.f_b)
     kernels = [interval_mean_covariance(ChannelDrift(1.0, tau, 0.0), a, b) for tau in taus]
     kernels.append(interval_mean_covariance(ChannelDrift(0.0, 0.0, 1.0), a, b))  # the random walk, last
     fits = {}
     for sensor in todo:
         unit, uname, _, _ = TRIADS[sensor]
         c0 = 0 if sensor == "accel" else 3
-        chans = [_Channel(rests.r[:, c], rests.cov[c], rests.sigma[:, c] / unit) for c in range(c0, c0 + 3)]
+        chans = [_Channel(rests.r[:, c], rests.cov[c], rests.sigma[:, c] / unit, X) for c in range(c0, c0 + 3)]
         # one drift (variance over white scale) for the triad's three channels, each its white scale:
         # [noise] gives one figure per triad, and pooled the three channels tell it with one unknown
         prof = []  # per kernel: (lam, s2 (3, L), lnL (L,)), the lnL summed over the channels

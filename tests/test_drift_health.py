@@ -13,7 +13,6 @@ from kfcal.health import CHANNELS, DRIFT_MIN_RESTS, DRIFT_PROBABILITY, drift_che
 from kfcal.models import params
 from kfcal.runner import Options, prepare, run_filter
 from kfcal.sequences.schemes import preset_positions
-from kfcal.result import load_result
 from kfcal.sequences.seqfile import Sequence, Site, parse_sequence
 from kfcal.sequences.simulate import SimConfig, simulate_log
 from kfcal.sequences.writer import write_log
@@ -107,11 +106,7 @@ def drifting(tmp_path_factory):
     log, truth = simulate_log(params.from_dict(DEMO_TRUTH), seq, cfg)
     write_log(d / "log.csv", log)
     (d / "sequence.toml").write_text(seq.to_toml(), encoding="utf-8")
-    values = params.from_si(params.from_dict(DEMO_TRUTH))  # a bias's truth: its mean over the log
-    for n, v in zip(("Bax", "Bay", "Baz", "Bgx", "Bgy", "Bgz"),
-                    truth.bias_drift_mean["accel_ug"] + truth.bias_drift_mean["gyro_deg_h"]):
-        values[params.INDEX[n]] += v
-    np.save(d / "truth.npy", values)
+
     path = np.hstack([truth.drift["accel"] / params.UG, truth.drift["gyro"] / params.DEG_PER_H])
     rest = np.array([path[(log.t > t0) & (log.t <= t1)].mean(axis=0) for t0, t1 in truth.static_intervals])
     # the white noise of a rest's mean per channel (ug, deg/h)
@@ -146,23 +141,17 @@ def test_an_unmodelled_drift_is_flagged(drifting, method):
         assert m["noise_trend_rms"] < true and 0.5 * true < m["trend_rms"] < true + 3 * m["noise_trend_rms"]
 
 
-def test_the_drift_left_out_of_noise_is_estimated_from_the_log(drifting):
-    """The same log, its [noise] not refusing a drift: kfcal estimates it from the rests (source "log"),
-    runs again with it, and the result is trusted, the drift check passing; 31 minutes of a 300 s
-    Gauss-Markov bias: the true time constant within the range the log allows, every estimate within
-    4 sigma of the truth (a bias's: its mean over the log)."""
+def test_a_drift_the_preset_does_not_tell_from_the_attitude_is_flagged_not_estimated(drifting):
+    """The same log, its [noise] not refusing a drift: a 300 s Gauss-Markov bias on the 48-rotation preset
+    (each face down for six minutes running) is one pattern with an error that follows the attitude, so
+    kfcal does not take it for a drift (kfcal.instability: the attitude terms are left out of it); the
+    result is not trusted, the drift check saying what to do."""
     d, _, _ = drifting
     seq = parse_sequence((d / "sequence.toml").read_text())
     (d / "open.toml").write_text(replace(seq, noise={}).to_toml(), encoding="utf-8")
     run_cli("calibrate", d / "log.csv", "--sequence", d / "open.toml", "-o", d / "open.json")
     raw = json.loads((d / "open.json").read_text())
-    assert raw["health"]["trusted"], [p["message"] for p in raw["health"]["problems"]]
-    acc = raw["noise"]["bias_instability"]["accel"]
-    assert acc["source"] == "log"
-    lo, hi = acc["measured"]["tau_95_s"]
-    assert lo <= DRIFT_TAU_S and (hi is None or DRIFT_TAU_S <= hi), (lo, hi)
-    # 0.003 deg/h is far below a 30 s rest's gyro noise (0.01 deg/h): the gyros' is not told
-    assert raw["noise"]["bias_instability"]["gyro"]["source"] == "not detected"
-    res, truth = load_result(d / "open.json"), (d / "truth.npy")
-    z = (res.values - np.load(truth)) / res.sigma
-    assert np.abs(z).max() < 4
+    assert all(v["source"] == "not detected" for v in raw["noise"]["bias_instability"].values())
+    assert not raw["health"]["trusted"]
+    (p,) = [p for p in raw["health"]["problems"] if p["check"] == "drift"]
+    assert "accel_bias_instability_ug" in p["message"]

@@ -17,6 +17,7 @@ from kfcal.api import DEMO_TRUTH, calibrate, simulate
 from kfcal.models import allan, params
 from kfcal.result import load_result
 from kfcal.sequences.imulog import ImuLog
+from kfcal.sequences.schemes import preset_positions
 from kfcal.sequences.simulate import SimConfig
 from kfcal.sequences.writer import write_log
 
@@ -68,24 +69,32 @@ def test_a_drift_free_log_is_left_as_it_was():
 
 # -- PSINS' real accelerometer on a tumbling log ---------------------------------------------------
 
-RATE_HZ, STATIC_S, SCHEME = 100, 20, "48-rotation"  # the record's rate: sample by sample, 22 minutes
+RATE_HZ, STATIC_S = 100, 20  # the record's rate: sample by sample
+
+
+def revisiting() -> list:
+    """The 48-rotation scheme's 54 positions in an order that comes back to each face three times (three
+    positions at a time; the presets hold each face down for one stretch of the log, where a drift and
+    an attitude error are one pattern, kfcal.instability.attitude_terms)."""
+    per = {a: [p for p in preset_positions("48-rotation") if p[0] == a] for a in range(1, 7)}
+    return [q for k in range(3) for a in (1, 2, 3, 6, 4, 5) for q in per[a][3 * k:3 * k + 3]]
 
 
 @pytest.fixture(scope="module")
 def psins(tmp_path_factory):
-    """A 48-rotation log (100 Hz, 20 s rests, 1312 s) whose accelerometers carry the noise of PSINS'
-    navigation-grade accelerometer (tests/data/psins-lasergyro.imu.gz, its z channel: the record's x and
-    y see the base's tilt, 1 mg), its mean taken out and nothing else, added pulse by pulse; x, y and z
-    take the record from 0, 268 and 536 s (the 31-minute record holds one 22-minute log 1.4 times, so
-    the three overlap: their 20 s means correlate by 0.4-0.6, which the model, independent channels, does
-    not have).  The gyros' noise is the simulator's (white).  Written as a user's files, with the truth:
+    """A tumbling log (the 48-rotation's positions coming back to each face, 100 Hz, 20 s rests, 1360 s)
+    whose accelerometers carry the noise of PSINS' navigation-grade accelerometer
+    (tests/data/psins-lasergyro.imu.gz, its z channel: the record's x and y see the base's tilt, 1 mg),
+    its mean taken out and nothing else, added pulse by pulse; x, y and z take the record from 0, 244 and
+    488 s (the 31-minute record holds one 23-minute log 1.4 times, so the three overlap: their 20 s
+    means correlate by about 0.5, which the model, independent channels, does not have).  The gyros' noise is the simulator's (white).  Written as a user's files, with the truth:
     a bias's, its value plus the added noise's mean over the rests' span."""
     d = tmp_path_factory.mktemp("psins")
     with gzip.open(DATA / "psins-lasergyro.imu.gz", "rt") as f:
         rows = [ln for ln in f if ln.strip() and not ln.startswith("%")]
     z = np.loadtxt(rows[3:], usecols=5)  # accelerometer z pulses per 10 ms
     cfg = SimConfig(rate_hz=RATE_HZ, static_s=STATIC_S, seed=2, accel_vrw_ug_rthz=0.0, accel_quantum_mps=0.0)
-    log, seq, tj = simulate(None, scheme=SCHEME, config=cfg)
+    log, seq, tj = simulate(None, positions=revisiting(), config=cfg)
     n, o = len(log), (len(z) - len(log)) // 2
     p = np.column_stack([z[k * o:k * o + n] for k in range(3)])
     p = (p - p.mean(axis=0)) * ACCEL_PULSE  # m/s per sample
@@ -128,7 +137,7 @@ def test_a_real_accelerometers_drift_calibrates_within_4_sigma(psins, case):
     if case == "given":
         assert acc["source"] == "given" and acc["random_walk"] == pytest.approx(figure[0], rel=1e-3)
         return
-    # estimated: from the log, a random walk (22 minutes do not tell the record's time constant), which
+    # estimated: from the log, a random walk (23 minutes do not tell the record's time constant), which
     # agrees with the static record's own figure within that figure's sigma
     assert acc["source"] == "log" and acc["model"] == "random walk" and acc["unit"] == "ug"
     m = acc["measured"]
@@ -139,16 +148,35 @@ def test_a_real_accelerometers_drift_calibrates_within_4_sigma(psins, case):
     for c in ("accel_x", "accel_y", "accel_z"):
         assert m["excess"][c]["ratio"] > 1.2
         al = m["allan"][c]
-        assert al[2]["adev"] > 1.2 * al[2]["white_adev"]  # clusters of 4 rests (96 s)
+        assert al[-1]["adev"] > 2 * al[-1]["white_adev"] and al[-1]["tau_s"] > 300  # clusters of 16 rests
 
 
 def test_a_real_accelerometers_drift_refused_is_flagged(psins):
     """The same log with [noise] refusing a drift model (its keys at zero): not trusted, the drift the
-    log shows said with what to do, and the sigmas too small (z-scores' rms above 1.5)."""
+    log shows said with what to do (the rests' trend and their NIS say it too)."""
     out, truth, _ = psins
     res, raw = out["refused"]
     assert not raw["health"]["trusted"]
     (p,) = [p for p in raw["health"]["problems"] if p["check"] == "drift_refused"]
     assert p["sensor"] == "accel" and "accel_bias_instability_ug" in p["message"]
     assert raw["noise"]["bias_instability"]["accel"]["source"] == "given: none"
-    assert np.sqrt(np.mean(_z(res, truth) ** 2)) > 1.5
+    assert {"drift", "nis_high"} <= {p["check"] for p in raw["health"]["problems"]}
+
+
+def test_an_error_that_follows_the_attitude_is_not_taken_for_a_drift():
+    """A gyro g-sensitivity the model leaves out, on the 48-rotation preset (each face down for nine rests
+    running: slow in time, as a drift is): not estimated as a drift, the attitude terms being left out of
+    it (without them the same residuals would be), and the result not trusted (the NIS: the model does
+    not fit)."""
+    from kfcal.runner import Options, prepare, run_filter
+
+    g = (0.02, 0.005, -0.01, 0.0, 0.03, 0.01, -0.01, 0.0, 0.025)  # deg/h per g
+    log, seq, _ = simulate(None, config=SimConfig(rate_hz=50, static_s=10, seed=4, gyro_g_sensitivity_deg_h_g=g))
+    seq = replace(seq, terms=())
+    prep = prepare(log, seq, Options())
+    R = run_filter(prep, Options())[1].outliers.rests
+    assert instability.estimate(R, {})["gyro"]["source"] == "not detected"
+    assert instability.estimate(replace(R, f_b=None), {})["gyro"]["source"] == "log"  # time order alone
+    res = calibrate(log, seq)
+    assert all(d["source"] == "not detected" for d in res.noise["bias_instability"].values())
+    assert not res.health["trusted"] and any(p["check"] == "nis_high" for p in res.health["problems"])
