@@ -8,22 +8,28 @@ M D K D M), K the drift's interval-mean covariance (:func:`kfcal.models.drift.in
 its restricted likelihood, exact for the linearised model whatever the fit absorbed, is maximised over
 
 - a white scale s^2 per channel, free: an excess of the rests' means that is white in time order (the
-  white level understated, or an error that follows the attitude, e.g. a gyro's g-sensitivity on a
-  scheme that mixes the attitudes) goes there and is never taken for drift;
+  white level understated, dither, vibration) goes there and is never taken for drift;
+- what follows the attitude (:func:`attitude_terms`: the specific force's direction to second order,
+  a gyro's g-sensitivity, an accelerometer's quadratic term, on a cube any function of the face down),
+  coefficients free and left out: so only rests at one attitude at different times tell a drift;
 - a first-order Gauss-Markov bias (1 sigma, time constant tau; one tau for both triads, as
-  ``bias_time_constant_s``), or a random walk (its intensity).
+  ``bias_time_constant_s``; pooled over a triad's three channels, each with its own white scale), or a
+  random walk (its intensity).
 
-Only the residuals' time structure (their correlation from rest to rest) carries the drift.  A triad
-has a drift when the likelihood ratio against no drift (white scale still free) passes a threshold
-whose false-alarm probability is INSTABILITY_PROBABILITY per run (the calibration of the threshold:
-tests/test_instability.py, residuals drawn from the null at any scale).  Then the calibration is run
-again with those drift states, the result's noise saying source "log".  What a log can tell: a time
-constant between the rests' length (shorter: it averages out in a rest, white to the rests' means) and
-the log's span (longer: the drift is a random walk over the log, its sigma and tau not told apart:
-the random-walk equivalent q = 2 sigma^2 / tau is what is estimated, with the time constants the
-likelihood allows; often a time constant a few times shorter than the span is not told from a walk
-either, and the estimate is then the walk).  Not detected: no drift states, the result as before, with the 95 % upper bound of a
-random walk and of a Gauss-Markov bias at each time constant the log can tell.
+A triad has a drift when the likelihood ratio against no drift passes a threshold whose false-alarm
+probability is INSTABILITY_PROBABILITY per run (tests/test_instability.py measures it under the null).
+Then the calibration is run again with those drift states (kfcal.runner.with_instability), the
+result's noise saying source "log", with what was measured (the ratio, the rests' excess over their
+white noise, the Allan deviation of their residuals in time order against the white prediction).
+What a log can tell: a time constant between the rests' length (shorter: it averages out in a rest,
+white to the rests' means) and the log's span (longer: a random walk over the log, sigma and tau not
+told apart: the random-walk equivalent q = 2 sigma^2 / tau is what is estimated, with the range of
+time constants the likelihood allows; often one a few times shorter than the span is not told from a
+walk either, and the estimate is then the walk).  On a scheme that holds each face down for one
+stretch (the presets) a drift slower than the stretch is the pattern of an attitude error, and is not
+estimated: the drift check and the NIS then flag the result.  Not detected: no drift states, the
+result bitwise as before, with the 95 % upper bounds of a random walk and of a Gauss-Markov bias at
+each time constant the log can tell.
 """
 from __future__ import annotations
 
@@ -47,6 +53,7 @@ TAU_LR = 3.841  # the two-sided 95 % profile-likelihood interval (chi-square 1)
 BOUND_LR = 2.706  # the one-sided 95 % profile-likelihood bound (chi-square 1 at 10 %)
 KEEP = 0.01  # residual directions the fit leaves under 1 % of their noise are not used (as the drift check)
 MIN_RESTS = 8
+MIN_DIRECTIONS = 4  # a channel's residual directions left (after the fit and the attitude terms) to read it
 ATTITUDE_RCOND = 1e-3  # attitude columns below this share of the largest are not left out (on a cube, the
 # products of the small components the face errors leave: nothing an attitude error would show in)
 TRIADS = {"accel": (params.UG, "ug", "accel_bias_instability_ug", "accel_bias_rw_ug_rth"),
@@ -182,6 +189,11 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
         unit, uname, _, _ = TRIADS[sensor]
         c0 = 0 if sensor == "accel" else 3
         chans = [_Channel(rests.r[:, c], rests.cov[c], rests.sigma[:, c] / unit, X) for c in range(c0, c0 + 3)]
+        if min(ch.m for ch in chans) < MIN_DIRECTIONS:  # a short sequence: the fit and the attitude take all
+            out[sensor] = {**out[sensor], "source": out[sensor].get("source", "not estimated"), "not_estimated":
+                           f"{min(ch.m for ch in chans)} residual directions left by the fit and the attitude terms "
+                           f"over {n} rests: at least {MIN_DIRECTIONS} are needed"}
+            continue
         # one drift (variance over white scale) for the triad's three channels, each its white scale:
         # [noise] gives one figure per triad, and pooled the three channels tell it with one unknown
         prof = []  # per kernel: (lam, s2 (3, L), lnL (L,)), the lnL summed over the channels
@@ -193,6 +205,7 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
         fits[sensor] = (chans, prof, unit, uname, c0)
     # the likelihood ratio against no drift (lam = 0: the same for every kernel), the best kernel's
     lr = {s: 2.0 * max(p[2].max() - p[2][0] for p in f[1]) for s, f in fits.items()}
+    todo = list(fits)
     drifting = [s for s in todo if lr[s] > LR_THRESHOLD]
     # the time constant: common to the triads that drift (one bias_time_constant_s), from their joint lnL
     ll_gm = sum(np.array([p[2].max() for p in fits[s][1][:-1]]) for s in drifting) if drifting else None
@@ -208,7 +221,8 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
                               for i, nm in enumerate(names)}}
         tells = (f"a log of {T:.0f} s with rests of {rest_s:.0f} s tells a time constant between them: shorter, a "
                  "drift averages out within a rest (white to the rests' means); longer, it is a random walk over "
-                 "the log (sigma and tau not told apart: its equivalent q = 2 sigma^2 / tau is what the log tells)")
+                 "the log (sigma and tau not told apart: its equivalent q = 2 sigma^2 / tau is what the log tells); "
+                 "and only from rests at one attitude at different times (what follows the attitude is left out)")
         d = {**out[sensor], "unit": uname, "measured": measured, "can_tell": tells}
         if d.get("source") != "given: none":
             d["source"] = "not detected"
