@@ -10,10 +10,9 @@ from kfcal.models import params
 from kfcal.sequences.reader import log_serial
 from kfcal.models.fixtures import FIXTURES
 
-from . import __version__
+from . import __version__, instability
 from .diagnostics import diagnostics
 from .filter import PLACEMENT_FLOOR_ARCSEC
-from . import instability
 from .health import (assess_batch, assess_filter, converged_problem, drift_check, prior_problem,
                      undetermined_problem)
 from .result import CalibrationResult
