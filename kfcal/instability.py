@@ -44,8 +44,9 @@ INSTABILITY_PROBABILITY = 1e-3  # the false-alarm probability per run (both tria
 # the likelihood ratio's threshold per triad: chi-square with 2 degrees of freedom at half the probability
 # (Bonferroni over two triads).  Its null is not a textbook one (a variance at its boundary, a time
 # constant searched that the null does not have): drawn from the null of a 48-rotation run's rests (1200
-# triads), its 90, 99 and 99.9 % quantiles were 2.8, 7.4 and 12.8 where chi-square(2) has 4.6, 9.2 and
-# 13.8: a tail that chi-square(2) bounds (tests/test_instability.py measures it again)
+# triads, the white level off by 2x), its 90, 99 and 99.9 % quantiles were 2.3, 6.2 and 11.1 (the largest
+# 12.8) where chi-square(2) has 4.6, 9.2 and 13.8: a tail that chi-square(2) bounds (tests/test_instability.py
+# measures it again at 5 and 1 %)
 LR_THRESHOLD = chi2.isf(INSTABILITY_PROBABILITY / 2, 2)
 TAUS_PER_DECADE = 3  # the time constants tried (a likelihood that changes slowly with tau)
 LAMBDAS = np.geomspace(1e-4, 1e5, 145)  # drift variance over white scale, over the largest eigenvalue: 16 % steps
