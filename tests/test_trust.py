@@ -179,23 +179,38 @@ def test_overstated_and_understated_noise_are_both_flagged(tmp_path, sim, method
 
 
 def test_a_drifting_bias_that_the_rests_show_is_flagged():
-    """A Gauss-Markov bias instability of 3 ug (0.003 deg/h, tau 300 s) on the demo's scheme: the filter
-    treats biases as constants, so its bias sigmas are several times too small (README, "Limits").  The
-    rest innovations show it (a mean NIS of about 5 for 3, 1.5 to 2 times the dof and far beyond chance on
-    54 updates): the run is flagged, with the accelerometers named and the likely cause said."""
+    """A Gauss-Markov bias instability of 3 ug (0.003 deg/h, tau 300 s) on the demo's scheme, [noise]
+    refusing a drift model (its keys at zero): the filter treats biases as constants, so its bias sigmas
+    are several times too small.  The rest innovations show it (a mean NIS of about 5 for 3, 1.5 to 2
+    times the dof and far beyond chance on 54 updates): the run is flagged, with the accelerometers named
+    and the likely cause said.  Not refused, kfcal estimates the instability from the log
+    (kfcal.instability): a Gauss-Markov bias whose time constant's range holds the truth's, the result
+    trusted and within 4 sigma of the truth (a bias's: its mean over the log)."""
+    from dataclasses import replace
+
     from kfcal.api import DEMO_TRUTH, calibrate, simulate
     from kfcal.sequences.simulate import SimConfig
 
     truth = params.from_si(params.from_dict(DEMO_TRUTH))
-    log, seq, _ = simulate(None, config=SimConfig(rate_hz=100, seed=2, gyro_bias_instability_deg_h=0.003,
-                                                  accel_bias_instability_ug=3.0, bias_instability_tau_s=300.0))
-    res = calibrate(log, seq)
+    log, seq, tj = simulate(None, config=SimConfig(rate_hz=100, seed=2, gyro_bias_instability_deg_h=0.003,
+                                                   accel_bias_instability_ug=3.0, bias_instability_tau_s=300.0))
+    res = calibrate(log, replace(seq, noise={"accel_bias_instability_ug": 0.0, "gyro_bias_instability_deg_h": 0.0}))
     bias = np.isin(params.NAMES, ("Bax", "Bay", "Baz"))
     assert np.abs((res.values - truth) / res.sigma)[bias].max() > 4  # the sigmas are not true: the flag is due
     assert not res.trusted
     p = next(p for p in res.health["problems"] if p.get("kind") == "accel")
     assert p["check"] == "nis_high" and 1.5 * 3 < p["mean_nis"] < 2 * 3, p
     assert "bias instability" in p["message"]
+    res = calibrate(log, seq)
+    acc = res.noise["bias_instability"]["accel"]
+    lo, hi = acc["measured"]["tau_95_s"]
+    assert acc["source"] == "log" and acc["model"] == "gauss-markov" and lo <= 300.0 and (hi is None or 300.0 <= hi)
+    assert res.trusted
+    drift = tj["bias_drift_mean"]
+    for n, v in zip(("Bax", "Bay", "Baz", "Bgx", "Bgy", "Bgz"), drift["accel_ug"] + drift["gyro_deg_h"]):
+        truth[params.INDEX[n]] += v
+    assert np.abs((res.values - truth) / res.sigma).max() < 4
+
 
 # -- 4. apply row for row, compensate, export -------------------------------------------------
 
