@@ -1,5 +1,6 @@
 """Reports for the README: the hexahedron against the traditional model on one simulated log, and
-what a drifting bias does to a calibration that treats biases as constants.
+what a drifting bias does to a calibration that treats biases as constants, and to one that estimates
+the instability from the log.
 
     python -m kfcal.compare compare      # prints a markdown table
     python -m kfcal.compare drift        # bias instability against the sigmas (a few minutes)
@@ -7,7 +8,7 @@ what a drifting bias does to a calibration that treats biases as constants.
 from __future__ import annotations
 
 import sys
-
+from dataclasses import replace
 
 import numpy as np
 
@@ -41,32 +42,43 @@ def compare_models(seed: int = 1) -> str:
 
 
 def drift(levels=DRIFT_LEVELS, seeds=DRIFT_SEEDS) -> str:
-    """The normalised errors (error / sigma) of the demo's scheme at 100 Hz with a Gauss-Markov bias
-    instability added by the simulator, by level: rms and largest for the biases and for the other
-    parameters, and the mean NIS of the rest updates (the filter treats biases as constants)."""
-    truth = params.from_si(params.from_dict(DEMO_TRUTH))
+    """The normalised errors (error / sigma; a bias's truth: its mean over the log) of the demo's scheme at
+    100 Hz with a Gauss-Markov bias instability added by the simulator, by level, with [noise] refusing
+    a drift model (the biases constants) and leaving it open (kfcal estimates it from the log,
+    kfcal.instability): rms and largest for the biases and for the other parameters, the mean NIS of the
+    rest updates, the runs trusted, the drift check's flags, and what the log's estimate found."""
     bias = np.isin(params.NAMES, BIASES)
-    lines = ["| gyro, accel bias instability | biases: rms, max error/sigma | others: rms, max | mean NIS accel, gyro | "
-             "trusted | drift check flags |", "|---|---:|---:|---:|---|---|"]
+    refused = {"accel_bias_instability_ug": 0.0, "gyro_bias_instability_deg_h": 0.0}
+    lines = ["| gyro, accel bias instability | [noise] | biases: rms, max error/sigma | others: rms, max | "
+             "mean NIS accel, gyro | trusted | drift check flags | estimated from the log (accel) |",
+             "|---|---|---:|---:|---:|---|---|---|"]
     for g, a in levels:
-        z, nis, trusted, drifting = [], [], [], []
+        runs = {"refused": [], "open": []}
         for seed in seeds:
-            log, seq, _ = simulate(None, config=SimConfig(rate_hz=100, seed=seed, gyro_bias_instability_deg_h=g,
-                                                          accel_bias_instability_ug=a,
-                                                          bias_instability_tau_s=DRIFT_TAU_S))
-            res = calibrate(log, seq)
-            z.append((res.values - truth) / res.sigma)
-            nis.append([res.innovations[k]["mean_nis"] for k in ("accel", "gyro")])
-            trusted.append(res.trusted)
-            drifting.append(any(p["check"] == "drift" for p in res.health["problems"]))
-        z, nis = np.array(z), np.array(nis)
+            log, seq, tj = simulate(None, config=SimConfig(rate_hz=100, seed=seed, gyro_bias_instability_deg_h=g,
+                                                           accel_bias_instability_ug=a,
+                                                           bias_instability_tau_s=DRIFT_TAU_S))
+            truth = params.from_si(params.from_dict(DEMO_TRUTH))
+            m = tj["bias_drift_mean"]
+            truth[[params.INDEX[n] for n in BIASES]] += m["accel_ug"] + m["gyro_deg_h"]
+            for how, noise in (("refused", refused), ("open", {})):
+                res = calibrate(log, replace(seq, noise=noise))
+                acc = res.noise["bias_instability"]["accel"]
+                found = (f"{acc['sigma']:.2g} ug, {acc['tau_s']:.0f} s" if "sigma" in acc else
+                         f"walk {acc['random_walk']:.2g} ug/rt(h)" if "random_walk" in acc and how == "open" else "-")
+                runs[how].append(((res.values - truth) / res.sigma,
+                                  [res.innovations[k]["mean_nis"] for k in ("accel", "gyro")], res.trusted,
+                                  any(p["check"] == "drift" for p in res.health["problems"]), found))
 
         def rms_max(v):
             return f"{np.sqrt(np.mean(v ** 2)):.2f}, {np.abs(v).max():.2f}"
-        lines.append(f"| {g:g} deg/h, {a:g} ug | {rms_max(z[:, bias])} | {rms_max(z[:, ~bias])} | "
-                     f"{nis[:, 0].mean():.2f}, {nis[:, 1].mean():.2f} | {sum(trusted)} of {len(seeds)} | "
-                     f"{sum(drifting)} of {len(seeds)} |")
-    lines.append(f"\n(tau = {DRIFT_TAU_S:g} s; seeds {', '.join(map(str, seeds))}; 48-rotation, 100 Hz, 30 s rests)")
+        for how, rs in runs.items():
+            z, nis = np.array([r[0] for r in rs]), np.array([r[1] for r in rs])
+            lines.append(f"| {g:g} deg/h, {a:g} ug | {how} | {rms_max(z[:, bias])} | {rms_max(z[:, ~bias])} | "
+                         f"{nis[:, 0].mean():.2f}, {nis[:, 1].mean():.2f} | {sum(r[2] for r in rs)} of {len(rs)} | "
+                         f"{sum(r[3] for r in rs)} of {len(rs)} | {'; '.join(r[4] for r in rs)} |")
+    lines.append(f"\n(tau = {DRIFT_TAU_S:g} s; seeds {', '.join(map(str, seeds))}; 48-rotation, 100 Hz, 30 s rests; "
+                 "refused: [noise] with the instabilities at zero; open: no [noise])")
     return "\n".join(lines)
 
 
