@@ -66,9 +66,10 @@ class _Channel:
     """One channel's residuals, whitened in the directions the fit leaves (y0 ~ N(0, s^2 I) without
     drift), and the map from a rest drift (display units) into them."""
 
-    def __init__(self, r, M, sigma_display, X=None):
-        """``X`` (rests, k): what follows the attitude, left out of the drift (its coefficients free)."""
-        w, U = np.linalg.eigh(0.5 * (M + M.T))
+    def __init__(self, r, eig, sigma_display, X=None):
+        """``eig``: (w, U) of the residuals' covariance M; ``X`` (rests, k): what follows the attitude,
+        left out of the drift (its coefficients free)."""
+        w, U = eig
         keep = w > KEEP
         Uk, sw = U[:, keep], np.sqrt(w[keep])
         self.y0 = Uk.T @ r / sw
@@ -81,12 +82,13 @@ class _Channel:
             self.y0, self.A = Q.T @ self.y0, Q.T @ self.A
         self.m = len(self.y0)
 
-    def spectrum(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(mu, y^2): the drift's covariance per unit variance (``K``, rests x rests) in these coordinates,
-        diagonalised (eigenvalues mu), and the residuals' squares in its eigenvectors."""
+    def spectra(self, K: np.ndarray) -> list:
+        """[(mu, y^2)] per kernel: the drift's covariance per unit variance (``K``, (kernels, rests, rests))
+        in these coordinates, diagonalised (eigenvalues mu), and the residuals' squares in its eigenvectors
+        (one stacked eigh: a loop of small ones costs ten times as much where BLAS runs threads)."""
         G = self.A @ K @ self.A.T
-        mu, V = np.linalg.eigh(0.5 * (G + G.T))
-        return np.maximum(mu, 0.0), (V.T @ self.y0) ** 2
+        mu, V = np.linalg.eigh(0.5 * (G + np.swapaxes(G, 1, 2)))
+        return list(zip(np.maximum(mu, 0.0), np.einsum("kij,i->kj", V, self.y0) ** 2))
 
     def profile(self, spec, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(s^2, lnL) at each drift variance over white scale ``lam`` (the drift's variance lam s^2), the
@@ -183,13 +185,14 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
     taus = (np.array([tau_fixed]) if tau_fixed is not None else
             np.geomspace(rest_s, T, max(2, int(np.ceil(TAUS_PER_DECADE * np.log10(T / rest_s))) + 1)))
     X = attitude_terms(rests.f_b)
-    kernels = [interval_mean_covariance(ChannelDrift(1.0, tau, 0.0), a, b) for tau in taus]
-    kernels.append(interval_mean_covariance(ChannelDrift(0.0, 0.0, 1.0), a, b))  # the random walk, last
+    kernels = np.array([interval_mean_covariance(ChannelDrift(1.0, tau, 0.0), a, b) for tau in taus]
+                       + [interval_mean_covariance(ChannelDrift(0.0, 0.0, 1.0), a, b)])  # the random walk, last
+    eig = np.linalg.eigh(0.5 * (rests.cov + np.swapaxes(rests.cov, 1, 2)))  # the six channels' at once
     fits = {}
     for sensor in todo:
         unit, uname, _, _ = TRIADS[sensor]
         c0 = 0 if sensor == "accel" else 3
-        chans = [_Channel(rests.r[:, c], rests.cov[c], rests.sigma[:, c] / unit, X) for c in range(c0, c0 + 3)]
+        chans = [_Channel(rests.r[:, c], (eig[0][c], eig[1][c]), rests.sigma[:, c] / unit, X) for c in range(c0, c0 + 3)]
         if min(ch.m for ch in chans) < MIN_DIRECTIONS:  # a short sequence: the fit and the attitude take all
             out[sensor] = {**out[sensor], "source": out[sensor].get("source", "not estimated"), "not_estimated":
                            f"{min(ch.m for ch in chans)} residual directions left by the fit and the attitude terms "
@@ -198,8 +201,8 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
         # one drift (variance over white scale) for the triad's three channels, each its white scale:
         # [noise] gives one figure per triad, and pooled the three channels tell it with one unknown
         prof = []  # per kernel: (lam, s2 (3, L), lnL (L,)), the lnL summed over the channels
-        for K in kernels:
-            specs = [ch.spectrum(K) for ch in chans]
+        per_kernel = zip(*(ch.spectra(kernels) for ch in chans))
+        for specs in per_kernel:
             lam = np.concatenate([[0.0], LAMBDAS / max(max(sp[0].max() for sp in specs), 1e-300)])
             s2, ll = zip(*(ch.profile(sp, lam) for ch, sp in zip(chans, specs)))
             prof.append((lam, np.array(s2), np.sum(ll, axis=0)))
