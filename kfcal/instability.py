@@ -60,6 +60,7 @@ ATTITUDE_RCOND = 1e-3  # attitude columns below this share of the largest are no
 TRIADS = {"accel": (params.UG, "ug", "accel_bias_instability_ug", "accel_bias_rw_ug_rth"),
           "gyro": (params.DEG_PER_H, "deg/h", "gyro_bias_instability_deg_h", "gyro_bias_rw_deg_h_rth")}
 SPAN_KEY = "bias_time_constant_s"
+NOT_APPLIED = "log: not applied"  # a followed run's finding (it keeps no samples to run the log again)
 
 
 class _Channel:
@@ -154,13 +155,14 @@ def _given(noise: dict, sensor: str) -> dict | None:
     return d
 
 
-def estimate(rests, noise: dict, why_none: str = "") -> dict:
+def estimate(rests, noise: dict, why_none: str = "", applied: bool = True) -> dict:
     """Per triad ("accel", "gyro"): the drift [noise] gives, or the log's estimate (see the module).
 
     ``rests``: :class:`kfcal.batch.RestResiduals` of a run without drift states for the triads to
     estimate (None: ``why_none`` says why there are none).  Each triad's dict has "source" ("given",
     "given: none", "log", "not detected", "not estimated"), the figures and what was measured;
-    :func:`noise_keys` turns the "log" ones into [noise] keys."""
+    :func:`noise_keys` turns the "log" ones into [noise] keys.  ``applied=False`` (a followed run, which
+    cannot run its log again): a drift found is "log: not applied", and a health problem."""
     out, todo = {}, []
     for sensor in TRIADS:
         g = _given(noise, sensor)
@@ -261,7 +263,7 @@ def estimate(rests, noise: dict, why_none: str = "") -> dict:
                     est["note"] = f"tau from [noise] {SPAN_KEY} ({tau_fixed:g} s)"
             d.update(est)
             if d["source"] != "given: none":
-                d["source"] = "log"
+                d["source"] = "log" if applied else NOT_APPLIED
         else:
             d["upper_bound_95"] = _bounds(prof, taus)
         out[sensor] = d
@@ -300,20 +302,25 @@ def noise_keys(found: dict) -> dict:
 
 
 def problems(found: dict) -> list:
-    """A drift the log shows where [noise] refuses one (its keys at zero): the sigmas are too small."""
+    """A drift the log shows where [noise] refuses one (its keys at zero), or that a followed run found
+    and could not carry: the sigmas are too small."""
     out = []
     for sensor, d in found.items():
-        if d.get("source") != "given: none" or not ("sigma" in d or "random_walk" in d):
+        if d.get("source") not in ("given: none", NOT_APPLIED) or not ("sigma" in d or "random_walk" in d):
             continue
         _, uname, k_gm, k_rw = TRIADS[sensor]
         fig = (f"a random walk of {d['random_walk']:.3g} {uname}/sqrt(h)" if d["model"] == "random walk" else
                f"a Gauss-Markov instability of {d['sigma']:.3g} {uname} (tau {d['tau_s']:.0f} s)")
         m = d["measured"]
-        out.append({"check": "drift_refused", "sensor": sensor, "measured": m,
+        check = "drift_refused" if d["source"] == "given: none" else "drift_not_carried"
+        out.append({"check": check, "sensor": sensor, "measured": m,
                     "message": f"the rests' residuals show {fig} of the {sensor} biases (likelihood ratio "
                                f"{m['likelihood_ratio']:.3g} over {m['rests']} rests, threshold {m['threshold']:.3g} at "
-                               f"false-alarm probability {m['probability']:g}) where [noise] gives none: the sigmas are "
-                               f"too small; leave out {k_gm} / {k_rw} (kfcal then estimates it) or give it"})
+                               f"false-alarm probability {m['probability']:g}) " + (
+                                   f"where [noise] gives none: the sigmas are too small; leave out {k_gm} / {k_rw} (kfcal "
+                                   "then estimates it) or give it" if d["source"] == "given: none" else
+                                   "that this followed run does not carry (it cannot run the log again): the sigmas are "
+                                   f"too small; give {k_gm} or {k_rw} in [noise], or calibrate the whole file")})
     return out
 
 

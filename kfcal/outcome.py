@@ -124,7 +124,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                "placement_arcsec": max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC),
                **({"estimate": prep.noise.detail} if prep.noise.detail else {}),
                "bias_instability": prep.noise.instability or instability.estimate(
-                   None, prep.seq.noise, why_none="not estimated in this mode (a followed run)")},
+                   None, prep.seq.noise, why_none="not estimated by this run")},
         rejected=rejected, innovations=innov, weak=weak, linearization=list(passes), complete=complete,
         health={"trusted": not problems, "problems": problems, "drift": drift}, residuals=residuals,
         outliers=[] if stats is None else [dict(f) for f in stats.outliers.found],

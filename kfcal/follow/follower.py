@@ -31,6 +31,7 @@ from ..result import CalibrationResult
 from ..runner import STOP, OnlineFilter, Options, Prepared, block_length, noise_for
 from .advisor import advise
 from .checkpoint import check_log, load_checkpoint, save_checkpoint
+from .. import instability
 from ..earlystop import EarlyStop, reported_sigma
 from .guidance import Guide
 
@@ -331,6 +332,10 @@ class Follower:
         of, opts, viewer = self.of, self.opts, self.viewer
         eng, stats, passes = of.finish()
         prep.noise, prep.sigma_history = of.noise, of.sigma_history
+        # the log's bias instability, read but not applied: a followed run keeps no samples to run again
+        prep.noise.instability = instability.estimate(
+            None if opts.model == "traditional" or of.interrupted else stats.outliers.rests, prep.seq.noise,
+            why_none="the traditional model or an interrupted run", applied=False)
         if viewer is not None:
             viewer.final(float(prep.intervals[-1].t1), len(prep.intervals) - 1, eng.layout.params.from_si(eng.theta),
                          eng.sigma, f"done ({info['stop_reason']}): {len(passes)} linearisation passes")
