@@ -115,7 +115,7 @@ def psins(tmp_path_factory):
         (d / f"{name}.toml").write_text(replace(seq, noise=noise).to_toml(), encoding="utf-8")
         run_cli("calibrate", d / "log.csv", "--sequence", d / f"{name}.toml", "-o", d / f"{name}.json")
         out[name] = (load_result(d / f"{name}.json"), json.loads((d / f"{name}.json").read_text()))
-    return out, truth, figure
+    return out, truth, figure, d
 
 
 def _z(res, truth):
@@ -126,7 +126,7 @@ def _z(res, truth):
 def test_a_real_accelerometers_drift_calibrates_within_4_sigma(psins, case):
     """With the instability in [noise] (kfcal noise's figure for the record) or estimated from the log:
     every estimate within 4 sigma of the truth, the z-scores' rms at most 1.5, the result trusted."""
-    out, truth, figure = psins
+    out, truth, figure, _ = psins
     res, raw = out[case]
     z = _z(res, truth)
     print(f"{case}: rms z {np.sqrt(np.mean(z ** 2)):.3f}, max |z| {np.abs(z).max():.2f}")
@@ -154,13 +154,26 @@ def test_a_real_accelerometers_drift_calibrates_within_4_sigma(psins, case):
 def test_a_real_accelerometers_drift_refused_is_flagged(psins):
     """The same log with [noise] refusing a drift model (its keys at zero): not trusted, the drift the
     log shows said with what to do (the rests' trend and their NIS say it too)."""
-    out, truth, _ = psins
+    out, truth, _, _ = psins
     res, raw = out["refused"]
     assert not raw["health"]["trusted"]
     (p,) = [p for p in raw["health"]["problems"] if p["check"] == "drift_refused"]
     assert p["sensor"] == "accel" and "accel_bias_instability_ug" in p["message"]
     assert raw["noise"]["bias_instability"]["accel"]["source"] == "given: none"
     assert {"drift", "nis_high"} <= {p["check"] for p in raw["health"]["problems"]}
+
+
+def test_a_followed_run_says_the_drift_it_cannot_carry(psins):
+    """--follow keeps no samples to run the log again: the drift the log shows is read, said "not
+    applied", and the result not trusted, saying what to do."""
+    d = psins[3]
+    run_cli("calibrate", d / "log.csv", "--sequence", d / "estimated.toml", "-o", d / "followed.json", "--follow",
+            "--idle-timeout", "0.5", "--quiet")
+    raw = json.loads((d / "followed.json").read_text())
+    assert raw["noise"]["bias_instability"]["accel"]["source"] == "log: not applied"
+    assert not raw["health"]["trusted"]
+    (p,) = [p for p in raw["health"]["problems"] if p["check"] == "drift_not_carried"]
+    assert "calibrate the whole file" in p["message"] and "accel_bias_rw_ug_rth" in p["message"]
 
 
 def test_an_error_that_follows_the_attitude_is_not_taken_for_a_drift():
