@@ -1,7 +1,8 @@
 """The bias instability from the calibration log itself (kfcal.instability): its threshold's false-alarm
 rate under the null, drift-free logs left bitwise as they were, and PSINS' real accelerometer (its drift,
 nothing high-passed) on a simulated tumbling log: trusted and within 4 sigma with the instability given
-(kfcal noise's figure) or estimated from the log, flagged when [noise] refuses a drift model."""
+(kfcal noise's figure) or estimated from the log, flagged when [noise] refuses a drift model or a
+followed run cannot carry it; an error that follows the attitude is not taken for a drift."""
 import gzip
 import json
 from dataclasses import replace
