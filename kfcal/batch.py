@@ -171,7 +171,22 @@ class BatchProblem:
             cov[c] = np.eye(len(rows)) - Jc @ cov_u @ Jc.T
         return RestResiduals(t, r[idx] if len(rows) else np.zeros((0, 6)), sigma.reshape(-1, 6), cov)
 
+    def move_residuals(self, r: np.ndarray, J: np.ndarray, cov_u: np.ndarray) -> "MoveResiduals":
+        """Each move's whitened residual square |r_m|^2 with what the model expects of it, 3 - tr(H_mm)
+        (H = J cov_u J^T, the hat matrix), and its predicted variance per axis (arcsec^2)."""
+        nb, npl = len(self.blocks), 3 * int(self.placed.sum())
+        i0 = self.nf + npl + 6 * nb
+        sq, expect = [], []
+        for m in range(len(self.moves)):
+            rows = slice(i0 + 3 * m, i0 + 3 * m + 3)
+            Jm = J[rows]
+            sq.append(float(r[rows] @ r[rows]))
+            expect.append(float(3.0 - np.einsum("ij,jk,ik->", Jm, cov_u, Jm)))
+        return MoveResiduals(np.array(sq), np.array(expect), np.array(self.move_var[-len(self.moves):] if self.moves
+                                                                       else []))
+
     def residuals_and_jacobian(self, u):
+        self.move_var = []
         prep, nf, P = self.prep, self.nf, self.P
         th = self.theta_of(u)
         eps = u[nf:nf + 3 * P].reshape(P, 3)
@@ -234,7 +249,7 @@ class BatchProblem:
                          prep.noise.move_psd, dvel=prep.log.dvel, pset=L.params)
         for i0, i1, p in self.moves:
             C_end, A, G, Q = compose(ahead[i0, i1].result(), i1 - i0, dt, C[p - 1], self.w_ie,
-                                     prep.noise.gyro_angle_var)  # as the filter's moves
+                                     prep.noise.move_end_var)  # as the filter's moves
             r = log_so3(C[p] @ C_end.T) / ARC
             Jm = jac_left_inv(r * ARC) @ dC[p] - jac_right_inv(r * ARC) @ (A @ dC[p - 1])
             Gs = G * scale_g
@@ -248,6 +263,7 @@ class BatchProblem:
                 # the filter's: the drift at the move's start), to first order
                 r = r - Jr @ Gs[:, 3 + axis] * u[k0 + b_prev]
                 Jm[:, k0 + b_prev] -= Jr @ Gs[:, 3 + axis]
+            self.move_var.append(float(np.trace(Q)) / 3.0 / ARC**2)  # its mean variance per axis, arcsec^2
             Lw = np.linalg.cholesky(np.linalg.inv(Q / ARC**2))  # whitening: L^T r
             rows_r.append(Lw.T @ r)
             rows_J.append(Lw.T @ Jm)
@@ -283,6 +299,17 @@ class RestResiduals:
 
 
 @dataclass
+class MoveResiduals:
+    """The moves' whitened residual squares (the moves' rotations against the attitudes the rests and the
+    fixture give), what the model expects of each (3 - its leverage) and its predicted variance per axis
+    (arcsec^2): the move noise's estimate (:meth:`kfcal.runner.OnlineFilter._noise_from_residuals`)."""
+
+    sq: np.ndarray
+    expected: np.ndarray
+    var_arcsec2: np.ndarray
+
+
+@dataclass
 class BatchSolution:
     theta: np.ndarray  # SI
     cov: np.ndarray  # of the parameters, display units (36 x 36)
@@ -291,6 +318,9 @@ class BatchSolution:
     J: np.ndarray  # their Jacobian
     cov_u: np.ndarray  # of all unknowns (free parameters, then placements)
     problem: BatchProblem
+
+    def moves(self) -> MoveResiduals:
+        return self.problem.move_residuals(self.r, self.J, self.cov_u)
 
     def rests(self) -> RestResiduals:
         """The rests' residuals in time order with their predicted covariance (the drift check's input)."""

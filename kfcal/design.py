@@ -270,7 +270,7 @@ class Design:
         p, q = node.positions[-1], _position(q)
         eng = fork(node.eng)
         raw, sums = self._move(p, q)
-        eng.propagate(raw, self.dt, self.w_ie, self.noise.move_psd, self.noise.gyro_angle_var, sums=sums)
+        eng.propagate(raw, self.dt, self.w_ie, self.noise.move_psd, self.noise.move_end_var, sums=sums)
         t = node.t + self.timing.move_s(p, q) + self.timing.static_s
         eng.advance(t - self.timing.static_s + self.timing.trim_s)
         contact(eng, self.em, self.noise, q)

@@ -219,9 +219,10 @@ class Outliers:
     # the rests' residuals of the batch solution the decisions were taken on (kfcal.batch.RestResiduals),
     # for the drift check; None until decided at the final linearisation
     rests: object = field(default=None, compare=False, repr=False)
+    moves: object = field(default=None, compare=False, repr=False)  # its moves' (kfcal.batch.MoveResiduals)
 
     def copy(self) -> "Outliers":
-        return Outliers(set(self.blocks), set(self.contacts), [dict(f) for f in self.found], self.rests)
+        return Outliers(set(self.blocks), set(self.contacts), [dict(f) for f in self.found], self.rests, self.moves)
 
     def same_decisions(self, other: "Outliers") -> bool:
         return self.blocks == other.blocks and self.contacts == other.contacts
@@ -305,7 +306,7 @@ def run_plan(engine, plan: Plan, log, seq, noise: Noise, on_update=None, stats: 
             stats.stopped_at = k  # between events: the engine is consistent
             break
         if isinstance(ev, Move):
-            args = (log.dtheta[ev.i0:ev.i1], log.dt, model.omega_ie_n, noise.move_psd, noise.gyro_angle_var)
+            args = (log.dtheta[ev.i0:ev.i1], log.dt, model.omega_ie_n, noise.move_psd, noise.move_end_var)
             f = ahead.get((ev.i0, ev.i1))
             if f is None or f.cancel():  # not started yet: this thread computes it rather than wait
                 engine.propagate(*args, dvel=log.dvel[ev.i0:ev.i1])

@@ -122,6 +122,8 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                "gyro_arw_deg_rth": (np.sqrt(prep.noise.gyro_psd) * 180 / np.pi * 60).tolist(),
                "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
                "placement_arcsec": max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC),
+               **({"move_arcsec": prep.noise.move_arcsec, "move_source": prep.noise.move_source}
+                  if prep.noise.move_source != "none" else {}),
                **({"estimate": prep.noise.detail} if prep.noise.detail else {})},
         rejected=rejected, innovations=innov, weak=weak, linearization=list(passes), complete=complete,
         health={"trusted": not problems, "problems": problems, "drift": drift}, residuals=residuals,

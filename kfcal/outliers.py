@@ -104,4 +104,5 @@ def decide(events: list, prep, theta0, sigma0, fixed, theta_hat, anchors: set, p
         else:
             out.add("contact", p, t, w, dof, gates[kind])
     out.rests = sol.rests()  # the last solution's rest residuals: what the drift check reads (kfcal.health)
+    out.moves = sol.moves()  # and its moves': what the move noise's estimate reads (kfcal.runner)
     return out

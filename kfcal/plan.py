@@ -139,6 +139,12 @@ class Noise:
     gyro_angle_var: np.ndarray | None = None
     accel_white_psd: np.ndarray | None = None  # the same for the accelerometers ((m/s^2)^2/s; (m/s)^2)
     accel_velocity_var: np.ndarray | None = None
+    # a move's attitude noise beyond the gyros' (1 sigma per axis, arcsec, isotropic): what the gyros do
+    # in a hand move that their rest noise does not say (rate-dependent errors, the sampling of fast
+    # turns); "none", or "estimated" from the moves' residuals where no fixture ties the attitudes
+    # (kfcal.runner.OnlineFilter._noise_from_residuals)
+    move_arcsec: float = 0.0
+    move_source: str = "none"
 
     def rest_var(self, T: float) -> tuple[np.ndarray, np.ndarray]:
         """The variances of a T-second rest's mean outputs per axis (accel (m/s^2)^2, gyro (rad/s)^2):
@@ -148,6 +154,16 @@ class Noise:
                                 (self.gyro_psd, self.gyro_white_psd, self.gyro_angle_var)):
             out.append(psd / T if white is None else white / T + 2.0 * var / T**2)
         return out[0], out[1]
+
+    @property
+    def move_end_var(self) -> np.ndarray | None:
+        """The bounded angle variance a move gets at each of its two ends (rad^2 per axis,
+        :func:`kfcal.models.attitude.end_angle_noise`): the gyros' bounded noise, and half the move
+        noise's (isotropic: the two ends' sum is its variance)."""
+        extra = 0.5 * (self.move_arcsec * params.ARCSEC) ** 2
+        if self.gyro_angle_var is None:
+            return None if extra == 0 else np.full(3, extra)
+        return self.gyro_angle_var + extra
 
     @property
     def move_psd(self) -> np.ndarray:
@@ -299,10 +315,12 @@ def noise_to_data(n: Noise) -> dict:
     return {"gyro_psd": [float(v) for v in n.gyro_psd], "accel_psd": [float(v) for v in n.accel_psd],
             "placement_arcsec": float(n.placement_arcsec), "gyro_source": n.gyro_source,
             "accel_source": n.accel_source, "placement_source": n.placement_source, "detail": n.detail,
+            "move_arcsec": float(n.move_arcsec), "move_source": n.move_source,
             **{k: None if getattr(n, k) is None else [float(v) for v in getattr(n, k)] for k in _BOUNDED_PARTS}}
 
 
 def noise_from_data(d: dict) -> Noise:
     return Noise(np.array(d["gyro_psd"], float), np.array(d["accel_psd"], float), float(d["placement_arcsec"]),
                  str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]), dict(d["detail"]),
-                 **{k: None if d[k] is None else np.array(d[k], float) for k in _BOUNDED_PARTS})
+                 **{k: None if d[k] is None else np.array(d[k], float) for k in _BOUNDED_PARTS},
+                 move_arcsec=float(d.get("move_arcsec", 0.0)), move_source=str(d.get("move_source", "none")))

@@ -348,6 +348,7 @@ class OnlineFilter:
                 self._placement_from_contacts()
                 if not self._redecide_outliers():
                     break
+            self._noise_from_residuals()
         d = self.drift()
         if d > opts.converged_sigma and not self.interrupted:
             # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
@@ -438,6 +439,46 @@ class OnlineFilter:
             self._converge("placement")  # relinearise about the new noise's estimate
 
 
+    def _noise_from_residuals(self):
+        """Estimate a move noise when the final batch solution's moves say the gyros carry the attitude
+        worse than their rest noise predicts (a hand move's rate-dependent errors, the sampling of fast
+        turns), for a fixture that ties no attitude (hand placement, a turntable's commanded attitudes:
+        the cube's contacts estimate a placement instead), and run the data again with it.
+
+        The moves' whitened residual squares against what the model expects of each (3 less its
+        leverage): a robust ratio (their median over chi-square's) of FLOOR_RATIO or more means the moves
+        are worse than modelled; an isotropic attitude noise per move is added, scaled so that the ratio
+        becomes one (ratio q - (q - s^2), q the moves' median predicted variance per axis, s the move
+        noise in it), the data are run again and the outliers decided again, until the ratio is within
+        10 % of one (at most PLACEMENT_MAX_ROUNDS).  Not for the traditional model, nor an interrupted
+        run.  The result's noise says what was estimated (``move_arcsec``, ``move_source``).
+        """
+        if self.opts.model == "traditional" or self.interrupted or self.fixture.estimates_placement:
+            return
+        for _ in range(PLACEMENT_MAX_ROUNDS):
+            m = self.stats.outliers.moves
+            if m is None or len(m.sq) < FLOOR_MIN:
+                return
+            ratio = float(np.median(m.sq / np.maximum(m.expected, 0.5)) / CHI2_3_MEDIAN_OVER_3)
+            if not _needs(ratio, self.noise.move_source == "estimated"):
+                return
+            q = float(np.median(m.var_arcsec2))  # the moves' predicted variance per axis, arcsec^2
+            s = float(np.sqrt(max(ratio * q - (q - self.noise.move_arcsec**2), 0.0)))
+            self.passes.append({"kind": "move_noise", "ratio": ratio, "move_arcsec": s})
+            self.noise = replace(self.noise, move_arcsec=s, move_source="estimated")
+            self._replay()
+            self._converge("move_noise")  # relinearise about the new noise's estimate
+            self._redecide_outliers()  # and the moves' residuals at the new solution
+
+
+def _needs(ratio: float, estimated: bool) -> bool:
+    """A noise part to estimate (or, once estimated, to estimate again) from its residuals' ratio."""
+    return ratio >= FLOOR_RATIO if not estimated else abs(ratio - 1) >= PLACEMENT_RATIO_DONE - 1
+
+
+FLOOR_MIN = 8  # fewer moves say too little about their noise
+FLOOR_RATIO = 1.5  # the moves' median normalised square over chi-square's above this: about 3 sigma for 18 moves
+CHI2_3_MEDIAN_OVER_3 = 0.788683  # the median of chi-square with three degrees of freedom, over 3
 DIVERGED_SIGMA = 10.0  # passes moving the estimate by more than this, and more each time, are diverging
 PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement
 PLACEMENT_RATIO = 1.5  # contact innovations' mean normalised square above this: about 4 sigma for 50 positions

@@ -75,7 +75,7 @@ def _move(model: Model, theta, noise: Noise, q_from, q_to, move_s: float):
         C = C0 @ exp_so3_batch(np.arange(MOVE_STEPS)[:, None] * step)
         dvel = forward(theta, "accel", np.einsum("kji,j->ki", C, model.g_n) * dt, dt, ps.triad("accel"), ps.terms_index())
     sums = move_sums(dtheta, dt, theta, noise.move_psd, dvel=dvel, pset=ps)
-    _, A, G, Q = compose(sums, MOVE_STEPS, dt, C0, model.omega_ie_n, noise.gyro_angle_var)  # as FastEngine.propagate
+    _, A, G, Q = compose(sums, MOVE_STEPS, dt, C0, model.omega_ie_n, noise.move_end_var)  # as FastEngine.propagate
     return move_blocks(model.layout, A, G, Q)
 
 

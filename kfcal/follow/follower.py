@@ -248,7 +248,8 @@ class Follower:
         old = np.concatenate([of.noise.gyro_psd, of.noise.accel_psd])
         if np.max(np.abs(np.concatenate([new.gyro_psd, new.accel_psd]) / old - 1.0)) > NOISE_UPDATE_FRACTION:
             of.noise = replace(new, placement_arcsec=of.noise.placement_arcsec,
-                               placement_source=of.noise.placement_source)
+                               placement_source=of.noise.placement_source, move_arcsec=of.noise.move_arcsec,
+                               move_source=of.noise.move_source)
             of._replay()
             of.sigma_history[-1] = of.eng.sigma.copy()
 

@@ -1,7 +1,7 @@
 """kfcal's own calibration as a peer method (:data:`kfcal.peers.score.Calibrator`): a hand placement
 (``fixture = "none"``, the mems grade's prior) through the filter, its rests found by kfcal itself;
-the model with the gyros' g-sensitivity and the accelerometers' quadratic term ([model] terms: a MEMS
-unit's gyros see g, :data:`TERMS`), compensated by :func:`kfcal.compensate.compensate`."""
+the model with the gyros' g-sensitivity ([model] terms: a MEMS unit's gyros see g, :data:`TERMS`),
+compensated by :func:`kfcal.compensate.compensate`."""
 from __future__ import annotations
 
 import numpy as np
@@ -14,7 +14,10 @@ from ..compensate import compensate
 from .score import Compensation, RawLog, Rests
 
 LATITUDE_DEG = 41.9  # the recording's site (its README)
-TERMS = ("accel_quadratic", "gyro_g_sensitivity")
+# The gyros' g-sensitivity only: on the Xsens recording the accelerometers' quadratic term, with 19 rests a
+# half, fits each half's rests better and the other's worse (held-out gravity norm 2.5 and 3.3 mm/s^2
+# against 1.9 and 1.6 without it: the README's table)
+TERMS = ("gyro_g_sensitivity",)
 
 
 def calibrator(log: RawLog, rests: Rests = (), terms: tuple = TERMS) -> Compensation:
