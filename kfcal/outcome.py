@@ -124,6 +124,9 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                "placement_arcsec": max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC),
                **({"move_arcsec": prep.noise.move_arcsec, "move_source": prep.noise.move_source}
                   if prep.noise.move_source != "none" else {}),
+               **({"rest_floor_ug": (np.sqrt(prep.noise.rest_floor_var[:3]) / params.UG).tolist(),
+                   "rest_floor_deg_h": (np.sqrt(prep.noise.rest_floor_var[3:]) / params.DEG_PER_H).tolist(),
+                   "rest_floor_source": "estimated"} if prep.noise.rest_floor_var is not None else {}),
                **({"estimate": prep.noise.detail} if prep.noise.detail else {})},
         rejected=rejected, innovations=innov, weak=weak, linearization=list(passes), complete=complete,
         health={"trusted": not problems, "problems": problems, "drift": drift}, residuals=residuals,

@@ -42,7 +42,8 @@ def within_rests(events: list, noise, dt: float) -> Outliers:
             tot, Ttot = (z * T[:, None]).sum(axis=0), T.sum()
             others = (tot[None, :] - z * T[:, None]) / (Ttot - T)[:, None]  # the mean of the other blocks
             # the variance of the means over the block and over the others, per channel [accel, gyro]
-            var = np.hstack(noise.rest_var(T[:, None])) + np.hstack(noise.rest_var((Ttot - T)[:, None]))
+            var = np.hstack(noise.rest_var(T[:, None], floor=False)) \
+                + np.hstack(noise.rest_var((Ttot - T)[:, None], floor=False))  # the rest's floor is common to both
             nis = np.sum((z - others) ** 2 / var, axis=1)
             j = int(np.argmax(nis))
             if nis[j] <= gate:

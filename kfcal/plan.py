@@ -145,14 +145,22 @@ class Noise:
     # (kfcal.runner.OnlineFilter._noise_from_residuals)
     move_arcsec: float = 0.0
     move_source: str = "none"
+    # a floor under each rest mean's variance (accel x, y, z (m/s^2)^2, gyro x, y, z (rad/s)^2) that does
+    # not average down with the rest's length: a hand-placed unit's rests scatter beyond their white
+    # noise (hysteresis, the placement's own errors); None, or estimated from the rests' residuals
+    rest_floor_var: np.ndarray | None = None
 
-    def rest_var(self, T: float) -> tuple[np.ndarray, np.ndarray]:
+    def rest_var(self, T: float, floor: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The variances of a T-second rest's mean outputs per axis (accel (m/s^2)^2, gyro (rad/s)^2):
-        N^2 / T + 2 s^2 / T^2 where the white and bounded parts are known, else density / T."""
+        N^2 / T + 2 s^2 / T^2 where the white and bounded parts are known, else density / T; plus the
+        rests' floor where one was estimated (``floor``: for a whole rest's mean; the parts of one rest
+        share it, and their comparison leaves it out)."""
         out = []
         for psd, white, var in ((self.accel_psd, self.accel_white_psd, self.accel_velocity_var),
                                 (self.gyro_psd, self.gyro_white_psd, self.gyro_angle_var)):
             out.append(psd / T if white is None else white / T + 2.0 * var / T**2)
+        if floor and self.rest_floor_var is not None:
+            out = [out[0] + self.rest_floor_var[:3], out[1] + self.rest_floor_var[3:]]
         return out[0], out[1]
 
     @property
@@ -316,6 +324,7 @@ def noise_to_data(n: Noise) -> dict:
             "placement_arcsec": float(n.placement_arcsec), "gyro_source": n.gyro_source,
             "accel_source": n.accel_source, "placement_source": n.placement_source, "detail": n.detail,
             "move_arcsec": float(n.move_arcsec), "move_source": n.move_source,
+            "rest_floor_var": None if n.rest_floor_var is None else [float(v) for v in n.rest_floor_var],
             **{k: None if getattr(n, k) is None else [float(v) for v in getattr(n, k)] for k in _BOUNDED_PARTS}}
 
 
@@ -323,4 +332,5 @@ def noise_from_data(d: dict) -> Noise:
     return Noise(np.array(d["gyro_psd"], float), np.array(d["accel_psd"], float), float(d["placement_arcsec"]),
                  str(d["gyro_source"]), str(d["accel_source"]), str(d["placement_source"]), dict(d["detail"]),
                  **{k: None if d[k] is None else np.array(d[k], float) for k in _BOUNDED_PARTS},
-                 move_arcsec=float(d.get("move_arcsec", 0.0)), move_source=str(d.get("move_source", "none")))
+                 move_arcsec=float(d.get("move_arcsec", 0.0)), move_source=str(d.get("move_source", "none")),
+                 rest_floor_var=None if d.get("rest_floor_var") is None else np.array(d["rest_floor_var"], float))

@@ -440,35 +440,59 @@ class OnlineFilter:
 
 
     def _noise_from_residuals(self):
-        """Estimate a move noise when the final batch solution's moves say the gyros carry the attitude
-        worse than their rest noise predicts (a hand move's rate-dependent errors, the sampling of fast
-        turns), for a fixture that ties no attitude (hand placement, a turntable's commanded attitudes:
-        the cube's contacts estimate a placement instead), and run the data again with it.
+        """Estimate what the final batch solution's residuals say the noise model lacks, for a fixture
+        that ties no attitude (hand placement, a turntable's commanded attitudes: the cube's contacts
+        estimate a placement instead), and run the data again with it:
 
-        The moves' whitened residual squares against what the model expects of each (3 less its
-        leverage): a robust ratio (their median over chi-square's) of FLOOR_RATIO or more means the moves
-        are worse than modelled; an isotropic attitude noise per move is added, scaled so that the ratio
-        becomes one (ratio q - (q - s^2), q the moves' median predicted variance per axis, s the move
-        noise in it), the data are run again and the outliers decided again, until the ratio is within
-        10 % of one (at most PLACEMENT_MAX_ROUNDS).  Not for the traditional model, nor an interrupted
-        run.  The result's noise says what was estimated (``move_arcsec``, ``move_source``).
+        - a move noise, when the moves say the gyros carry the attitude worse than their rest noise
+          predicts (a hand move's rate-dependent errors, the sampling of fast turns): an isotropic
+          attitude noise per move; from a robust ratio (the median of the moves' whitened residual
+          squares over what the model expects of each, 3 less its leverage, over chi-square's median);
+        - for a hand placement (``fixture.estimates_rest_floor``), a floor under each rest mean's
+          variance per triad, when the rests scatter beyond their white noise (a MEMS unit's rests
+          disagree by a tenth of a milli-g where a rest's white noise is tens of micro-g): without it the
+          sigmas are the white noise's, and the two halves of a recording disagree by several; from the
+          ratio of the sums (the rests that fit badly are what the floor is: those that fit too badly
+          to be data were decided outliers before).
+
+        A ratio of FLOOR_RATIO or more scales its variance so that the ratio becomes one (ratio v - (v -
+        s^2), v the predicted variance, s^2 the part estimated); rounds (the data run again, the
+        outliers decided again) until every ratio is within 10 % of one, at most PLACEMENT_MAX_ROUNDS.
+        Not for the traditional model, nor an interrupted run.  The result's noise says what was
+        estimated (``move_arcsec``, ``rest_floor_ug``, ``rest_floor_deg_h``).
         """
         if self.opts.model == "traditional" or self.interrupted or self.fixture.estimates_placement:
             return
         for _ in range(PLACEMENT_MAX_ROUNDS):
-            m = self.stats.outliers.moves
-            if m is None or len(m.sq) < FLOOR_MIN:
+            out, new = self.stats.outliers, {}
+            m = out.moves
+            if m is not None and len(m.sq) >= FLOOR_MIN:
+                ratio = float(np.median(m.sq / np.maximum(m.expected, 0.5)) / CHI2_3_MEDIAN_OVER_3)
+                if _needs(ratio, self.noise.move_source == "estimated"):
+                    q = float(np.median(m.var_arcsec2))  # the moves' predicted variance per axis, arcsec^2
+                    new.update(move_arcsec=float(np.sqrt(max(ratio * q - (q - self.noise.move_arcsec**2), 0.0))),
+                               move_source="estimated")
+                    self.passes.append({"kind": "move_noise", "ratio": ratio, "move_arcsec": new["move_arcsec"]})
+            rs = out.rests
+            if getattr(self.fixture, "estimates_rest_floor", False) and rs is not None and len(rs.r) >= FLOOR_MIN:
+                floor = np.zeros(6) if self.noise.rest_floor_var is None else self.noise.rest_floor_var.copy()
+                for tr, c in (("accel", slice(0, 3)), ("gyro", slice(3, 6))):
+                    expect = sum(float(np.trace(rs.cov[k])) for k in range(c.start, c.stop))
+                    ratio = float(np.sum(rs.r[:, c] ** 2) / max(expect, 1.0))
+                    if _needs(ratio, bool(floor[c].any())):
+                        v = float(np.mean(rs.sigma[:, c] ** 2))  # a rest mean's variance, its floor included
+                        floor[c] = max(ratio * v - (v - floor[c][0]), 0.0)
+                        new["rest_floor_var"] = floor
+                        self.passes.append({"kind": "rest_floor", "triad": tr, "ratio": ratio,
+                                            "floor": float(np.sqrt(floor[c][0]) / (params.UG if tr == "accel"
+                                                                                   else params.DEG_PER_H)),
+                                            "unit": "ug" if tr == "accel" else "deg/h"})
+            if not new:
                 return
-            ratio = float(np.median(m.sq / np.maximum(m.expected, 0.5)) / CHI2_3_MEDIAN_OVER_3)
-            if not _needs(ratio, self.noise.move_source == "estimated"):
-                return
-            q = float(np.median(m.var_arcsec2))  # the moves' predicted variance per axis, arcsec^2
-            s = float(np.sqrt(max(ratio * q - (q - self.noise.move_arcsec**2), 0.0)))
-            self.passes.append({"kind": "move_noise", "ratio": ratio, "move_arcsec": s})
-            self.noise = replace(self.noise, move_arcsec=s, move_source="estimated")
+            self.noise = replace(self.noise, **new)
             self._replay()
-            self._converge("move_noise")  # relinearise about the new noise's estimate
-            self._redecide_outliers()  # and the moves' residuals at the new solution
+            self._converge("noise")  # relinearise about the new noise's estimate
+            self._redecide_outliers()  # and the residuals at the new solution
 
 
 def _needs(ratio: float, estimated: bool) -> bool:
@@ -476,8 +500,9 @@ def _needs(ratio: float, estimated: bool) -> bool:
     return ratio >= FLOOR_RATIO if not estimated else abs(ratio - 1) >= PLACEMENT_RATIO_DONE - 1
 
 
-FLOOR_MIN = 8  # fewer moves say too little about their noise
-FLOOR_RATIO = 1.5  # the moves' median normalised square over chi-square's above this: about 3 sigma for 18 moves
+FLOOR_MIN = 8  # fewer moves or rests say too little about their noise
+FLOOR_RATIO = 1.5  # a normalised square's mean (rests) or median (moves) over chi-square's above this: about
+# 3 sigma for 18 moves, 5 for 19 rests' 57 channels
 CHI2_3_MEDIAN_OVER_3 = 0.788683  # the median of chi-square with three degrees of freedom, over 3
 DIVERGED_SIGMA = 10.0  # passes moving the estimate by more than this, and more each time, are diverging
 PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement

@@ -249,7 +249,7 @@ class Follower:
         if np.max(np.abs(np.concatenate([new.gyro_psd, new.accel_psd]) / old - 1.0)) > NOISE_UPDATE_FRACTION:
             of.noise = replace(new, placement_arcsec=of.noise.placement_arcsec,
                                placement_source=of.noise.placement_source, move_arcsec=of.noise.move_arcsec,
-                               move_source=of.noise.move_source)
+                               move_source=of.noise.move_source, rest_floor_var=of.noise.rest_floor_var)
             of._replay()
             of.sigma_history[-1] = of.eng.sigma.copy()
 
