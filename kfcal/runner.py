@@ -446,14 +446,15 @@ class OnlineFilter:
 
         - a move noise, when the moves say the gyros carry the attitude worse than their rest noise
           predicts (a hand move's rate-dependent errors, the sampling of fast turns): an isotropic
-          attitude noise per move; from a robust ratio (the median of the moves' whitened residual
-          squares over what the model expects of each, 3 less its leverage, over chi-square's median);
+          attitude noise per move; from the ratio of the moves' whitened residual squares to what the
+          model expects of them (3 each, less its leverage); on simulated hand moves it comes out 6-19 %
+          low (four seeds: part of a move's error goes into the next rest's attitude);
         - for a hand placement (``fixture.estimates_rest_floor``), a floor under each rest mean's
           variance per triad, when the rests scatter beyond their white noise (a MEMS unit's rests
           disagree by a tenth of a milli-g where a rest's white noise is tens of micro-g): without it the
           sigmas are the white noise's, and the two halves of a recording disagree by several; from the
-          ratio of the sums (the rests that fit badly are what the floor is: those that fit too badly
-          to be data were decided outliers before).
+          same ratio over the rests (the rests that fit badly are what the floor is: those that fit too
+          badly to be data were decided outliers before).
 
         A ratio of FLOOR_RATIO or more scales its variance so that the ratio becomes one (ratio v - (v -
         s^2), v the predicted variance, s^2 the part estimated); rounds (the data run again, the
@@ -467,7 +468,7 @@ class OnlineFilter:
             out, new = self.stats.outliers, {}
             m = out.moves
             if m is not None and len(m.sq) >= FLOOR_MIN:
-                ratio = float(np.median(m.sq / np.maximum(m.expected, 0.5)) / CHI2_3_MEDIAN_OVER_3)
+                ratio = float(np.sum(m.sq) / max(np.sum(m.expected), 1.0))
                 if _needs(ratio, self.noise.move_source == "estimated"):
                     q = float(np.median(m.var_arcsec2))  # the moves' predicted variance per axis, arcsec^2
                     new.update(move_arcsec=float(np.sqrt(max(ratio * q - (q - self.noise.move_arcsec**2), 0.0))),
@@ -501,9 +502,7 @@ def _needs(ratio: float, estimated: bool) -> bool:
 
 
 FLOOR_MIN = 8  # fewer moves or rests say too little about their noise
-FLOOR_RATIO = 1.5  # a normalised square's mean (rests) or median (moves) over chi-square's above this: about
-# 3 sigma for 18 moves, 5 for 19 rests' 57 channels
-CHI2_3_MEDIAN_OVER_3 = 0.788683  # the median of chi-square with three degrees of freedom, over 3
+FLOOR_RATIO = 1.5  # residual squares over their expectation above this: 3.7 sigma for 18 moves' 54 components
 DIVERGED_SIGMA = 10.0  # passes moving the estimate by more than this, and more each time, are diverging
 PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement
 PLACEMENT_RATIO = 1.5  # contact innovations' mean normalised square above this: about 4 sigma for 50 positions

@@ -314,3 +314,74 @@ def test_held_out_on_the_xsens_recording(xsens_rows):
         assert np.all(np.abs(comp.accel.K / ACCEL_SCALE - 1) < 0.05)
         assert np.all(np.abs(comp.gyro.K / GYRO_SCALE - 1) < 0.05)
     print("\n" + compare.table(list(by.values())))  # the README's table (pytest -s shows it)
+
+
+# -- kfcal's own method: a hand placement's noise from its own residuals ---------------------------------
+
+def _kfcal(log, rests=()):
+    from kfcal.peers.kfcal_method import calibrator
+
+    return calibrator(log, rests, terms=())  # the simulated unit has no g-sensitivity
+
+
+def test_kfcal_on_a_hand_placement_estimates_no_noise_that_is_not_there(sim):
+    """On a log its model holds (white noise only), kfcal's hand placement adds no move noise and no rest
+    floor, is trusted, and explains the log's rests and moves as the truth does."""
+    log, truth, rests, _, _ = sim
+    comp = _kfcal(log)
+    res = comp.info["result"]
+    assert res.trusted and "move_arcsec" not in res.noise and "rest_floor_ug" not in res.noise
+    ours, best = score(log, comp, rests), score(log, truth, rests)
+    assert ours.norm_rms < 1.5 * best.norm_rms and ours.angle_rms < 1.5 * best.angle_rms + 0.01
+
+
+def test_kfcal_estimates_a_move_noise_and_a_rest_floor_that_are_there(sim):
+    """The same log with what real hand placements have: each move turns the unit by a random 360"
+    (1 sigma per axis) more than its gyros say, each rest's accelerometer means are off by a random 300 ug
+    (per axis).  kfcal estimates both (the move noise's estimator comes out 6-19 % low on four seeds,
+    the floor's within 2 %, 18 % low on this one: seed to seed spread of 36 moves and rests), and its
+    sigmas then hold: its estimates of the truth's accelerometer biases within 4 sigma."""
+    log, truth, rests, _, _ = sim
+    rng = np.random.default_rng(11)
+    gyro, accel = log.gyro.astype(float), log.accel.astype(float)
+    move_si, floor_si = np.radians(360.0 / 3600.0), 300e-6 * 9.80665
+    for (a0, a1), (b0, _) in zip(rests[:-1], rests[1:]):
+        gyro[a1:b0] += rng.normal(0.0, move_si, 3) / ((b0 - a1) / RATE) / GYRO_SCALE  # an angle over the move
+    for r0, r1 in rests[1:]:
+        accel[r0:r1] += rng.normal(0.0, floor_si, 3) / ACCEL_SCALE
+    bad = replace(log, gyro=gyro, accel=accel)
+    res = _kfcal(bad).info["result"]
+    assert 0.7 < res.noise["move_arcsec"] / 360.0 < 1.3, res.noise["move_arcsec"]
+    assert 0.7 < res.noise["rest_floor_ug"][0] / 300.0 < 1.3, res.noise["rest_floor_ug"]
+    assert res.trusted
+    # the truth's accelerometer biases in kfcal's terms (its output is the counts less the offset at the
+    # nominal scale): the compensation's b, less the offset, at the nominal scale, in ug
+    b_true = (truth.accel.b - OFFSET) * ACCEL_SCALE / 9.80665e-6
+    b_kf = np.array([res.values[res.pset.index[n]] for n in ("Bax", "Bay", "Baz")])
+    s_kf = np.array([res.sigma[res.pset.index[n]] for n in ("Bax", "Bay", "Baz")])
+    assert np.all(np.abs(b_kf - b_true) < 4 * s_kf), (b_kf - b_true, s_kf)
+
+
+@pytest.fixture(scope="module")
+def kfcal_rows(xsens):
+    """kfcal's rows on the recording (its own method, kfcal.peers.kfcal_method: the hand placement with
+    the gyros' g-sensitivity), as compare.compare gives them."""
+    from kfcal.peers.kfcal_method import calibrator
+
+    log, det = xsens
+    return {r["fit"]: r for r in compare.compare(log, det.rests, {"kfcal": calibrator}) if r["method"] == "kfcal"}
+
+
+def test_kfcal_on_the_xsens_recording_is_at_or_below_imutk_held_out(xsens_rows, kfcal_rows):
+    """Each half's kfcal calibration is trusted and explains the other half's rests and moves at least as
+    well as imu_tk's method does; the two halves' estimates agree within their sigmas."""
+    for fit in (1, 2):
+        ours, peer = kfcal_rows[fit], xsens_rows["imu_tk", fit]
+        assert ours["comp"].info["trusted"], ours["comp"].info["problems"]
+        assert ours["rests"] == 19 and ours["norm_rms"] <= peer["norm_rms"], (fit, ours["norm_rms"], peer["norm_rms"])
+        assert ours["angle_rms"] <= peer["angle_rms"], (fit, ours["angle_rms"], peer["angle_rms"])
+    r1, r2 = (kfcal_rows[f]["comp"].info["result"] for f in (1, 2))
+    free = (r1.sigma > 0) & (r2.sigma > 0)
+    z = (r1.values - r2.values)[free] / np.hypot(r1.sigma, r2.sigma)[free]
+    assert np.abs(z).max() < 3.0 and 0.5 < np.sqrt(np.mean(z**2)) < 1.5, z
+    print("\n" + compare.table(list(xsens_rows.values()) + list(kfcal_rows.values())))
