@@ -19,6 +19,7 @@ from kfcal.models.errors import KfcalError
 from . import chi2, events, kernels, state
 from .batch import solve_batch
 from .events import Anchor, Move, RestBlock, time_of
+from .health import prior_problem
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
 from .outliers import decide
@@ -459,12 +460,16 @@ class OnlineFilter:
         A ratio of FLOOR_RATIO or more scales its variance so that the ratio becomes one (ratio v - (v -
         s^2), v the predicted variance, s^2 the part estimated); rounds (the data run again, the
         outliers decided again) until every ratio is within 10 % of one, at most PLACEMENT_MAX_ROUNDS.
-        Not for the traditional model, nor an interrupted run.  The result's noise says what was
-        estimated (``move_arcsec``, ``rest_floor_ug``, ``rest_floor_deg_h``).
+        Not for the traditional model, nor an interrupted run, nor while an estimate is beyond its prior
+        (health's ``prior_too_narrow``: a noise estimated then would hide it).  The result's noise says
+        what was estimated (``move_arcsec``, ``rest_floor_ug``, ``rest_floor_deg_h``).
         """
         if self.opts.model == "traditional" or self.interrupted or self.fixture.estimates_placement:
             return
+        ps = self.layout.params
         for _ in range(PLACEMENT_MAX_ROUNDS):
+            if prior_problem(ps, ps.from_si(self.eng.theta), ps.from_si(self.theta0), self.sigma0, self.fixed):
+                return  # the data pull an estimate beyond its prior: that, not the noise, is what they say
             out, new = self.stats.outliers, {}
             m = out.moves
             if m is not None and len(m.sq) >= FLOOR_MIN:
