@@ -1,7 +1,8 @@
 # The documentation site: `mkdocs serve` to read it while editing, `mkdocs build --strict` to build it
 # into site/ (what .ci/run and tests/test_docs.py do: a warning, a broken link or reference, or a
 # docstring that no longer parses, fails).  The build needs no network: no web fonts, no external
-# plugins' downloads; MathJax is loaded by the reader's browser when a page with equations is shown.
+# plugins' downloads; MathJax is loaded by the reader's browser when a page with equations is shown
+# (docs/js/mathjax.js).
 site_name: kfcal
 site_description: Sequential (Kalman filter) calibration of a SINS tumbled in an imperfect cube on a slab
 docs_dir: docs
@@ -57,8 +58,7 @@ markdown_extensions:
       generic: true
 
 extra_javascript:
-  - js/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - js/mathjax.js   # loads MathJax in the browser on the pages with equations only
 
 nav:
   - Home: index.md

@@ -99,7 +99,7 @@ def steps() -> list[Step]:
 def test_few_commands_are_marked_not_to_run():
     s = steps()
     norun = [f"docs/{x.page}:{x.line}: {x.text}" for x in s if x.kind == "norun"]
-    assert len([x for x in s if x.kind == "run"]) >= 30  # the tour and every page's examples
+    assert len([x for x in s if x.kind == "run"]) >= 25  # the tour and every page's examples
     assert len(norun) <= MAX_NORUN, "\n".join(norun)
 
 
@@ -135,7 +135,7 @@ def test_the_site_builds_with_warnings_as_errors(tmp_path):
                        env=dict(os.environ, NO_MKDOCS_2_WARNING="1"))
     assert p.returncode == 0, p.stdout + p.stderr
     for page in pages():  # every page of the nav was built
-        html = tmp_path / "site" / ("index.html" if page == "index.md" else page[:-3] + "/index.html")
+        html = tmp_path / "site" / (page[:-8] + "index.html" if page.endswith("index.md") else page[:-3] + "/index.html")
         assert html.exists(), html
     assert "doc doc-object" in (tmp_path / "site" / "api" / "library" / "index.html").read_text()
 

@@ -1,6 +1,15 @@
-// MathJax 3 settings for pymdownx.arithmatex (generic mode): \( \) inline, \[ \] display.
+// The equations (pymdownx.arithmatex, generic mode: \( \) inline, \[ \] display) are typeset by MathJax 3,
+// loaded by the reader's browser only on a page that has one: the build and every other page fetch nothing.
 window.MathJax = {
   tex: { inlineMath: [["\\(", "\\)"]], displayMath: [["\\[", "\\]"]], processEscapes: true, processEnvironments: true },
   options: { ignoreHtmlClass: ".*|", processHtmlClass: "arithmatex" }
 };
-document$.subscribe(() => { if (window.MathJax && MathJax.typesetPromise) { MathJax.typesetPromise(); } });
+const MATHJAX_URL = "https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js";
+document$.subscribe(() => {  // Material's page-load observable (also after instant navigation)
+  if (!document.querySelector(".arithmatex")) return;
+  if (window.MathJax.typesetPromise) { window.MathJax.typesetPromise(); return; }
+  if (document.getElementById("mathjax-script")) return;
+  const s = document.createElement("script");
+  s.id = "mathjax-script"; s.async = true; s.src = MATHJAX_URL;
+  document.head.appendChild(s);
+});
