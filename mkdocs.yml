@@ -34,6 +34,8 @@ plugins:
         python:
           paths: [build/api-sources]   # made by docs/hooks.py: the installed names over the repository's folders
           options:
+            extensions:
+              - !relative $config_dir/docs/hooks.py   # Sphinx roles in the docstrings shown as code
             docstring_style: google
             show_source: false
             show_root_heading: true

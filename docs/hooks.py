@@ -23,3 +23,24 @@ def on_startup(command, dirty):
             (tree / p.name).symlink_to(p)
     for layer in LAYERS:
         (tree / layer).symlink_to(ROOT / layer)
+
+
+# The docstrings cross-reference in Sphinx's roles (":func:`drift_check`", ":class:`~kfcal.result.CalibrationResult`"),
+# which Markdown would print as they are: the API reference shows each as its name in code.  A griffe
+# extension (mkdocs.yml, the python handler's `extensions`), on every object as the sources are read.
+import re  # noqa: E402  (the extension's own imports, beside it)
+
+from griffe import Extension  # noqa: E402
+
+_ROLE = re.compile(r":(?:py:)?(?:mod|class|func|meth|attr|data|obj|exc):`(~?)([^`<]*?)\s*(?:<[^>]*>)?`")
+
+
+def _role_as_code(m: re.Match) -> str:
+    name = m.group(2)
+    return f"`{name.rsplit('.', 1)[-1] if m.group(1) else name}`"
+
+
+class SphinxRolesAsCode(Extension):
+    def on_instance(self, *, obj, **kwargs):
+        if obj.docstring is not None:
+            obj.docstring.value = _ROLE.sub(_role_as_code, obj.docstring.value)
