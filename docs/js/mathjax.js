@@ -1,4 +1,4 @@
-// The equations (pymdownx.arithmatex, generic mode: \( \) inline, \[ \] display) are typeset by MathJax 3,
+// The equations (written $...$ and $$...$$; pymdownx.arithmatex, generic mode, hands them on as \( \) and \[ \]) are typeset by MathJax 3,
 // loaded by the reader's browser only on a page that has one: the build and every other page fetch nothing.
 window.MathJax = {
   tex: { inlineMath: [["\\(", "\\)"]], displayMath: [["\\[", "\\]"]], processEscapes: true, processEnvironments: true },
