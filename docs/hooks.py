@@ -1,16 +1,24 @@
-"""MkDocs hook: the API reference's sources under the names they install as.
+"""The API reference's two helpers: an MkDocs hook and a griffe extension (mkdocs.yml names this file
+for both; nothing here is part of kfcal).
 
-The repository keeps kfcal's layers in top-level folders (models/, sequences/, viz/) that install as
-kfcal.models, kfcal.sequences and kfcal.viz (pyproject.toml's package-dir).  The API reference reads
-the sources statically (griffe, through mkdocstrings), which finds a package by its folder; so before
-the build this lays out build/api-sources/kfcal/ as links to kfcal/'s files with those three folders
-linked in as subpackages.  Nothing is imported and nothing in the repository is changed.
+- The sources under the names they install as: the repository keeps kfcal's layers in top-level
+  folders (models/, sequences/, viz/) that install as kfcal.models, kfcal.sequences and kfcal.viz
+  (pyproject.toml's package-dir), and griffe (which reads the sources for mkdocstrings, statically)
+  finds a package by its folder.  So before each build ``on_startup`` lays out
+  build/api-sources/kfcal/ as links to kfcal/'s files with those three folders linked in.
+- The docstrings cross-reference in Sphinx's roles (":func:`drift_check`",
+  ":class:`~kfcal.result.CalibrationResult`"), which Markdown would print as they are: the extension
+  shows each as its name in code, on every object as the sources are read.
 """
+import re
 import shutil
 from pathlib import Path
 
+from griffe import Extension
+
 ROOT = Path(__file__).resolve().parents[1]
 LAYERS = ("models", "sequences", "viz")  # pyproject.toml's [tool.setuptools.package-dir]
+_ROLE = re.compile(r":(?:py:)?(?:mod|class|func|meth|attr|data|obj|exc):`(~?)([^`<]*?)\s*(?:<[^>]*>)?`")
 
 
 def on_startup(command, dirty):
@@ -25,19 +33,9 @@ def on_startup(command, dirty):
         (tree / layer).symlink_to(ROOT / layer)
 
 
-# The docstrings cross-reference in Sphinx's roles (":func:`drift_check`", ":class:`~kfcal.result.CalibrationResult`"),
-# which Markdown would print as they are: the API reference shows each as its name in code.  A griffe
-# extension (mkdocs.yml, the python handler's `extensions`), on every object as the sources are read.
-import re  # noqa: E402  (the extension's own imports, beside it)
-
-from griffe import Extension  # noqa: E402
-
-_ROLE = re.compile(r":(?:py:)?(?:mod|class|func|meth|attr|data|obj|exc):`(~?)([^`<]*?)\s*(?:<[^>]*>)?`")
-
-
 def _role_as_code(m: re.Match) -> str:
     name = m.group(2)
-    return f"`{name.rsplit('.', 1)[-1] if m.group(1) else name}`"
+    return f"`{name.rsplit('.', 1)[-1] if m.group(1) else name}`"  # ~a.b.c shows c, as Sphinx does
 
 
 class SphinxRolesAsCode(Extension):
