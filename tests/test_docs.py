@@ -140,6 +140,18 @@ def test_the_site_builds_with_warnings_as_errors(tmp_path):
     assert "doc doc-object" in (tmp_path / "site" / "api" / "library" / "index.html").read_text()
 
 
+def test_the_example_formats_are_the_simulators():
+    """The PSINS and vendor [log] tables of docs/your-log.md are the ones the simulator writes those
+    units' logs by (kfcal.sequences.simulate.EXAMPLE_FORMATS, which tests/test_formats.py calibrates)."""
+    import tomllib
+
+    from kfcal.sequences.simulate import EXAMPLE_FORMATS
+
+    files = {st.name: st.text for st in steps() if st.kind == "file" and st.page == "your-log.md"}
+    for kind in ("psins", "vendor"):
+        assert tomllib.loads(files[f"{kind}.toml"]) == tomllib.loads(EXAMPLE_FORMATS[kind]), kind
+
+
 def _headings(text: str) -> list[str]:
     """The headings of a markdown text, outside fenced blocks (a TOML comment is no heading)."""
     out, fence = [], None
