@@ -97,6 +97,8 @@ def steps() -> list[Step]:
 
 
 def test_few_commands_are_marked_not_to_run():
+    # every page is in the nav (a page outside it would have its commands skipped)
+    assert sorted(pages()) == sorted(str(p.relative_to(DOCS)) for p in DOCS.rglob("*.md"))
     s = steps()
     norun = [f"docs/{x.page}:{x.line}: {x.text}" for x in s if x.kind == "norun"]
     assert len([x for x in s if x.kind == "run"]) >= 25  # the tour and every page's examples
