@@ -58,7 +58,7 @@ class Prepared:
     @property
     def layout(self):
         """The state layout of the sequence's model (:func:`kfcal.state.layout`)."""
-        return state.layout(self.seq.fixture_name, state.drift_of(self.seq.noise))
+        return state.of_sequence(self.seq)
 
 
 def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
@@ -77,7 +77,8 @@ def prior(model: str, fixture=None, layout=None, seq: Sequence | None = None):
     theta0, sigma0 = np.zeros(ps.n), ps.prior_sigma.copy()
     if seq is not None:
         for key, s in prior_sigmas(seq.prior).items():
-            sigma0[ps.slices[key]] = s
+            if ps.has(key):  # the extra terms' keys where the model has them
+                sigma0[ps.slices[key]] = s
         held = FIXTURES[seq.fixture_name].held
         fixed[[ps.index[n] for n in held]] = True
     if fixture is not None:
@@ -205,7 +206,7 @@ class OnlineFilter:
     def __init__(self, log, seq, noise, opts: Options, on_update=None, on_note=None):
         self.log, self.seq, self.noise, self.opts = log, seq, noise, opts
         self.on_update, self.on_note = on_update, on_note
-        self.layout = state.layout(seq.fixture_name, state.drift_of(seq.noise))
+        self.layout = state.of_sequence(seq)
         self.fixture = seq.fixture(self.layout.params)
         self.theta0, self.sigma0, self.fixed = prior(opts.model, opts.prior, self.layout, seq)
         self.cov0 = prior_covariance(opts.model, opts.prior, self.layout, seq)  # None: diagonal
@@ -347,6 +348,7 @@ class OnlineFilter:
                 self._placement_from_contacts()
                 if not self._redecide_outliers():
                     break
+            self._noise_from_residuals()
         d = self.drift()
         if d > opts.converged_sigma and not self.interrupted:
             # Gauss-Newton (what relinearising is) can fail on a model that does not fit its data
@@ -437,6 +439,70 @@ class OnlineFilter:
             self._converge("placement")  # relinearise about the new noise's estimate
 
 
+    def _noise_from_residuals(self):
+        """Estimate what the final batch solution's residuals say the noise model lacks, for a fixture
+        that ties no attitude (hand placement, a turntable's commanded attitudes: the cube's contacts
+        estimate a placement instead), and run the data again with it:
+
+        - a move noise, when the moves say the gyros carry the attitude worse than their rest noise
+          predicts (a hand move's rate-dependent errors, the sampling of fast turns): an isotropic
+          attitude noise per move; from the ratio of the moves' whitened residual squares to what the
+          model expects of them (3 each, less its leverage); on simulated hand moves it comes out 6-19 %
+          low (four seeds: part of a move's error goes into the next rest's attitude);
+        - for a hand placement (``fixture.estimates_rest_floor``), a floor under each rest mean's
+          variance per triad, when the rests scatter beyond their white noise (a MEMS unit's rests
+          disagree by a tenth of a milli-g where a rest's white noise is tens of micro-g): without it the
+          sigmas are the white noise's, and the two halves of a recording disagree by several; from the
+          same ratio over the rests (the rests that fit badly are what the floor is: those that fit too
+          badly to be data were decided outliers before).
+
+        A ratio of FLOOR_RATIO or more scales its variance so that the ratio becomes one (ratio v - (v -
+        s^2), v the predicted variance, s^2 the part estimated); rounds (the data run again, the
+        outliers decided again) until every ratio is within 10 % of one, at most PLACEMENT_MAX_ROUNDS.
+        Not for the traditional model, nor an interrupted run.  The result's noise says what was
+        estimated (``move_arcsec``, ``rest_floor_ug``, ``rest_floor_deg_h``).
+        """
+        if self.opts.model == "traditional" or self.interrupted or self.fixture.estimates_placement:
+            return
+        for _ in range(PLACEMENT_MAX_ROUNDS):
+            out, new = self.stats.outliers, {}
+            m = out.moves
+            if m is not None and len(m.sq) >= FLOOR_MIN:
+                ratio = float(np.sum(m.sq) / max(np.sum(m.expected), 1.0))
+                if _needs(ratio, self.noise.move_source == "estimated"):
+                    q = float(np.median(m.var_arcsec2))  # the moves' predicted variance per axis, arcsec^2
+                    new.update(move_arcsec=float(np.sqrt(max(ratio * q - (q - self.noise.move_arcsec**2), 0.0))),
+                               move_source="estimated")
+                    self.passes.append({"kind": "move_noise", "ratio": ratio, "move_arcsec": new["move_arcsec"]})
+            rs = out.rests
+            if getattr(self.fixture, "estimates_rest_floor", False) and rs is not None and len(rs.r) >= FLOOR_MIN:
+                floor = np.zeros(6) if self.noise.rest_floor_var is None else self.noise.rest_floor_var.copy()
+                for tr, c in (("accel", slice(0, 3)), ("gyro", slice(3, 6))):
+                    expect = sum(float(np.trace(rs.cov[k])) for k in range(c.start, c.stop))
+                    ratio = float(np.sum(rs.r[:, c] ** 2) / max(expect, 1.0))
+                    if _needs(ratio, bool(floor[c].any())):
+                        v = float(np.mean(rs.sigma[:, c] ** 2))  # a rest mean's variance, its floor included
+                        floor[c] = max(ratio * v - (v - floor[c][0]), 0.0)
+                        new["rest_floor_var"] = floor
+                        self.passes.append({"kind": "rest_floor", "triad": tr, "ratio": ratio,
+                                            "floor": float(np.sqrt(floor[c][0]) / (params.UG if tr == "accel"
+                                                                                   else params.DEG_PER_H)),
+                                            "unit": "ug" if tr == "accel" else "deg/h"})
+            if not new:
+                return
+            self.noise = replace(self.noise, **new)
+            self._replay()
+            self._converge("noise")  # relinearise about the new noise's estimate
+            self._redecide_outliers()  # and the residuals at the new solution
+
+
+def _needs(ratio: float, estimated: bool) -> bool:
+    """A noise part to estimate (or, once estimated, to estimate again) from its residuals' ratio."""
+    return ratio >= FLOOR_RATIO if not estimated else abs(ratio - 1) >= PLACEMENT_RATIO_DONE - 1
+
+
+FLOOR_MIN = 8  # fewer moves or rests say too little about their noise
+FLOOR_RATIO = 1.5  # residual squares over their expectation above this: 3.7 sigma for 18 moves' 54 components
 DIVERGED_SIGMA = 10.0  # passes moving the estimate by more than this, and more each time, are diverging
 PLACEMENT_MIN_CONTACTS = 8  # fewer contact innovations say too little about the placement
 PLACEMENT_RATIO = 1.5  # contact innovations' mean normalised square above this: about 4 sigma for 50 positions
