@@ -79,3 +79,34 @@ def can_build_extensions() -> bool:
     cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
     return shutil.which(cc) is not None and Path(sysconfig.get_paths()["include"], "Python.h").exists()
 
+
+
+def assert_H_matches_finite_differences(m, x):
+    """A measurement object's H(x) against central differences of its h about the state ``x``."""
+    import numpy as np
+
+    H, h = m.H(x), 1e-3
+    for j in range(len(x)):
+        e = np.zeros(len(x))
+        e[j] = h
+        fd = (m.h(x + e) - m.h(x - e)) / (2 * h)
+        np.testing.assert_allclose(H[:, j], fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(H).max()))
+    return H
+
+
+def fast_and_reference(seq, cfg):
+    """The demo's truth simulated on ``seq`` with ``cfg`` (kfcal.sequences.simulate.SimConfig), prepared,
+    and run by the fast engine and by filterpy's per-sample reference from the prior: (layout, fast, ref)."""
+    from kfcal.api import DEMO_TRUTH
+    from kfcal.filter import run_plan
+    from kfcal.models import params
+    from kfcal.runner import Options, make_engine, prepare, prior
+    from kfcal.sequences.simulate import simulate_log
+
+    log, _ = simulate_log(params.from_dict(DEMO_TRUTH), seq, cfg)
+    prep = prepare(log, seq, Options())
+    t0, s0, fixed = prior("hexahedron", layout=prep.layout, seq=seq)
+    fast, ref = (make_engine(k, prep.layout, t0, s0, fixed, theta_lin=t0.copy()) for k in ("fast", "reference"))
+    for e in (fast, ref):
+        run_plan(e, prep.plan, prep.log, prep.seq, prep.noise)
+    return prep.layout, fast, ref

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from conftest import assert_H_matches_finite_differences
 from kfcal import state
 from kfcal.layout import Layout
 from kfcal.measurements import ContactMeasurement, TriadRestMeasurement
@@ -34,14 +35,7 @@ def _models(seed):
 def test_H_matches_finite_differences(k):
     m = _models(1)[k]
     rng = np.random.default_rng(k)
-    x = rng.normal(size=L.N) * 20  # away from the nominal: H must hold everywhere
-    H = m.H(x)
-    h = 1e-3
-    for j in range(L.N):
-        e = np.zeros(L.N)
-        e[j] = h
-        fd = (m.h(x + e) - m.h(x - e)) / (2 * h)
-        np.testing.assert_allclose(H[:, j], fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(H).max()))
+    assert_H_matches_finite_differences(m, rng.normal(size=L.N) * 20)  # away from the nominal: H holds everywhere
 
 
 def test_propagation_G_matches_finite_differences():

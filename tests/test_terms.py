@@ -16,7 +16,7 @@ from kfcal.models.earth import omega_ie_n
 from kfcal.models.fixtures import make_fixture
 from kfcal.models.rotations import exp_so3, log_so3
 from kfcal.models.sensors import G0, forward, inverse, misalignment_matrix
-from conftest import one_line_error, run_cli
+from conftest import assert_H_matches_finite_differences, fast_and_reference, one_line_error, run_cli
 
 L = state.layout("hexahedron", terms=params.TERMS)
 PS = L.params
@@ -70,16 +70,9 @@ def test_rest_H_with_terms_matches_finite_differences(sensor):
     g_n = np.array([0, 0, 9.8])
     ref = g_n if sensor == "accel" else omega_ie_n(0.7)
     m = TriadRestMeasurement(L, sensor, ref, C, th, np.zeros(3), np.eye(3), g_n=g_n)
-    x = np.random.default_rng(3).normal(size=L.N) * 20
-    H = m.H(x)
+    H = assert_H_matches_finite_differences(m, np.random.default_rng(3).normal(size=L.N) * 20)
     terms = L.cols("accel_quadratic" if sensor == "accel" else "gyro_g_sensitivity")
     assert np.abs(H[:, terms]).max() > 0.1  # the terms' columns are there
-    h = 1e-3
-    for j in range(L.N):
-        e = np.zeros(L.N)
-        e[j] = h
-        fd = (m.h(x + e) - m.h(x - e)) / (2 * h)
-        np.testing.assert_allclose(H[:, j], fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(H).max()))
 
 
 class _Generic:
@@ -153,23 +146,14 @@ def test_move_G_with_g_sensitivity_matches_finite_differences():
 def test_fast_engine_matches_the_filterpy_reference_with_terms():
     """Both terms on a short log: the composed moves (Sg's columns through the kernel) against
     filterpy's per-sample predicts (Sg's columns sample by sample)."""
-    from kfcal.filter import run_plan
-    from kfcal.runner import Options, make_engine, prepare, prior
     from kfcal.sequences.seqfile import Sequence, Site
-    from kfcal.sequences.simulate import SimConfig, simulate_log
-    from kfcal.api import DEMO_TRUTH
+    from kfcal.sequences.simulate import SimConfig
 
     seq = Sequence(Site(45.75, 9.80665), [(1, 2), (1, 5), (1, 4), (3, 4), (3, 6), (6, 2)], terms=params.TERMS)
-    log, _ = simulate_log(params.from_dict(DEMO_TRUTH), seq,
-                          SimConfig(seed=3, rate_hz=50, static_s=8, turn_s=3, tumble_s=5,
-                                    accel_quadratic_ug_g2=tuple(K2_UG), gyro_g_sensitivity_deg_h_g=tuple(SG_DEG_H)))
-    prep = prepare(log, seq, Options())
-    lay = prep.layout
+    lay, fast, ref = fast_and_reference(seq, SimConfig(seed=3, rate_hz=50, static_s=8, turn_s=3, tumble_s=5,
+                                                      accel_quadratic_ug_g2=tuple(K2_UG),
+                                                      gyro_g_sensitivity_deg_h_g=tuple(SG_DEG_H)))
     assert lay.N == 39 + 12
-    t0, s0, fixed = prior("hexahedron", layout=lay, seq=seq)
-    fast, ref = (make_engine(k, lay, t0, s0, fixed, theta_lin=t0.copy()) for k in ("fast", "reference"))
-    for e in (fast, ref):
-        run_plan(e, prep.plan, prep.log, prep.seq, prep.noise)
     sf, sr = np.sqrt(np.diag(fast.P)), np.sqrt(np.diag(ref.P))
     np.testing.assert_allclose(sf, sr, rtol=1e-4)
     assert np.max(np.abs(fast.x - ref.x) / sr) < 1e-3
