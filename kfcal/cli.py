@@ -4,7 +4,7 @@ Arguments in, printing out; the work is the library's.  Exit codes: EXIT_OK, EXI
 error on bad input or usage), EXIT_INCOMPLETE (a result was written but does not cover the sequence),
 EXIT_INTERRUPTED (Ctrl-C or SIGTERM; the result so far was written).
 
-Each command imports what it runs, in its function: a run's start is measured (README, "The first
+Each command imports what it runs, in its function: a run's start is measured (docs/speed.md, "The first
 run and the next"; ``kfcal calibrate`` hashes the log and starts a first run's compile before its heavy
 imports), and a command does not load another's parts (numpy, the filter, the viewer, Dask).
 """
@@ -355,7 +355,7 @@ def _study(a) -> int:
 
 
 def _log_report(info: dict) -> list[str]:
-    """What kfcal found about the log's clock and temperature (README, "Your own log")."""
+    """What kfcal found about the log's clock and temperature (docs/your-log.md)."""
     out = []
     tb = info.get("time_base") or {}
     if tb:
@@ -678,8 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--method", default="filter", choices=["filter", "batch"])
     c.add_argument("--strict", action="store_true", help="a truncated last line is an error")
     c.add_argument("--log-format", metavar="FILE",
-                   help="a TOML file with the [log] table of LOG's format (one per IMU model; README, "
-                        "\"Your own log\"); not with a [log] table in the sequence file")
+                   help="a TOML file with the [log] table of LOG's format (one per IMU model; "
+                        "docs/your-log.md); not with a [log] table in the sequence file")
     c.add_argument("--quiet", action="store_true", help="no progress messages")
     c.add_argument("--json-events", action="store_true", help="machine-readable events on standard output")
     c.add_argument("--follow", action="store_true",

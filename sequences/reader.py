@@ -79,9 +79,9 @@ def read_preamble(data: bytes, fmt: LogFormat | None, path: str, final: bool):
             if form is None:
                 if all(_is_number(c) for c in cols):
                     _fail("no header row (expected " + ",".join(HEADERS["rates"]) + " or the increments header;"
-                          " other formats need a [log] table: README, \"Your own log\")", path, line)
+                          " other formats need a [log] table: docs/your-log.md)", path, line)
                 _fail(f"unknown columns {text!r} (expected " + " or ".join(",".join(h) for h in HEADERS.values())
-                      + "; other formats need a [log] table: README, \"Your own log\")", path, line)
+                      + "; other formats need a [log] table: docs/your-log.md)", path, line)
             fmt = builtin_format(form)
             return fmt, fmt.layout(list(cols), path, line), end, line
         if fmt.header:

@@ -230,7 +230,7 @@ def simulate_log(theta: np.ndarray, sequence: Sequence, cfg: SimConfig | None = 
     return log, SimTruth(theta, cfg, intervals, eps, drift_mean, drift)
 
 
-# Two real units' formats (README, "Your own log"): a PSINS-style .imu pulse file and a vendor's CSV.
+# Two real units' formats (docs/your-log.md): a PSINS-style .imu pulse file and a vendor's CSV.
 EXAMPLE_FORMATS = {
     "psins": """[log]
 delimiter = "whitespace"   # runs of blanks

@@ -16,7 +16,7 @@ from .score import Compensation, RawLog, Rests
 LATITUDE_DEG = 41.9  # the recording's site (its README)
 # The gyros' g-sensitivity only: on the Xsens recording the accelerometers' quadratic term, with 19 rests a
 # half, fits each half's rests better and the other's worse (held-out gravity norm 2.5 and 3.3 mm/s^2
-# against 1.9 and 1.6 without it: the README's table)
+# against 1.9 and 1.6 without it: docs/comparisons.md)
 TERMS = ("gyro_g_sensitivity",)
 
 
