@@ -6,7 +6,8 @@ Over a moving block the parameters have no process noise, so the
 transition is the identity but for the attitude rows:
     phi_end = A phi_0 + G dtheta_params + w,   w ~ N(0, Q)
 with A = Exp(-omega_ie^n T).  The kernel accumulates, at O(1) cost a sample, the body-frame
-G (3 x 12, gyro parameters) and Q (3 x 3), which do not depend on the attitude before the move;
+G (3 x 12, gyro parameters; 3 x 21 with the gyros' g-sensitivity, whose columns come from the
+sums of the specific force's increments) and Q (3 x 3), which do not depend on the attitude before the move;
 composing them with it (:func:`compose`) is a few 3 x 3 products.
 """
 from __future__ import annotations
