@@ -122,6 +122,11 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
                "gyro_arw_deg_rth": (np.sqrt(prep.noise.gyro_psd) * 180 / np.pi * 60).tolist(),
                "accel_vrw_ug_rthz": (np.sqrt(prep.noise.accel_psd) / params.UG).tolist(),
                "placement_arcsec": max(prep.noise.placement_arcsec, PLACEMENT_FLOOR_ARCSEC),
+               **({"move_arcsec": prep.noise.move_arcsec, "move_source": prep.noise.move_source}
+                  if prep.noise.move_source != "none" else {}),
+               **({"rest_floor_ug": (np.sqrt(prep.noise.rest_floor_var[:3]) / params.UG).tolist(),
+                   "rest_floor_deg_h": (np.sqrt(prep.noise.rest_floor_var[3:]) / params.DEG_PER_H).tolist(),
+                   "rest_floor_source": "estimated"} if prep.noise.rest_floor_var is not None else {}),
                **({"estimate": prep.noise.detail} if prep.noise.detail else {}),
                "bias_instability": prep.noise.instability or instability.estimate(
                    None, prep.seq.noise, why_none="not estimated by this run")},
