@@ -6,6 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from conftest import fast_and_reference
 from kfcal.api import DEMO_TRUTH, calibrate, simulate
 from kfcal.models import params
 from kfcal.models.drift import ChannelDrift, initial_covariance, interval_mean_covariance, transition
@@ -105,23 +106,13 @@ def test_sigmas_hold_under_a_bias_instability_given_in_noise():
 def test_fast_engine_matches_the_filterpy_reference_with_drift_states():
     """Gauss-Markov and random-walk states on a short log: the composed moves with the exact drift
     transitions between events against filterpy's per-sample predicts (the drift sample by sample)."""
-    from kfcal.filter import run_plan
-    from kfcal.runner import Options, make_engine, prepare, prior
     from kfcal.sequences.seqfile import Sequence, Site
-    from kfcal.sequences.simulate import simulate_log
 
     noise = dict(DRIFT, bias_time_constant_s=100.0, gyro_bias_rw_deg_h_rth=0.002)
     seq = Sequence(Site(45.75, 9.80665), [(1, 2), (1, 5), (1, 4), (3, 4), (3, 6), (6, 2)], noise=noise)
-    log, _ = simulate_log(params.from_dict(DEMO_TRUTH), seq,
-                          SimConfig(seed=3, rate_hz=50, static_s=8, turn_s=3, tumble_s=5, accel_bias_instability_ug=3.0,
-                                    gyro_bias_instability_deg_h=0.003))
-    prep = prepare(log, seq, Options())
-    L = prep.layout
+    L, fast, ref = fast_and_reference(seq, SimConfig(seed=3, rate_hz=50, static_s=8, turn_s=3, tumble_s=5,
+                                                     accel_bias_instability_ug=3.0, gyro_bias_instability_deg_h=0.003))
     assert L.N == 39 + 3 * 2 + 3 * 3  # accel: gm, s; gyro: gm, rw, s
-    t0, s0, fixed = prior("hexahedron", layout=L, seq=seq)
-    fast, ref = (make_engine(k, L, t0, s0, fixed, theta_lin=t0.copy()) for k in ("fast", "reference"))
-    for e in (fast, ref):
-        run_plan(e, prep.plan, prep.log, prep.seq, prep.noise)
     sf, sr = np.sqrt(np.diag(fast.P)), np.sqrt(np.diag(ref.P))
     np.testing.assert_allclose(sf, sr, rtol=1e-3)
     assert np.max(np.abs(fast.x - ref.x) / sr) < 0.02
