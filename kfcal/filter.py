@@ -111,10 +111,11 @@ class FastEngine:
             F, Q = self.layout.drift_transition(dt)
             g = self.dcols
             self.x[g] = F @ self.x[g]
-            self.P[g, :] = F @ self.P[g, :]
-            self.P[:, g] = self.P[:, g] @ F.T
-            self.P[np.ix_(g, g)] += Q
-            self.P = 0.5 * (self.P + self.P.T)
+            rows = F @ self.P[g, :]  # the drift rows F P; their own block F P_gg F^T + Q, kept symmetric
+            Pgg = rows[:, g] @ F.T + Q
+            rows[:, g] = 0.5 * (Pgg + Pgg.T)
+            self.P[g, :] = rows
+            self.P[:, g] = rows.T  # P symmetric: the columns are the rows (the rest of P does not change)
             self.t = float(t)
 
     def estimate(self):

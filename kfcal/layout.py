@@ -48,6 +48,7 @@ class Layout:
         self._terms = {s: [(axis, int(c)) for s_, axis, ch, cols in self.channels if s_ == s for c in cols[:-1]]
                        for s in ("accel", "gyro")}  # asked for at every rest block: computed once
         self._hash = hash(self.names)
+        self._transitions: dict = {}  # dt -> drift_transition(dt)
 
     def __eq__(self, other) -> bool:
         return isinstance(other, Layout) and self.names == other.names
@@ -95,7 +96,18 @@ class Layout:
         return np.array([c for *_, cols in self.channels for c in cols], dtype=np.int64)
 
     def drift_transition(self, dt: float):
-        """(F, Q) over ``dt`` seconds on :attr:`drift_cols` (block diagonal by channel)."""
+        """(F, Q) over ``dt`` seconds on :attr:`drift_cols` (block diagonal by channel; read-only arrays,
+        kept per dt: a log's rest blocks are mostly of one length, and the filter asks at every event)."""
+        hit = self._transitions.get(dt)
+        if hit is None:
+            if len(self._transitions) >= 4096:
+                self._transitions.clear()
+            hit = self._transitions[dt] = self._drift_transition(dt)
+            for a in hit:
+                a.flags.writeable = False
+        return hit
+
+    def _drift_transition(self, dt: float):
         n = len(self.drift_cols)
         F, Q, i = np.eye(n), np.zeros((n, n)), 0
         for *_, ch, cols in self.channels:

@@ -90,14 +90,18 @@ def unused_samples(log: ImuLog, intervals: list[Interval]) -> int:
     return intervals[0].i0 + (len(log) - intervals[-1].i1)
 
 
-def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=frozenset(), merge: bool = True) -> list:
+def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=frozenset(), merge: bool = True,
+                max_samples: float = np.inf) -> list:
     """The same events without the rejected rest blocks (by first sample) and contacts (by position),
-    and with each position's accepted rest blocks merged into one block (``merge``).
+    and with each position's accepted rest blocks merged into one block (``merge``), or into blocks of
+    at most ``max_samples`` samples.
 
     For a filter linearised about a fixed point the rest blocks of a position
     share one H, so one update with their mean (weighted by length) carries
-    exactly the information of all of them.  Not where the biases drift: a
-    block measures the drift at its time, a merged rest its mean over the rest.
+    exactly the information of all of them.  Where the biases drift a block
+    measures the drift at its end while its mean holds the drift's mean over
+    it: merged only up to the span where that difference stays a small part of
+    the block's white noise (:func:`drift_merge_span`).
     """
     out = []
     for ev in events:
@@ -109,10 +113,29 @@ def merge_rests(events: list, rejected_blocks=frozenset(), rejected_contacts=fro
         if ev.i0 in rejected_blocks:
             continue
         last = out[-1] if merge and out and isinstance(out[-1], RestBlock) else None
-        if last is not None and last.position == ev.position:
+        if last is not None and last.position == ev.position and ev.i1 - last.i0 <= max_samples:
             out[-1] = merged(last, ev)
         else:
             out.append(ev)
+    return out
+
+
+DRIFT_MERGE_FRACTION = 0.01  # the drift's mean against its end value over a merged block: this part of its noise
+
+
+def drift_merge_span(layout, noise: "Noise") -> float:
+    """The longest rest block (s) the filter may merge where the biases drift: over a block of T seconds
+    the drift's end value and its mean differ by a variance of about q T / 3 (q the drift's rate
+    density: a walk's, 2 sigma^2 / tau for a Gauss-Markov bias), against the block's white noise psd / T;
+    T = sqrt(3 DRIFT_MERGE_FRACTION psd / q) keeps that below DRIFT_MERGE_FRACTION of it, for every
+    channel (inf without drift)."""
+    out = np.inf
+    for sensor, axis, ch, _ in layout.channels:
+        unit = params.UG if sensor == "accel" else params.DEG_PER_H
+        psd = (noise.accel_psd if sensor == "accel" else noise.gyro_psd)[axis] / unit**2  # display units^2 s
+        q = ch.q + (2.0 * ch.sigma**2 / ch.tau if ch.sigma > 0 else 0.0)
+        if q > 0:
+            out = min(out, float(np.sqrt(3.0 * DRIFT_MERGE_FRACTION * psd / q)))
     return out
 
 

@@ -24,7 +24,8 @@ from .health import prior_problem
 from .filter import GATE_PROBABILITY, GATES, PLACEMENT_FLOOR_ARCSEC, FastEngine, RunStats, run_plan
 from .fixture import apply_prior
 from .outliers import decide
-from .plan import Noise, Plan, build_plan, estimate_noise, merge_rests, noise_from_data, noise_to_data
+from .plan import (Noise, Plan, build_plan, drift_merge_span, estimate_noise, merge_rests, noise_from_data,
+                   noise_to_data)
 
 MODELS = ("hexahedron", "traditional")
 WEAK_RATIO = 0.3  # posterior/prior sigma above this: the data say little (weakly observable)
@@ -267,7 +268,7 @@ class OnlineFilter:
             if merged and isinstance(merged[-1], RestBlock):  # a rest may go on across the two parts
                 new = [merged.pop()] + new
             merged += merge_rests(new, self.stats.outliers.blocks, self.stats.outliers.contacts,
-                                  merge=not self.layout.channels)
+                                  max_samples=drift_merge_span(self.layout, self.noise) / self.log.dt)
         self._merged_cache = (merged, len(self.events))
         return merged
 
