@@ -482,7 +482,7 @@ class OnlineFilter:
                                move_source="estimated")
                     self.passes.append({"kind": "move_noise", "ratio": ratio, "move_arcsec": new["move_arcsec"]})
             rs = out.rests
-            if getattr(self.fixture, "estimates_rest_floor", False) and rs is not None and len(rs.r) >= FLOOR_MIN:
+            if self.fixture.estimates_rest_floor and rs is not None and len(rs.r) >= FLOOR_MIN:
                 floor = np.zeros(6) if self.noise.rest_floor_var is None else self.noise.rest_floor_var.copy()
                 for tr, c in (("accel", slice(0, 3)), ("gyro", slice(3, 6))):
                     expect = sum(float(np.trace(rs.cov[k])) for k in range(c.start, c.stop))
