@@ -189,7 +189,7 @@ def certificate(result: CalibrationResult, result_path: str | None = None, previ
                 "duration_s": log.get("duration_s") or (log["samples"] / log["rate_hz"]
                                                         if log.get("samples") and log.get("rate_hz") else None),
                 "temperature_degC": log.get("temperature_degC")},
-        "model": result.model, "method": result.method, "scheme": result.scheme,
+        "model": result.model, "fixture": result.fixture, "method": result.method, "scheme": result.scheme,
         "positions": len(result.positions), "site": result.site, "kfcal_version": result.kfcal_version,
         "complete": result.complete, "trusted": result.trusted, "assessed": bool(result.health),
         "noise": result.noise, "k": K_COVERAGE, "parameters": rows, "groups": group_rows(rows, result.pset),

@@ -78,6 +78,11 @@ def _simulate(a) -> int:
     return 0
 
 
+def _fixture_words(res) -> str:
+    """", fixture none, "-like words for a result not of the cube (the model's name is the cube's)."""
+    return "" if res.fixture == "hexahedron" else f"fixture {res.fixture}, "
+
+
 def _terms(text: str | None, n: int, flag: str) -> tuple:
     """``n`` comma-separated numbers of a simulated term's option (zeros when not given)."""
     if text is None:
@@ -210,7 +215,7 @@ def _calibrate(a) -> int:
     res.save(a.output)
     n = res.log["samples"]
     rej = {k: v for k, v in res.rejected.items() if v}
-    say(f"calibrated {a.log}: {n} samples, {len(res.positions)} positions, model {res.model}, "
+    say(f"calibrated {a.log}: {n} samples, {len(res.positions)} positions, model {res.model}, {_fixture_words(res)}"
         f"method {res.method} -> {a.output}")
     if rej:
         say("handled: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
@@ -501,7 +506,7 @@ def _show(a) -> int:
     head = f"{'parameter':10s} {'value':>14s} {'1-sigma':>11s} {'unit':7s}"
     if truth is not None:
         head += f" {'error':>11s} {'err/sigma':>9s}"
-    print(f"model {res.model}, method {res.method}, scheme {res.scheme}, "
+    print(f"model {res.model}, {_fixture_words(res)}method {res.method}, scheme {res.scheme}, "
           f"{'complete' if res.complete else 'INCOMPLETE'}, "
           f"{'trusted' if res.trusted else 'NOT TO BE TRUSTED' if res.health else 'not assessed'}")
     print(head)

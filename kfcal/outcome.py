@@ -109,7 +109,7 @@ def make_result(prep, theta, cov, stats, passes, model: str, method: str, warnin
     if serial is not None:  # a guess about the log: where it came from goes with it
         log_info["serial"] = serial
     return CalibrationResult(
-        values=values, covariance=cov, model=model, method=method, scheme=s.scheme,
+        values=values, covariance=cov, model=model, method=method, scheme=s.scheme, fixture=s.fixture_name,
         site={"latitude_deg": s.site.latitude_deg, "gravity_mps2": s.site.gravity_mps2,
               "height_m": s.site.height_m, "slab_heading_deg": s.site.slab_heading_deg},
         positions=[

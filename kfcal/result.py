@@ -51,6 +51,7 @@ class CalibrationResult:
     created_utc: str = ""  # when the result was made, ISO 8601 (version 3)
     targets: dict = field(default_factory=dict)  # early-stop targets given (group -> 1 sigma); others: the defaults
     diagnostics: dict | None = None  # rests' residuals, convergence, NIS series, gates (kfcal.diagnostics)
+    fixture: str = "hexahedron"  # what held the unit ([sequence] fixture; files before it: the cube)
 
     @property
     def trusted(self) -> bool:
@@ -78,6 +79,7 @@ class CalibrationResult:
             "created_utc": self.created_utc,
             "complete": self.complete,
             "model": self.model,
+            "fixture": self.fixture,
             "method": self.method,
             "scheme": self.scheme,
             "parameters": {
@@ -139,7 +141,7 @@ class CalibrationResult:
                        d.get("kfcal_version", ""), d.get("extra", {}), d.get("health", {}), d.get("outliers", []),
                        d.get("residuals"), d.get("prior"), pset, list(d.get("held", [])),
                        created_utc=d.get("created_utc", ""), targets=d.get("targets", {}),
-                       diagnostics=d.get("diagnostics"))
+                       diagnostics=d.get("diagnostics"), fixture=str(d.get("fixture", "hexahedron")))
         except (KeyError, TypeError, ValueError) as e:
             raise KfcalError(f"malformed result file ({e})", path=path) from None
 

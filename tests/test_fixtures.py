@@ -155,6 +155,7 @@ def test_a_followed_log_without_a_cube_gives_the_whole_files_result(table_log, f
             "--idle-timeout", "1", "--quiet")
     f, w = json.loads(out.read_text()), _result(d, fixture)
     assert f["complete"] and len(f["positions"]) == 19, f["extra"]["follow"]
+    assert f["fixture"] == w["fixture"] == {"table": "turntable", "none": "none"}[fixture]  # said in the result
     for n, p in w["parameters"].items():
         assert abs(f["parameters"][n]["value"] - p["value"]) <= 0.05 * max(p["sigma"], 1e-12), n
         assert f["parameters"][n]["sigma"] == pytest.approx(p["sigma"], rel=0.02, abs=1e-12), n

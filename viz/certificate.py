@@ -258,7 +258,8 @@ def render_html(c: dict) -> str:
         ("Temperature", f"{tr['min']:.2f} to {tr['max']:.2f} degC (mean {tr['mean']:.2f})" if tr else
          "the log has no temperature column"),
         ("Method, model", f"{e(c['method'])} ({METHODS.get(c['method'], '')}), {e(c['model'])} model, "
-                          f"scheme {e(c['scheme'])}, {c['positions']} positions"),
+                          + (f"fixture {e(c['fixture'])}, " if c.get("fixture", "hexahedron") != "hexahedron" else "")
+                          + f"scheme {e(c['scheme'])}, {c['positions']} positions"),
         ("Result file", e(c["result_path"] or "(in memory)") + (f" <code>sha256 {e(c['result_sha256'])}</code>"
                                                                  if c["result_sha256"] else "")),
         ("kfcal", e(c["kfcal_version"])),
