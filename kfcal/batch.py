@@ -184,8 +184,7 @@ class BatchProblem:
             Jm = J[rows]
             sq.append(float(r[rows] @ r[rows]))
             expect.append(float(3.0 - np.einsum("ij,jk,ik->", Jm, cov_u, Jm)))
-        return MoveResiduals(np.array(sq), np.array(expect), np.array(self.move_var[-len(self.moves):] if self.moves
-                                                                       else []))
+        return MoveResiduals(np.array(sq), np.array(expect), np.array(self.move_var))
 
     def residuals_and_jacobian(self, u):
         self.move_var = []

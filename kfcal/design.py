@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kfcal.models import params
-from kfcal.models.attitude import move_sums
+from kfcal.models.attitude import gravity_increments, move_sums
 from kfcal.models.contact import position_attitude
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.errors import KfcalError
@@ -193,7 +193,7 @@ def nominal_move(C0: np.ndarray, C1: np.ndarray, n_move: int, n_pad: int, dt: fl
     E = exp_so3(w_ie * dt)  # n turns with the Earth: C_{k-1}^T Exp(w_ie dt) C_k
     before = np.concatenate([C0[None], C[:-1]])
     turn = log_so3_batch(np.transpose(before, (0, 2, 1)) @ E @ C)
-    dv = np.concatenate([np.tile(C0.T @ g_n * dt, (n_pad, 1)), before.transpose(0, 2, 1) @ g_n * dt,
+    dv = np.concatenate([np.tile(C0.T @ g_n * dt, (n_pad, 1)), gravity_increments(before, g_n, dt),
                          np.tile(C1.T @ g_n * dt, (n_pad, 1))])
     return np.concatenate([np.tile(C0.T @ (w_ie * dt), (n_pad, 1)), turn, np.tile(C1.T @ (w_ie * dt), (n_pad, 1))]), dv
 

@@ -35,7 +35,7 @@ class ReferenceEngine(FastEngine):
         dK, B, M = triad(self.theta_nom, "gyro", L.params.triad("gyro"))
         xix = L.params.terms_index()
         Sg = g_sensitivity(self.theta_nom, xix)  # / g0; zeros without the term
-        has_g = len(gyro) > 12
+        has_g = L.params.has("gyro_g_sensitivity")
         dv = inverse(self.theta_nom, "accel", dvel, dt, L.params.triad("accel"), xix) if has_g else None
         Minv = np.linalg.inv(M)
         E = exp_so3(-omega_ie_n * dt)

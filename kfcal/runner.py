@@ -428,8 +428,7 @@ class OnlineFilter:
             # robust (a median), so that one badly seated position does not inflate the placement of all:
             # 1 when the contact innovations are as predicted
             ratio = float(np.median(r / v) / CHI2_1_MEDIAN)
-            estimated = self.noise.placement_source == "estimated"
-            if (not estimated and ratio < PLACEMENT_RATIO) or (estimated and abs(ratio - 1) < PLACEMENT_RATIO_DONE - 1):
+            if not _needs(ratio, self.noise.placement_source == "estimated", PLACEMENT_RATIO):
                 return
             keep = r / v <= OUTLIER_SQUARE * ratio  # the estimate from the contacts that are not outliers
             w = 1.0 / v[keep] ** 2  # var(y^2) = 2 v^2: the tight (late) contacts carry the estimate
@@ -478,7 +477,7 @@ class OnlineFilter:
                 ratio = float(np.sum(m.sq) / max(np.sum(m.expected), 1.0))
                 if _needs(ratio, self.noise.move_source == "estimated"):
                     q = float(np.median(m.var_arcsec2))  # the moves' predicted variance per axis, arcsec^2
-                    new.update(move_arcsec=float(np.sqrt(max(ratio * q - (q - self.noise.move_arcsec**2), 0.0))),
+                    new.update(move_arcsec=float(np.sqrt(_rescaled(ratio, q, self.noise.move_arcsec**2))),
                                move_source="estimated")
                     self.passes.append({"kind": "move_noise", "ratio": ratio, "move_arcsec": new["move_arcsec"]})
             rs = out.rests
@@ -489,7 +488,7 @@ class OnlineFilter:
                     ratio = float(np.sum(rs.r[:, c] ** 2) / max(expect, 1.0))
                     if _needs(ratio, bool(floor[c].any())):
                         v = float(np.mean(rs.sigma[:, c] ** 2))  # a rest mean's variance, its floor included
-                        floor[c] = max(ratio * v - (v - floor[c][0]), 0.0)
+                        floor[c] = _rescaled(ratio, v, floor[c][0])
                         new["rest_floor_var"] = floor
                         self.passes.append({"kind": "rest_floor", "triad": tr, "ratio": ratio,
                                             "floor": float(np.sqrt(floor[c][0]) / (params.UG if tr == "accel"
@@ -503,9 +502,16 @@ class OnlineFilter:
             self._redecide_outliers()  # and the residuals at the new solution
 
 
-def _needs(ratio: float, estimated: bool) -> bool:
-    """A noise part to estimate (or, once estimated, to estimate again) from its residuals' ratio."""
-    return ratio >= FLOOR_RATIO if not estimated else abs(ratio - 1) >= PLACEMENT_RATIO_DONE - 1
+def _rescaled(ratio: float, predicted: float, part: float) -> float:
+    """The estimated ``part`` of a ``predicted`` variance that makes the residuals' ratio one."""
+    return max(ratio * predicted - (predicted - part), 0.0)
+
+
+def _needs(ratio: float, estimated: bool, threshold: float = None) -> bool:
+    """A noise part to estimate (its residuals' ratio at ``threshold``, default FLOOR_RATIO, or above) or,
+    once estimated, to estimate again (the ratio not yet within 10 % of one)."""
+    return ratio >= (FLOOR_RATIO if threshold is None else threshold) if not estimated \
+        else abs(ratio - 1) >= PLACEMENT_RATIO_DONE - 1
 
 
 FLOOR_MIN = 8  # fewer moves or rests say too little about their noise

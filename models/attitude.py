@@ -16,6 +16,7 @@ import numpy as np
 
 from .jit import helper, kernel
 from .rotations import exp_so3, so3_coeffs
+from .params import HEXAHEDRON
 from .sensors import G0, MISALIGNMENT_TABLE, g_sensitivity, inverse, triad
 
 _coeffs = helper(so3_coeffs, cache=True, inline="always")  # the same series as models.rotations
@@ -121,24 +122,22 @@ _NO_DV, _NO_SG = np.zeros((0, 3)), np.zeros((3, 3))
 
 
 def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.ndarray,
-              tix: np.ndarray | None = None, dvel: np.ndarray | None = None, pset=None) -> tuple:
+              dvel: np.ndarray | None = None, pset=HEXAHEDRON) -> tuple:
     """The kernel's results (R, G, Qa) over gyro increments ``dtheta`` (n, 3) rad at interval dt s,
-    compensated with the SI parameters ``theta`` (gyro psd rad^2/s); G's columns are the parameters
-    ``pset.move_index()`` (the gyro triad's 12, then Sg's 9 if the model has it; ``tix``: the gyro
-    triad's indices when no ``pset`` is given).  A model with the gyros' g-sensitivity needs the
+    compensated with the SI parameters ``theta`` (gyro psd rad^2/s) of the parameter set ``pset``; G's
+    columns are ``pset.move_index()`` (the gyro triad's 12, then Sg's 9 if the model has it).  A model
+    with the gyros' g-sensitivity needs the
     accelerometers' increments ``dvel`` (n, 3) m/s of the same samples: compensated, they are the
     specific force it multiplies.  The results do not depend on the attitude before the move, so the
     moves of a pass about a fixed linearisation point can be computed ahead, in threads (:func:`prefetch`)."""
-    if pset is not None:
-        tix = pset.triad("gyro")
-    dK, B, M = triad(theta, "gyro", tix)  # tix: the gyro triad's theta indices (default: the paper's model)
+    dK, B, M = triad(theta, "gyro", pset.triad("gyro"))
     Minv = np.linalg.inv(M)
     Nl = Minv * (np.sqrt(np.asarray(gyro_psd) * dt) / (1.0 + dK))  # Minv diag(sigma/(1+dK))
     dv, Sg = _NO_DV, _NO_SG
-    xix = pset.terms_index() if pset is not None else None
-    if xix is not None and (xix[3:] >= 0).any():
+    if pset.has("gyro_g_sensitivity"):
         if dvel is None or len(dvel) != len(dtheta):
             raise ValueError("a model with the gyros' g-sensitivity needs the accelerometers' increments")
+        xix = pset.terms_index()
         dv = inverse(theta, "accel", np.asarray(dvel, dtype=np.float64), dt, pset.triad("accel"), xix)
         Sg = g_sensitivity(theta, xix)
     R, Gb, Qa, Gs = _kernel(np.asarray(dtheta, dtype=np.float64), float(dt), dK.copy(), B.copy(), Minv, Nl,
@@ -146,6 +145,12 @@ def move_sums(dtheta: np.ndarray, dt: float, theta: np.ndarray, gyro_psd: np.nda
     if dv.shape[0]:
         Gb = np.hstack([Gb, Gs / G0])
     return R, Gb, Qa
+
+
+def gravity_increments(C_b_n: np.ndarray, g_n: np.ndarray, dt: float) -> np.ndarray:
+    """The specific force's increments (n, 3) m/s in b of a unit turning about its centre through the
+    attitudes ``C_b_n`` (n, 3, 3): gravity ``g_n`` (n frame, m/s^2) seen from the body over ``dt`` s each."""
+    return np.einsum("kji,j->ki", C_b_n, g_n) * dt
 
 
 def end_angle_noise(C0: np.ndarray, C_end: np.ndarray, angle_var: np.ndarray) -> np.ndarray:
@@ -171,7 +176,7 @@ def compose(sums: tuple, n: int, dt: float, C0: np.ndarray, omega_ie_n: np.ndarr
 
 
 def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.ndarray, omega_ie_n: np.ndarray,
-                    gyro_psd: np.ndarray, dvel: np.ndarray | None = None, pset=None):
+                    gyro_psd: np.ndarray, dvel: np.ndarray | None = None, pset=HEXAHEDRON):
     """Propagate C_b^n over gyro increments ``dtheta`` (n, 3) rad, sample interval dt s.
 
     theta: SI parameters used for compensation; C0: C_b^n before the block;
@@ -186,8 +191,8 @@ def propagate_block(dtheta: np.ndarray, dt: float, theta: np.ndarray, C0: np.nda
 _POOL = None
 
 
-def prefetch(moves: list, dt: float, theta: np.ndarray, gyro_psd: np.ndarray, tix: np.ndarray | None = None,
-             dvel: np.ndarray | None = None, pset=None) -> dict:
+def prefetch(moves: list, dt: float, theta: np.ndarray, gyro_psd: np.ndarray, dvel: np.ndarray | None = None,
+             pset=HEXAHEDRON) -> dict:
     """Start :func:`move_sums` of each (i0, i1, dtheta) in ``moves`` on two threads (the kernel
     releases the GIL, so they run beside the filter's updates); ``dvel``: the whole log's accelerometer
     increments (sliced as dtheta is) for a ``pset`` with the gyros' g-sensitivity.  Returns {(i0, i1): Future}."""
@@ -197,5 +202,5 @@ def prefetch(moves: list, dt: float, theta: np.ndarray, gyro_psd: np.ndarray, ti
 
         _POOL = ThreadPoolExecutor(2, thread_name_prefix="kfcal-moves")
     theta, gyro_psd = np.array(theta, dtype=float), np.array(gyro_psd, dtype=float)
-    return {(i0, i1): _POOL.submit(move_sums, d, dt, theta, gyro_psd, tix, None if dvel is None else dvel[i0:i1], pset)
+    return {(i0, i1): _POOL.submit(move_sums, d, dt, theta, gyro_psd, None if dvel is None else dvel[i0:i1], pset)
             for i0, i1, d in moves}

@@ -112,7 +112,7 @@ def _with_terms(theta: np.ndarray, cfg: SimConfig):
     if not extra.any():
         return theta, params.HEXAHEDRON, None
     ps = _WITH_TERMS
-    full = np.concatenate([theta, ps.to_si(np.concatenate([np.zeros(len(theta)), extra]))[len(theta):]])
+    full = np.concatenate([theta, extra * ps.scale[len(theta):]])  # the terms' display units -> SI
     return full, ps, ps.terms_index()
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kfcal.models.attitude import compose, move_sums
+from kfcal.models.attitude import compose, gravity_increments, move_sums
 from kfcal.models.earth import omega_ie_n
 from kfcal.models.rotations import exp_so3_batch, log_so3
 from kfcal.models.sensors import forward
@@ -73,7 +73,7 @@ def _move(model: Model, theta, noise: Noise, q_from, q_to, move_s: float):
     dvel = None
     if ps.has("gyro_g_sensitivity"):  # what the accelerometers output along the turn: gravity seen turning
         C = C0 @ exp_so3_batch(np.arange(MOVE_STEPS)[:, None] * step)
-        dvel = forward(theta, "accel", np.einsum("kji,j->ki", C, model.g_n) * dt, dt, ps.triad("accel"), ps.terms_index())
+        dvel = forward(theta, "accel", gravity_increments(C, model.g_n, dt), dt, ps.triad("accel"), ps.terms_index())
     sums = move_sums(dtheta, dt, theta, noise.move_psd, dvel=dvel, pset=ps)
     _, A, G, Q = compose(sums, MOVE_STEPS, dt, C0, model.omega_ie_n, noise.move_end_var)  # as FastEngine.propagate
     return move_blocks(model.layout, A, G, Q)
