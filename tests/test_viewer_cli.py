@@ -107,6 +107,19 @@ def test_view_web_serves_the_recording_to_a_browser(tmp_path, sim):
     assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in out
 
 
+def _stop(srv) -> None:
+    """End the server as a user would (Ctrl-C: it writes what it received), then harder if it lingers: on
+    a loaded machine its exit has been seen to take more than 30 s.  What it saved is read either way;
+    it saves as it receives (a file without a footer reads back: the RrdReader's warning)."""
+    for sig, wait in ((signal.SIGINT, 30), (signal.SIGTERM, 15), (signal.SIGKILL, 15)):
+        os.killpg(srv.pid, sig)
+        try:
+            srv.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def test_rerun_connect_streams_to_a_running_server(tmp_path, sim):
     """A Rerun server that saves what it receives; calibrate streams to it; the states read back end at
     the result's values and 3 sigma."""
@@ -121,8 +134,7 @@ def test_rerun_connect_streams_to_a_running_server(tmp_path, sim):
                 "--rerun-connect", f"rerun+http://127.0.0.1:{port}/proxy")
         time.sleep(2.0)  # the server writes what it has received
     finally:
-        os.killpg(srv.pid, signal.SIGINT)
-        srv.wait(timeout=30)
+        _stop(srv)
     res = load_result(tmp_path / "r.json")
     rec = read_states(str(saved))
     for i, n in enumerate(params.NAMES):
